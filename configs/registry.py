@@ -1,0 +1,73 @@
+"""The named configurations."""
+from __future__ import annotations
+
+import dataclasses
+
+from wh0_jax.configs.base import WH0_MIXTURE, Config, DataConfig, MeshConfig, OptimConfig, TrainConfig
+from wh0_jax.paligemma import PaliGemmaConfig
+from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
+
+# Paper appendix, data mixture table (robot R, WM-H-EA, WM-H per batch).
+MIXTURES = {
+    "wh0": WH0_MIXTURE,
+    "robot_only": (("teleop", 1.0),),                                     # R = 1
+    "no_embodiment_alignment": (("teleop", 0.4 / 1.4), ("wmh", 1.0 / 1.4)),  # R:W = 0.4:1
+    "robot_hoi4d": (("teleop", 0.5), ("hoi4d", 0.5)),                     # VITRA real version, R:HOI4D = 1:1
+    "wmh_5k": (("teleop", 1.0 / 2.0), ("wmh_ea", 0.06 / 2.0), ("wmh", 0.94 / 2.0)),  # R:W-EA:W = 1:0.06:0.94
+    "wmh_25k": WH0_MIXTURE,
+}
+
+_TINY_BACKBONE = PaliGemmaConfig(
+    image_size=28, patch_size=14, vision_width=32, vision_depth=2, vision_mlp=64, vision_heads=2,
+    vocab_size=512, width=64, depth=2, heads=2, kv_heads=1, head_dim=32, mlp=128, query_pre_attn_scalar=32.0,
+    dtype="float32", remat_policy="none")
+_TINY_DIT = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float32")
+
+_DEMO_BACKBONE = PaliGemmaConfig(
+    image_size=112, patch_size=14, vision_width=96, vision_depth=3, vision_mlp=192, vision_heads=4,
+    vocab_size=512, width=128, depth=3, heads=4, kv_heads=2, head_dim=32, mlp=256, query_pre_attn_scalar=32.0,
+    dtype="float32", remat_policy="none")
+_DEMO_DIT = DiTConfig(width=128, depth=3, heads=4, state_hidden=256, dtype="float32")
+
+_REGISTRY: dict[str, Config] = {
+    # Tests: runs on CPU in seconds.
+    "tiny": Config(
+        name="tiny",
+        policy=PolicyConfig(backbone=_TINY_BACKBONE, dit=_TINY_DIT, repeats=2),
+        data=DataConfig(batch_size=4, prompt_len=8),
+        optim=OptimConfig(lr=1e-3),
+        train=TrainConfig(steps=20, log_every=5, ckpt_every=10, keep=2),
+    ),
+    # The README's main job: a small policy trained on the procedural demo data on CPU in minutes.
+    # The vision tower trains here (there is no pretrained one to keep frozen), unlike the paper's recipe.
+    "demo": Config(
+        name="demo",
+        policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=4, freeze_vision=False),
+        data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
+        optim=OptimConfig(lr=3e-4, weight_decay=0.01, warmup_steps=50, schedule="cosine"),
+        train=TrainConfig(steps=600, log_every=20, ckpt_every=200, keep=2),
+    ),
+    # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.
+    "paligemma2_3b_224": Config(name="paligemma2_3b_224"),
+    # The paper's co-training recipe (section 4, appendix): from VITRA, R:W-EA:W = 0.28:0.04:0.68, 256 global.
+    "wh0_50k": Config(
+        name="wh0_50k",
+        data=DataConfig(mixture=WH0_MIXTURE, batch_size=256),
+        train=TrainConfig(steps=40000, ckpt_every=2000, init=None),
+    ),
+}
+for _mix, _value in MIXTURES.items():  # the ablation mixtures, same model and recipe
+    if _mix != "wh0":
+        _REGISTRY[f"wh0_{_mix}"] = dataclasses.replace(
+            _REGISTRY["wh0_50k"], name=f"wh0_{_mix}", data=DataConfig(mixture=_value, batch_size=256))
+
+
+def names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def get(name: str) -> Config:
+    """The named config; unknown names raise with the list of known ones."""
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown config {name!r}; known: {names()}")
+    return _REGISTRY[name]

@@ -1,0 +1,187 @@
+"""The PaliGemma backbone against transformers, the HF loader's errors, and the 3B parameter count."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from hf_tiny import IMAGE_TOKEN, TINY, save_tiny_hf
+from wh0_jax import hf, paligemma
+from wh0_jax.configs import get
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("pg2"))
+    model = save_tiny_hf(path)
+    return path, model
+
+
+def _inputs(cfg, b=3, l=7, seed=0):
+    rng = np.random.default_rng(seed)
+    pix = rng.uniform(-1, 1, (b, cfg.image_size, cfg.image_size, 3)).astype(np.float32)
+    lens = np.array([l, 4, 1][:b])
+    mask = np.arange(l)[None] < lens[:, None]
+    tok = np.where(mask, rng.integers(4, 250, (b, l)), 0).astype(np.int32)
+    return pix, tok, mask
+
+
+def _hf_hidden(model, cfg, pix, tok, mask):
+    import torch
+
+    b, l = tok.shape
+    p = cfg.num_patches
+    ids = np.concatenate([np.full((b, p), IMAGE_TOKEN), tok], 1)
+    am = np.concatenate([np.ones((b, p), bool), mask], 1)
+    with torch.no_grad():
+        out = model.model(input_ids=torch.tensor(ids), pixel_values=torch.tensor(pix.transpose(0, 3, 1, 2)),
+                          attention_mask=torch.tensor(am.astype(np.int64)),
+                          token_type_ids=torch.zeros(b, p + l, dtype=torch.long))  # all prefix: bidirectional
+    return out.last_hidden_state.numpy(), am
+
+
+@pytest.mark.parametrize("scan", [True, False])
+def test_encode_matches_transformers(tiny_ckpt, scan):
+    path, model = tiny_ckpt
+    cfg, params = hf.load_paligemma(path, dtype="float32", remat_policy="none", scan_layers=scan)
+    cfg = dataclasses.replace(cfg, dtype="float32")
+    if not scan:  # unscanned layers: split the stacked arrays into per-layer entries
+        params = _unstack(params, cfg)
+    pix, tok, mask = _inputs(cfg)
+    ours = np.asarray(paligemma.encode(params, cfg, pix, tok, mask))
+    ref, valid = _hf_hidden(model, cfg, pix, tok, mask)
+    assert ours.shape == (3, cfg.num_patches + 7, cfg.width)
+    err = np.abs(ours - ref)[valid].max()
+    assert err <= 1e-4, err
+    # Padding matters: changing a padded token changes nothing on valid positions.
+    tok2 = np.where(mask, tok, 17)
+    ours2 = np.asarray(paligemma.encode(params, cfg, pix, tok2, mask))
+    np.testing.assert_allclose(ours2[valid], ours[valid], atol=1e-5)
+
+
+def _unstack(params, cfg):
+    out = jax.tree.map(lambda x: x, params)
+    for part, name, depth in (("img", "blocks", cfg.vision_depth), ("llm", "layers", cfg.depth)):
+        stacked = out[part].pop(name)
+        for i in range(depth):
+            out[part][f"{name}_{i}"] = jax.tree.map(lambda x: x[i], stacked)
+    return out
+
+
+def test_vision_tower_matches_transformers(tiny_ckpt):
+    import torch
+
+    path, model = tiny_ckpt
+    cfg, params = hf.load_paligemma(path, remat_policy="none")
+    cfg = dataclasses.replace(cfg, dtype="float32")
+    pix, _, _ = _inputs(cfg)
+    ours = np.asarray(paligemma.encode_vision(params, cfg, pix))
+    with torch.no_grad():
+        ref = model.model.vision_tower(torch.tensor(pix.transpose(0, 3, 1, 2))).last_hidden_state.numpy()
+    assert np.abs(ours - ref).max() <= 1e-4
+
+
+def test_bf16_checkpoint_and_bf16_compute(tmp_path):
+    import torch
+
+    model = save_tiny_hf(str(tmp_path), seed=1, dtype=torch.bfloat16)
+    cfg, params = hf.load_paligemma(str(tmp_path), dtype=None)
+    assert params["llm"]["embedder"]["embedding"].dtype == np.dtype("bfloat16")
+    cfg32, params32 = hf.load_paligemma(str(tmp_path))
+    cfg32 = dataclasses.replace(cfg32, dtype="float32")
+    pix, tok, mask = _inputs(cfg32)
+    ref, valid = _hf_hidden(model.float(), cfg32, pix, tok, mask)
+    ours32 = np.asarray(paligemma.encode(params32, cfg32, pix, tok, mask))
+    assert np.abs(ours32 - ref)[valid].max() <= 1e-4
+    ours16 = np.asarray(paligemma.encode(params32, dataclasses.replace(cfg32, dtype="bfloat16"), pix, tok, mask),
+                        np.float32)
+    rel = np.abs(ours16 - ref)[valid].mean() / np.abs(ref)[valid].mean()
+    assert rel < 0.05, rel
+
+
+def test_loader_errors(tiny_ckpt, tmp_path):
+    from wh0_jax.hf import CheckpointError, iter_safetensors
+
+    path, _ = tiny_ckpt
+    with pytest.raises(CheckpointError, match="config.json"):
+        hf.load_paligemma(str(tmp_path))
+    # A checkpoint with one tensor reshaped, one removed and one extra.
+    import safetensors.numpy as stn
+
+    src = os.path.join(path, "model.safetensors")
+    tensors = {k: np.asarray(v, np.float32) for k, v in iter_safetensors(src)}
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text(open(os.path.join(path, "config.json")).read())
+
+    def write(t):
+        stn.save_file(t, str(bad / "model.safetensors"))
+
+    name = "multi_modal_projector.linear.weight"
+    write({**tensors, name: tensors[name][:, :-1]})
+    with pytest.raises(CheckpointError, match="multi_modal_projector.linear.weight.*shape"):
+        hf.load_paligemma(str(bad))
+    gone = "language_model.model.layers.1.mlp.up_proj.weight"
+    write({k: v for k, v in tensors.items() if k != gone})
+    with pytest.raises(CheckpointError, match=r"missing.*llm\.layers\.up\.kernel layers \[1\]"):
+        hf.load_paligemma(str(bad))
+    write({**tensors, "foo.bar": np.zeros(3, np.float32)})
+    with pytest.raises(CheckpointError, match="unknown.*foo.bar"):
+        hf.load_paligemma(str(bad))
+    # A sharded checkpoint whose index names a missing shard.
+    (bad / "model.safetensors.index.json").write_text(json.dumps({"weight_map": {"a": "model-00001.safetensors"}}))
+    with pytest.raises(CheckpointError, match="missing"):
+        hf.load_paligemma(str(bad))
+
+
+def test_sharded_checkpoint_loads(tiny_ckpt, tmp_path):
+    import safetensors.numpy as stn
+
+    from wh0_jax.hf import iter_safetensors
+
+    path, _ = tiny_ckpt
+    tensors = {k: np.asarray(v) for k, v in iter_safetensors(os.path.join(path, "model.safetensors"))}
+    keys = sorted(tensors)
+    halves = {"model-00001-of-00002.safetensors": keys[::2], "model-00002-of-00002.safetensors": keys[1::2]}
+    weight_map = {}
+    for file, ks in halves.items():
+        stn.save_file({k: tensors[k] for k in ks}, str(tmp_path / file))
+        weight_map.update({k: file for k in ks})
+    (tmp_path / "model.safetensors.index.json").write_text(json.dumps({"weight_map": weight_map}))
+    (tmp_path / "config.json").write_text(open(os.path.join(path, "config.json")).read())
+    _, a = hf.load_paligemma(str(tmp_path))
+    _, b = hf.load_paligemma(path)
+    assert jax.tree.all(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), a, b))
+
+
+def test_3b_parameter_count_matches_transformers():
+    import torch
+    import transformers
+
+    cfg = get("paligemma2_3b_224").policy.backbone
+    shapes = jax.eval_shape(lambda: paligemma.init_params(cfg, jax.random.key(0)))
+    ours = paligemma.count_params(shapes)
+    kw = hf.hf_config_dict(cfg)
+    text = transformers.Gemma2Config(**{k: v for k, v in kw["text_config"].items() if k != "model_type"})
+    hf_cfg = transformers.PaliGemmaConfig(vision_config=transformers.SiglipVisionConfig(**kw["vision_config"]),
+                                          text_config=text, projection_dim=cfg.width)
+    with torch.device("meta"):
+        model = transformers.PaliGemmaForConditionalGeneration(hf_cfg)
+    theirs = sum(p.numel() for p in model.parameters())  # the tied lm_head counts once
+    assert ours == theirs, (ours, theirs)
+    assert 2.9e9 < ours < 3.1e9
+
+
+def test_tokenizer_roundtrip(tmp_path):
+    from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
+
+    build_word_tokenizer(["pick", "the", "red", "cube"], str(tmp_path))
+    tok = load_tokenizer(str(tmp_path))
+    ids, mask = tokenize(tok, ["pick the red cube", "pick the blue ball"], 6)
+    assert ids.shape == (2, 6) and mask.sum(1).tolist() == [5, 5]
+    assert ids[0, 0] == tok.bos_token_id == 2
+    assert ids[1, 3] == tok.unk_token_id  # "blue" is not in the vocabulary

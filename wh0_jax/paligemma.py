@@ -1,0 +1,376 @@
+"""PaliGemma / PaliGemma2 in Flax: SigLIP So400m/14 vision tower, linear projector, Gemma2 decoder.
+
+Reads top to bottom like the model: config -> vision blocks -> decoder blocks -> `encode`.
+
+Parameters are a plain pytree (`init_params`), layers are scanned (`nn.scan`) under a remat policy
+taken from the config, compute runs in `cfg.dtype` (bf16 by default) over fp32 parameters.
+
+How the inputs to the decoder are scaled (checked against transformers, see tests/test_paligemma_parity.py):
+- transformers >= 5 (`Gemma2TextScaledWordEmbedding`) multiplies token embeddings by sqrt(width), cast to the
+  weight dtype, *inside* the embedding; `inputs_embeds` handed to the decoder are not scaled again, and image
+  features enter as the raw projector output.
+- transformers 4.x divided the image features by sqrt(width) and multiplied every `inputs_embeds` row by
+  sqrt(width) inside `Gemma2Model.forward`: the image features come out the same (up to rounding), text
+  embeddings too, but anything a user inserted into `inputs_embeds` was multiplied by sqrt(width).
+- VITRA (the PyTorch model Wh0 fine-tunes) was written against 4.x and inserts the FoV token and the learnable
+  cognition token into `inputs_embeds`; so, for a VITRA checkpoint, both extra tokens are multiplied by
+  sqrt(width). `PaliGemmaConfig.extra_embed_scale = "sqrt_width"` reproduces that; "none" gives the 5.x
+  behaviour.
+- transformers' PaliGemma uses 1-indexed RoPE positions (`arange + 1`); we use the 1-indexed count of valid
+  tokens, which equals it on every valid position of a right-padded prompt and keeps padding in the middle of
+  the sequence (prompt padding before the FoV/cognition tokens) from shifting positions.
+
+Prefix-LM mask: every valid token of the prefix (image, prompt, FoV, cognition) attends to every valid token,
+as PaliGemma's prefix and as transformers 4.x did for a forward without labels; padding is never attended to.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
+from jaxtyping import Array, Bool, Float, Int
+
+RematPolicy = Literal[
+    "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
+    "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp",
+]
+AttnImpl = Literal["einsum", "cudnn", "xla"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PaliGemmaConfig:
+    # SigLIP So400m/14 (PaliGemma2-3B-224 vision tower, no pooling head).
+    image_size: int = 224
+    patch_size: int = 14
+    vision_width: int = 1152
+    vision_depth: int = 27
+    vision_mlp: int = 4304
+    vision_heads: int = 16
+    vision_eps: float = 1e-6
+    # Gemma2-2B decoder.
+    vocab_size: int = 257216
+    width: int = 2304
+    depth: int = 26
+    heads: int = 8
+    kv_heads: int = 4
+    head_dim: int = 256
+    mlp: int = 9216
+    rms_eps: float = 1e-6
+    rope_theta: float = 10000.0
+    query_pre_attn_scalar: float = 256.0
+    attn_softcap: float | None = 50.0
+    sliding_window: int | None = 4096  # on even layers, as Gemma2 (layer_types "sliding_attention")
+    # How the FoV / cognition tokens inserted into the prefix are scaled (see the module docstring).
+    extra_embed_scale: Literal["sqrt_width", "none"] = "sqrt_width"
+    # Numerics and memory.
+    dtype: str = "bfloat16"
+    param_dtype: str = "float32"
+    remat_policy: RematPolicy = "nothing_saveable"
+    attn_impl: AttnImpl = "einsum"
+    scan_layers: bool = True
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def vision_head_dim(self) -> int:
+        return self.vision_width // self.vision_heads
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Shared pieces
+# --------------------------------------------------------------------------------------------------------------
+
+def remat_policy(name: str):
+    cp = jax.checkpoint_policies
+    policies = {
+        "nothing_saveable": cp.nothing_saveable,
+        "dots_saveable": cp.dots_saveable,
+        "dots_with_no_batch_dims_saveable": cp.dots_with_no_batch_dims_saveable,
+        "everything_saveable": cp.everything_saveable,
+        # Names tagged with `checkpoint_name` inside the blocks.
+        "save_attn_out": cp.save_only_these_names("attn_out"),
+        "save_qkv_attn_out": cp.save_only_these_names("q", "k", "v", "attn_out"),
+        "save_dots_except_mlp": cp.save_only_these_names("q", "k", "v", "attn_out", "mlp_out"),
+    }
+    if name not in policies:
+        raise ValueError(f"unknown remat_policy {name!r}; choose from {sorted(policies) + ['none']}")
+    return policies[name]
+
+
+def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
+    """Returns a module applying `length` copies of `block_cls`, scanned and rematerialised per the config.
+
+    `cfg` needs `remat_policy` and `scan_layers`; the block is `block(x, *inputs) -> (x, None)`.
+    """
+    cls = block_cls
+    if cfg.remat_policy != "none":
+        cls = nn.remat(cls, policy=remat_policy(cfg.remat_policy), prevent_cse=not cfg.scan_layers)
+    return nn.scan(cls, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=in_axes,
+                   length=length, metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
+
+
+class RMSNorm(nn.Module):
+    """Gemma RMSNorm: x / rms(x) * (1 + w), computed in float32."""
+    eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x):
+        scale = self.param("scale", nn.initializers.zeros_init(), (x.shape[-1],))
+        x32 = x.astype(jnp.float32)
+        y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
+        return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+
+
+def make_attn_mask(input_mask: Bool[Array, "b s"], mask_ar: Int[Array, "b s"] | None = None) -> Bool[Array, "b s s"]:
+    """Prefix-LM mask (big_vision convention): query i sees key j iff both valid and cumsum(ar)[j] <= cumsum(ar)[i].
+
+    `mask_ar` all zeros (the default) is full bidirectional attention over the valid tokens: the PaliGemma prefix.
+    A 1 at position j starts a causal block there (a suffix token sees the prefix and earlier suffix tokens).
+    """
+    if mask_ar is None:
+        mask_ar = jnp.zeros_like(input_mask, dtype=jnp.int32)
+    cum = jnp.cumsum(mask_ar, axis=1)
+    attn = cum[:, None, :] <= cum[:, :, None]
+    valid = input_mask[:, None, :] & input_mask[:, :, None]
+    return attn & valid
+
+
+def _dot_attention(q, k, v, mask, *, scale, softcap, impl):
+    """Multi-head attention with grouped kv heads.
+
+    q: [b t n h], k/v: [b s k h], mask: [b t s] bool (or None) -> [b t n h].
+    The einsum path applies the logit soft-cap; the fused path cannot, so it refuses a config that has one.
+    """
+    if impl in ("cudnn", "xla"):
+        if softcap is not None:
+            raise ValueError(f"attn_impl={impl!r} cannot apply the attention logit soft-cap {softcap}; "
+                             "use attn_impl='einsum' or set attn_softcap=None")
+        m = None if mask is None else mask[:, None, :, :]
+        return jax.nn.dot_product_attention(q, k, v, mask=m, scale=scale, implementation=impl)
+    b, t, n, h = q.shape
+    kv = k.shape[2]
+    q = q.reshape(b, t, kv, n // kv, h)
+    logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32) * scale
+    if softcap is not None:
+        logits = jnp.tanh(logits / softcap) * softcap
+    if mask is not None:
+        logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
+    return out.reshape(b, t, n, h)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# SigLIP vision tower
+# --------------------------------------------------------------------------------------------------------------
+
+class VisionBlock(nn.Module):
+    cfg: PaliGemmaConfig
+
+    @nn.compact
+    def __call__(self, x, _):
+        cfg = self.cfg
+        dt = jnp.dtype(cfg.dtype)
+        pdt = jnp.dtype(cfg.param_dtype)
+        n, h = cfg.vision_heads, cfg.vision_head_dim
+        dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, dtype=dt, param_dtype=pdt, name=name)
+        y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln1")(x)
+        q = dense((n, h), "q")(y)
+        k = dense((n, h), "k")(y)
+        v = dense((n, h), "v")(y)
+        a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None,
+                           impl="einsum" if cfg.attn_impl == "einsum" else cfg.attn_impl)
+        x = x + dense(cfg.vision_width, "o", axis=(-2, -1))(a)
+        y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln2")(x)
+        y = dense(cfg.vision_mlp, "fc1")(y)
+        y = nn.gelu(y, approximate=True)
+        x = x + dense(cfg.vision_width, "fc2")(y)
+        return x, None
+
+
+class VisionTower(nn.Module):
+    """SigLIP: patchify -> + learned positions -> blocks -> post LayerNorm. [b 224 224 3] -> [b 256 1152]."""
+    cfg: PaliGemmaConfig
+
+    @nn.compact
+    def __call__(self, pixels: Float[Array, "b h w 3"]) -> Float[Array, "b p d"]:
+        cfg = self.cfg
+        dt = jnp.dtype(cfg.dtype)
+        pdt = jnp.dtype(cfg.param_dtype)
+        p = cfg.patch_size
+        x = nn.Conv(cfg.vision_width, (p, p), strides=(p, p), padding="VALID", dtype=dt, param_dtype=pdt,
+                    name="patch")(pixels.astype(dt))
+        b = x.shape[0]
+        x = x.reshape(b, -1, cfg.vision_width)
+        pos = self.param("pos", nn.initializers.normal(1.0 / math.sqrt(cfg.vision_width)),
+                         (cfg.num_patches, cfg.vision_width), pdt)
+        x = x + pos.astype(dt)[None]
+        if cfg.scan_layers:
+            x, _ = stack_layers(VisionBlock, cfg, cfg.vision_depth, "blocks")(x, None)
+        else:
+            for i in range(cfg.vision_depth):
+                x, _ = VisionBlock(cfg, name=f"blocks_{i}")(x, None)
+        return nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="post_ln")(x)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Gemma2 decoder
+# --------------------------------------------------------------------------------------------------------------
+
+def apply_rope(x: Float[Array, "b t n h"], positions: Int[Array, "b t"], theta: float) -> Float[Array, "b t n h"]:
+    """Rotary embedding, half-split layout (as Gemma and transformers' rotate_half)."""
+    h = x.shape[-1]
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, h, 2, dtype=jnp.float32) / h))
+    ang = positions.astype(jnp.float32)[..., None] * inv_freq  # [b t h/2]
+    sin, cos = jnp.sin(ang)[:, :, None, :], jnp.cos(ang)[:, :, None, :]
+    x32 = x.astype(jnp.float32)
+    x1, x2 = jnp.split(x32, 2, axis=-1)
+    out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+    return out.astype(x.dtype)
+
+
+class DecoderBlock(nn.Module):
+    cfg: PaliGemmaConfig
+
+    @nn.compact
+    def __call__(self, x, inputs, is_sliding):
+        cfg = self.cfg
+        positions, mask, local_mask = inputs
+        dt = jnp.dtype(cfg.dtype)
+        pdt = jnp.dtype(cfg.param_dtype)
+        init = nn.initializers.normal(0.02)
+        dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, use_bias=False, dtype=dt,
+                                                            param_dtype=pdt, kernel_init=init, name=name)
+        y = RMSNorm(cfg.rms_eps, name="pre_attn_norm")(x)
+        q = dense((cfg.heads, cfg.head_dim), "q")(y)
+        k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
+        v = dense((cfg.kv_heads, cfg.head_dim), "v")(y)
+        q = apply_rope(q, positions, cfg.rope_theta)
+        k = apply_rope(k, positions, cfg.rope_theta)
+        q, k, v = (checkpoint_name(t, n) for t, n in ((q, "q"), (k, "k"), (v, "v")))
+        m = mask if local_mask is None else jnp.where(is_sliding, local_mask, mask)
+        a = _dot_attention(q, k, v, m, scale=cfg.query_pre_attn_scalar ** -0.5, softcap=cfg.attn_softcap,
+                           impl=cfg.attn_impl)
+        a = dense(cfg.width, "o", axis=(-2, -1))(a)
+        a = checkpoint_name(a, "attn_out")
+        x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
+        y = RMSNorm(cfg.rms_eps, name="pre_mlp_norm")(x)
+        gate = dense(cfg.mlp, "gate")(y)
+        up = dense(cfg.mlp, "up")(y)
+        y = dense(cfg.width, "down")(nn.gelu(gate, approximate=True) * up)
+        y = checkpoint_name(y, "mlp_out")
+        x = x + RMSNorm(cfg.rms_eps, name="post_mlp_norm")(y)
+        return x, None
+
+
+class Decoder(nn.Module):
+    """Gemma2 over given input embeddings (already scaled), returning final-norm hidden states."""
+    cfg: PaliGemmaConfig
+
+    def setup(self):
+        cfg = self.cfg
+        self.embedder = nn.Embed(cfg.vocab_size, cfg.width, dtype=jnp.dtype(cfg.dtype),
+                                 param_dtype=jnp.dtype(cfg.param_dtype),
+                                 embedding_init=nn.initializers.normal(1.0), name="embedder")
+        if cfg.scan_layers:
+            self.layers = stack_layers(DecoderBlock, cfg, cfg.depth, "layers", in_axes=(nn.broadcast, 0))
+        else:
+            self.layer_list = [DecoderBlock(cfg, name=f"layers_{i}") for i in range(cfg.depth)]
+        self.final_norm = RMSNorm(cfg.rms_eps, name="final_norm")
+
+    def embed(self, tokens: Int[Array, "b l"]) -> Float[Array, "b l d"]:
+        # transformers casts sqrt(width) to the weight dtype before multiplying.
+        scale = jnp.asarray(math.sqrt(self.cfg.width), jnp.dtype(self.cfg.param_dtype))
+        return self.embedder(tokens) * scale.astype(jnp.dtype(self.cfg.dtype))
+
+    def __call__(self, x: Float[Array, "b s d"], input_mask: Bool[Array, "b s"]) -> Float[Array, "b s d"]:
+        cfg = self.cfg
+        positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1)  # 1-indexed, as transformers' PaliGemma
+        mask = make_attn_mask(input_mask)
+        local_mask = None
+        if cfg.sliding_window is not None and cfg.sliding_window < x.shape[1]:
+            dist = positions[:, :, None] - positions[:, None, :]
+            local_mask = mask & (jnp.abs(dist) < cfg.sliding_window)
+        is_sliding = (jnp.arange(cfg.depth) % 2 == 0)
+        x = x.astype(jnp.dtype(cfg.dtype))
+        if cfg.scan_layers:
+            x, _ = self.layers(x, (positions, mask, local_mask), is_sliding)
+        else:
+            for i, layer in enumerate(self.layer_list):
+                x, _ = layer(x, (positions, mask, local_mask), is_sliding[i])
+        return self.final_norm(x)
+
+
+class PaliGemma(nn.Module):
+    cfg: PaliGemmaConfig
+
+    def setup(self):
+        cfg = self.cfg
+        self.img = VisionTower(cfg, name="img")
+        self.proj = nn.Dense(cfg.width, dtype=jnp.dtype(cfg.dtype), param_dtype=jnp.dtype(cfg.param_dtype),
+                             name="proj")
+        self.llm = Decoder(cfg, name="llm")
+
+    def embed_image(self, pixels: Float[Array, "b h w 3"]) -> Float[Array, "b p d"]:
+        return self.proj(self.img(pixels))
+
+    def embed_tokens(self, tokens: Int[Array, "b l"]) -> Float[Array, "b l d"]:
+        return self.llm.embed(tokens)
+
+    def scale_extra(self, x: Float[Array, "b k d"]) -> Float[Array, "b k d"]:
+        if self.cfg.extra_embed_scale == "sqrt_width":
+            return x * jnp.asarray(math.sqrt(self.cfg.width), x.dtype)
+        return x
+
+    def decode(self, x, input_mask):
+        return self.llm(x, input_mask)
+
+    def __call__(self, pixels, tokens, mask, extra=None, image_embeds=None):
+        """Prefix [image | prompt | extra] -> final-norm hidden states [b, p + l + k, d]."""
+        img = self.embed_image(pixels) if image_embeds is None else image_embeds
+        parts = [img.astype(jnp.dtype(self.cfg.dtype)), self.embed_tokens(tokens)]
+        b = tokens.shape[0]
+        masks = [jnp.ones((b, img.shape[1]), bool), mask.astype(bool)]
+        if extra is not None:
+            parts.append(self.scale_extra(extra).astype(jnp.dtype(self.cfg.dtype)))
+            masks.append(jnp.ones((b, extra.shape[1]), bool))
+        return self.decode(jnp.concatenate(parts, axis=1), jnp.concatenate(masks, axis=1))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Public functions
+# --------------------------------------------------------------------------------------------------------------
+
+def _dummy_inputs(cfg: PaliGemmaConfig, b: int = 1, l: int = 2):
+    return (jnp.zeros((b, cfg.image_size, cfg.image_size, 3), jnp.float32), jnp.zeros((b, l), jnp.int32),
+            jnp.ones((b, l), bool))
+
+
+def init_params(cfg: PaliGemmaConfig, rng: jax.Array) -> dict:
+    """Random PaliGemma parameters as a plain pytree {'img', 'proj', 'llm'}."""
+    return PaliGemma(cfg).init(rng, *_dummy_inputs(cfg))["params"]
+
+
+def encode(params: dict, cfg: PaliGemmaConfig, pixels: Float[Array, "b h w 3"], tokens: Int[Array, "b l"],
+           mask: Bool[Array, "b l"]) -> Float[Array, "b s d"]:
+    """Final-norm hidden states over the prefix [256 image tokens | l prompt tokens] -> [b, 256 + l, width].
+
+    pixels: float in [-1, 1]; tokens: int32 prompt ids; mask: True on real prompt tokens (right padding).
+    """
+    return PaliGemma(cfg).apply({"params": params}, pixels, tokens, mask)
+
+
+def encode_vision(params: dict, cfg: PaliGemmaConfig, pixels: Float[Array, "b h w 3"]) -> Float[Array, "b p w"]:
+    """SigLIP tower alone (post LayerNorm, before the projector) -> [b, 256, vision_width]."""
+    return VisionTower(cfg).apply({"params": params["img"]}, pixels)
+
+
+def count_params(tree) -> int:
+    return int(sum(math.prod(x.shape) for x in jax.tree.leaves(tree)))

@@ -1,0 +1,52 @@
+"""Configs of the policy's parts: the DiT action decoder, the diffusion process and the whole policy.
+
+They live apart from the modules that use them so that configs/ can be imported (and printed, saved, loaded)
+without building any model. Every number from the paper has its home here, with the section cited.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from wh0_jax.paligemma import PaliGemmaConfig
+from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
+
+
+@dataclasses.dataclass(frozen=True)
+class DiTConfig:
+    width: int = 768        # appendix: DiT-B
+    depth: int = 12
+    heads: int = 12
+    mlp_ratio: float = 4.0
+    state_hidden: int = 3072  # state MLP 424 -> 3072 -> 768 -> 768 (VITRA)
+    dtype: str = "bfloat16"
+    param_dtype: str = "float32"
+    remat_policy: str = "none"
+    scan_layers: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionConfig:
+    num_steps: int = 100          # appendix: 100 diffusion steps
+    schedule: str = "squaredcos_cap_v2"  # appendix: squared-cosine schedule
+    max_beta: float = 0.999
+    sample_steps: int = 10        # appendix: DDIM 10 steps
+    cfg_scale: float = 5.0        # appendix: classifier-free guidance 5.0
+    eta: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    backbone: PaliGemmaConfig = PaliGemmaConfig()
+    dit: DiTConfig = DiTConfig()
+    diffusion: DiffusionConfig = DiffusionConfig()
+    chunk: int = CHUNK              # appendix: 16 future steps
+    action_dim: int = ACTION_DIM
+    state_dim: int = STATE_DIM
+    repeats: int = 8                # appendix: diffusion training repeated 8 times per example
+    cond_dropout: float = 0.1       # CFG: cognition feature replaced by the learned uncond vector (VITRA)
+    freeze_vision: bool = True      # section 4: vision encoder frozen
+    # Loss component weights per source (VITRA: 1.0 for human data; robot wrist 1.6 / joints 0.4).
+    human_wrist_weight: float = 1.0
+    human_joint_weight: float = 1.0
+    robot_wrist_weight: float = 1.6
+    robot_joint_weight: float = 0.4
