@@ -51,3 +51,14 @@ def hand_state_mask(hands=("right",)) -> np.ndarray:
     for h in hands:
         m[hand_slice(h)] = 1.0
     return m
+
+# Data sources, as the paper names them; `batch["source"]` holds the index. Robot-data loss weights apply to
+# "teleop"; the others are human-hand data (VITRA weights 1.0).
+SOURCES = ("wmh", "wmh_ea", "teleop", "hoi4d")
+ROBOT_SOURCES = ("teleop",)
+
+
+def source_id(name: str) -> int:
+    if name not in SOURCES:
+        raise ValueError(f"unknown source {name!r}; expected one of {SOURCES}")
+    return SOURCES.index(name)
