@@ -1,0 +1,265 @@
+"""The Wh0 policy: PaliGemma2 backbone -> cognition feature -> DiT-B diffusion action decoder.
+
+    params = init(cfg, rng)
+    value, metrics = loss(params, cfg, batch, rng)
+    actions = sample(params, cfg, obs, rng)          # [b, 16, 192], zero outside obs["action_mask"]
+
+Params: {"backbone": {img, proj, llm} (PaliGemma), "fov": FoV MLP 2 -> width -> width (GELU),
+"cog": [1, width] learnable cognition token, "head": the DiT, including its learned `uncond` vector}.
+
+Batch (a dict of arrays; `obs` is the same without "actions"):
+    image        uint8   [b, H, W, 3]    RGB, H = W = cfg.backbone.image_size; mapped to [-1, 1] inside
+    tokens       int32   [b, l]          prompt ids, right padded
+    token_mask   bool    [b, l]          True on real prompt tokens
+    fov          float32 [b, 2]          horizontal / vertical field of view, radians
+    state        float32 [b, 212]        normalised hand state (types.STATE_DIM layout)
+    state_mask   float32 [b, 212]        1 on valid state dims
+    actions      float32 [b, 16, 192]    normalised action chunk (training only)
+    action_mask  float32 [b, 16, 192]    1 on supervised dims; at sampling it selects the hand(s) generated
+    source       int32   [b]             index into types.SOURCES; "teleop" takes the robot loss weights
+
+The backbone prefix is [image | prompt | FoV token | cognition token]; the cognition feature is the final-norm
+hidden state of the last position. The backbone runs once per example; the DiT sees each example `cfg.repeats`
+times with independent noise and timesteps (repeated diffusion).
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from wh0_jax import diffusion, types
+from wh0_jax.dit import DiT
+from wh0_jax.paligemma import PaliGemma
+from wh0_jax.paligemma import init_params as _init_backbone
+from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
+
+__all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
+           "encode", "head_eps", "trainable_mask", "BATCH_KEYS", "OBS_KEYS"]
+
+OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
+BATCH_KEYS = OBS_KEYS + ("actions",)
+_COG_INIT_ID = 10  # VITRA starts the cognition token from this row of the word embedding
+
+
+class FovEncoder(nn.Module):
+    """FoV [b 2] (radians) -> one prefix token [b width]: Linear-GELU-Linear."""
+    width: int
+    dtype: str = "float32"
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, fov):
+        init = nn.initializers.normal(0.02)
+        dense = lambda name: nn.Dense(self.width, dtype=jnp.dtype(self.dtype), param_dtype=jnp.dtype(self.param_dtype),
+                                      kernel_init=init, bias_init=init, name=name)
+        return dense("fc2")(nn.gelu(dense("fc1")(fov), approximate=False))
+
+
+def _backbone(cfg: PolicyConfig) -> PaliGemma:
+    return PaliGemma(cfg.backbone)
+
+
+def _fov(cfg: PolicyConfig) -> FovEncoder:
+    return FovEncoder(cfg.backbone.width, cfg.backbone.dtype, cfg.backbone.param_dtype)
+
+
+def _head(cfg: PolicyConfig) -> DiT:
+    return DiT(cfg.dit, cond_dim=cfg.backbone.width, action_dim=cfg.action_dim, state_dim=cfg.state_dim,
+               chunk=cfg.chunk)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------------------------
+
+def init(cfg: PolicyConfig, rng: jax.Array) -> dict:
+    """Random policy parameters {"backbone", "fov", "cog", "head"} (fp32 unless cfg says otherwise)."""
+    return _init(cfg, rng)
+
+
+@jax.jit(static_argnums=0)  # one compiled init instead of thousands of eager ops
+def _init(cfg: PolicyConfig, rng: jax.Array) -> dict:
+    r_bb, r_fov, r_head = jax.random.split(rng, 3)
+    backbone = _init_backbone(cfg.backbone, r_bb)
+    fov = _fov(cfg).init(r_fov, jnp.zeros((1, types.FOV_DIM), jnp.float32))["params"]
+    emb = backbone["llm"]["embedder"]["embedding"]
+    cog = emb[min(_COG_INIT_ID, emb.shape[0] - 1)][None].astype(jnp.dtype(cfg.backbone.param_dtype))
+    n = 1
+    head = _head(cfg).init(
+        r_head, jnp.zeros((n, cfg.chunk, cfg.action_dim)), jnp.zeros((n,), jnp.int32),
+        jnp.zeros((n, cfg.backbone.width)), jnp.zeros((n, cfg.state_dim)), jnp.zeros((n, cfg.state_dim)),
+        jnp.zeros((n, cfg.chunk, cfg.action_dim)), jnp.zeros((n,), bool))["params"]
+    return {"backbone": backbone, "fov": fov, "cog": cog, "head": head}
+
+
+def trainable_mask(params: dict, cfg: PolicyConfig) -> dict:
+    """Pytree of bools like `params`: False on the vision tower when cfg.freeze_vision, True elsewhere."""
+    mask = jax.tree.map(lambda _: True, params)
+    if cfg.freeze_vision:
+        mask["backbone"] = dict(mask["backbone"])
+        mask["backbone"]["img"] = jax.tree.map(lambda _: False, params["backbone"]["img"])
+    return mask
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Forward pieces
+# --------------------------------------------------------------------------------------------------------------
+
+def _check(batch: dict, keys: tuple[str, ...], cfg: PolicyConfig) -> None:
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"policy batch is missing {missing}; expected keys {list(keys)}")
+    b = batch["image"].shape[0]
+    s = cfg.backbone.image_size
+    want = {"image": (b, s, s, 3), "fov": (b, types.FOV_DIM), "state": (b, cfg.state_dim),
+            "state_mask": (b, cfg.state_dim), "action_mask": (b, cfg.chunk, cfg.action_dim),
+            "actions": (b, cfg.chunk, cfg.action_dim), "source": (b,)}
+    for k, shape in want.items():
+        if k in keys and tuple(batch[k].shape) != shape:
+            raise ValueError(f"policy batch[{k!r}]: expected shape {shape}, got {tuple(batch[k].shape)}")
+    if batch["tokens"].shape != batch["token_mask"].shape or batch["tokens"].shape[0] != b:
+        raise ValueError(f"policy batch: tokens {tuple(batch['tokens'].shape)} and token_mask "
+                         f"{tuple(batch['token_mask'].shape)} must both be [{b}, l]")
+
+
+def encode(params: dict, cfg: PolicyConfig, obs: dict) -> Float[Array, "b width"]:
+    """Backbone over [image | prompt | FoV | cog] -> the cognition feature (float32) [b, width].
+
+    With cfg.freeze_vision the vision tower runs under stop_gradient: no gradient reaches backbone.img.
+    """
+    bb = dict(params["backbone"])
+    if cfg.freeze_vision:
+        bb["img"] = jax.lax.stop_gradient(bb["img"])
+    pixels = obs["image"].astype(jnp.float32) / 127.5 - 1.0
+    b = pixels.shape[0]
+    fov = _fov(cfg).apply({"params": params["fov"]}, obs["fov"].astype(jnp.float32))
+    cog = jnp.broadcast_to(params["cog"].astype(fov.dtype)[None], (b, 1, params["cog"].shape[-1]))
+    extra = jnp.concatenate([fov[:, None, :], cog], axis=1)
+    hidden = _backbone(cfg).apply({"params": bb}, pixels, obs["tokens"], obs["token_mask"], extra=extra)
+    return hidden[:, -1].astype(jnp.float32)
+
+
+def head_eps(params: dict, cfg: PolicyConfig, x_t, t, cog, state, state_mask, action_mask, uncond):
+    """The DiT's epsilon prediction -> [n, 16, 192] float32 (`uncond` [n] bool swaps cog for the uncond vector)."""
+    return _head(cfg).apply({"params": params["head"]}, x_t, t, cog, state, state_mask, action_mask, uncond)
+
+
+def _repeat(x: Array, r: int) -> Array:
+    """[b ...] -> [r * b ...], repeat-major (row i * b + j is example j)."""
+    return jnp.broadcast_to(x[None], (r,) + x.shape).reshape((r * x.shape[0],) + x.shape[1:])
+
+
+def _source_weights(cfg: PolicyConfig, source) -> tuple[Array, Array]:
+    """Per-example (wrist, joints) loss weights -> ([b], [b]) float32."""
+    robot = np.zeros(len(types.SOURCES), bool)
+    for name in types.ROBOT_SOURCES:
+        robot[types.source_id(name)] = True
+    is_robot = jnp.asarray(robot)[source.astype(jnp.int32)]
+    wrist = jnp.where(is_robot, cfg.robot_wrist_weight, cfg.human_wrist_weight).astype(jnp.float32)
+    joints = jnp.where(is_robot, cfg.robot_joint_weight, cfg.human_joint_weight).astype(jnp.float32)
+    return wrist, joints
+
+
+def _safe_div(a, b):
+    return jnp.where(b > 0, a / jnp.maximum(b, 1e-12), 0.0)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------------------------------
+
+def loss(params: dict, cfg: PolicyConfig, batch: dict, rng: jax.Array) -> tuple[Float[Array, ""], dict]:
+    """Masked epsilon-MSE of repeated diffusion -> (scalar loss, metrics).
+
+    Per component (types.components()): sum((eps_hat - eps)^2 * mask) / sum(mask), times its per-source
+    weight; components averaged with weights = their active (example, frame) counts, as VITRA.
+    metrics: "loss", "loss/<component>" (unweighted), "per_example_loss" [b] (same formula per example).
+    """
+    _check(batch, BATCH_KEYS, cfg)
+    b = batch["image"].shape[0]
+    r = cfg.repeats
+    cog = encode(params, cfg, batch)
+
+    r_t, r_noise, r_drop = jax.random.split(rng, 3)
+    n = r * b
+    x0 = _repeat(batch["actions"].astype(jnp.float32), r)
+    amask = _repeat(batch["action_mask"].astype(jnp.float32), r)
+    t = jax.random.randint(r_t, (n,), 0, cfg.diffusion.num_steps)
+    noise = jax.random.normal(r_noise, x0.shape, jnp.float32)
+    drop = jax.random.bernoulli(r_drop, cfg.cond_dropout, (n,))
+    acp = jnp.asarray(diffusion.alphas_cumprod(cfg.diffusion), jnp.float32)
+    x_t = diffusion.q_sample(x0, t, noise, acp) * amask
+    eps = head_eps(params, cfg, x_t, t, _repeat(cog, r), _repeat(batch["state"].astype(jnp.float32), r),
+                   _repeat(batch["state_mask"].astype(jnp.float32), r), amask, drop)
+
+    sq = ((eps - noise) ** 2 * amask).reshape(r, b, cfg.chunk, cfg.action_dim)
+    m = amask.reshape(r, b, cfg.chunk, cfg.action_dim)
+    w_wrist, w_joints = _source_weights(cfg, batch["source"])
+    metrics = {}
+    tot_num = tot_den = jnp.zeros((), jnp.float32)
+    ex_num = ex_den = jnp.zeros((b,), jnp.float32)
+    for name, sl in types.components().items():
+        w = w_wrist if name.endswith("wrist") else w_joints
+        sq_e = sq[..., sl].sum(axis=(0, 2, 3))                     # [b]
+        m_e = m[..., sl].sum(axis=(0, 2, 3))                       # [b]
+        frames_e = m[..., sl].max(axis=-1).sum(axis=(0, 2))        # [b] active (repeat, frame) pairs
+        metrics[f"loss/{name}"] = _safe_div(sq_e.sum(), m_e.sum())
+        comp = _safe_div((w * sq_e).sum(), m_e.sum())
+        tot_num = tot_num + comp * frames_e.sum()
+        tot_den = tot_den + frames_e.sum()
+        ex_num = ex_num + _safe_div(w * sq_e, m_e) * frames_e
+        ex_den = ex_den + frames_e
+    value = _safe_div(tot_num, tot_den)
+    metrics["loss"] = value
+    metrics["per_example_loss"] = _safe_div(ex_num, ex_den)
+    return value, metrics
+
+
+def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
+           cfg_scale: float | None = None) -> Float[Array, "b 16 192"]:
+    """DDIM (cfg.diffusion.sample_steps, eta 0) with classifier-free guidance -> actions [b, 16, 192].
+
+    One code path for every guidance scale (default cfg.diffusion.cfg_scale): cond and uncond share one
+    doubled DiT batch and the same noise. obs["action_mask"] is re-applied every step and to the output.
+    """
+    _check(obs, tuple(k for k in OBS_KEYS if k != "source"), cfg)
+    scale = cfg.diffusion.cfg_scale if cfg_scale is None else cfg_scale
+    cog = encode(params, cfg, obs)
+    b = cog.shape[0]
+    amask = obs["action_mask"].astype(jnp.float32)
+    two = lambda x: jnp.concatenate([x, x], axis=0)
+    cog2, state2 = two(cog), two(obs["state"].astype(jnp.float32))
+    smask2, amask2 = two(obs["state_mask"].astype(jnp.float32)), two(amask)
+
+    def eps_fn2(x2, t2, uncond):
+        return head_eps(params, cfg, x2, t2, cog2, state2, smask2, amask2, uncond)
+
+    def eps_fn(x, t):
+        return diffusion.guided_eps(eps_fn2, x, t, scale)
+
+    x_T = jax.random.normal(rng, (b, cfg.chunk, cfg.action_dim), jnp.float32)
+    return diffusion.ddim_sample(eps_fn, x_T, cfg.diffusion, mask=amask)
+
+
+def example_batch(cfg: PolicyConfig, batch_size: int, rng: jax.Array, prompt_len: int = 8,
+                  hands: tuple[str, ...] = ("right",)) -> dict:
+    """A valid random batch with every key of BATCH_KEYS (see the module docstring for shapes and dtypes)."""
+    ks = jax.random.split(rng, 7)
+    b, s = batch_size, cfg.backbone.image_size
+    image = jax.random.randint(ks[0], (b, s, s, 3), 0, 256, jnp.int32).astype(jnp.uint8)
+    lens = jax.random.randint(ks[1], (b,), 1, prompt_len + 1)
+    token_mask = jnp.arange(prompt_len)[None] < lens[:, None]
+    tokens = jnp.where(token_mask, jax.random.randint(ks[2], (b, prompt_len), 3, cfg.backbone.vocab_size), 0)
+    fov = jax.random.uniform(ks[3], (b, types.FOV_DIM), jnp.float32, 0.6, 1.4)
+    state_mask = jnp.broadcast_to(jnp.asarray(types.hand_state_mask(hands)), (b, cfg.state_dim))
+    state = jax.random.normal(ks[4], (b, cfg.state_dim), jnp.float32) * state_mask
+    action_mask = jnp.broadcast_to(jnp.asarray(types.hand_action_mask(hands, cfg.chunk)),
+                                   (b, cfg.chunk, cfg.action_dim))
+    actions = jax.random.normal(ks[5], (b, cfg.chunk, cfg.action_dim), jnp.float32) * action_mask
+    source = jax.random.randint(ks[6], (b,), 0, len(types.SOURCES), jnp.int32)
+    return {"image": image, "tokens": tokens.astype(jnp.int32), "token_mask": token_mask, "fov": fov,
+            "state": state, "state_mask": state_mask.astype(jnp.float32), "actions": actions,
+            "action_mask": action_mask.astype(jnp.float32), "source": source}
