@@ -219,11 +219,14 @@ class InstructionGenerator:
         if k is not None:
             nouns, adjs = nouns[:k], adjs[:k]
         texts = {n: t for n, (t, _) in self.db.template_counts().items()}
+        mn, ma, mt = nouns[0][1], adjs[0][1], temps[0][1]
         cands = []
         for i, (noun, cn) in enumerate(nouns):
             for j, (adj, ca) in enumerate(adjs):
                 for r, (tname, ct) in enumerate(temps):
-                    cands.append(((cn + ca, ct, i + j, i, r), noun, adj, tname))
+                    # excess over each kind's least-used word: the larger one first keeps both spreads small
+                    dn, da, dt = cn - mn, ca - ma, ct - mt
+                    cands.append(((max(dn, da), dn + da, dt, i + j, i, r), noun, adj, tname))
         cands.sort(key=lambda c: c[0])
         for _, noun, adj, tname in cands:
             yield texts[tname].format(adj=adj, noun=noun), tname, noun, adj
