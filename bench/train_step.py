@@ -1,0 +1,240 @@
+#!/usr/bin/env python3
+"""Step-time benchmark of the real `train_step` (policy loss + AdamW) on random weights and data on device.
+
+Sequence as the PyTorch peer: 256 image + `--prompt-len` (32) prompt tokens + FoV + cognition = 290 tokens.
+Every configuration of the sweep runs in its own subprocess (clean peak-memory numbers; an OOM ends only that
+row). Prints one table and writes JSON. MFU uses an analytic model-FLOP count printed term by term, against the
+bf16 matmul rate measured in the same run with a large `jnp.dot`.
+
+    python bench/train_step.py --config paligemma2_3b_224 --batch 8,16,32,64 --remat nothing_saveable \
+        --attn einsum --json-out results.json
+    python bench/train_step.py --config tiny --batch 2 --steps 2 --warmup 1     # CPU smoke test
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paligemma2_3b_224")
+    p.add_argument("--batch", default="64", help="comma list of per-step batch sizes")
+    p.add_argument("--remat", default=None, help="comma list of backbone remat policies (default: the config's)")
+    p.add_argument("--attn", default=None, help="comma list of attention implementations: einsum,cudnn,xla")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--prompt-len", type=int, default=32)
+    p.add_argument("--steps", type=int, default=10, help="timed steps")
+    p.add_argument("--warmup", type=int, default=2, help="untimed steps after compilation")
+    p.add_argument("--devices", type=int, default=1, help="devices in the mesh (all on fsdp)")
+    p.add_argument("--json-out", default=None)
+    p.add_argument("--no-matmul", action="store_true", help="skip the bf16 matmul-rate measurement")
+    p.add_argument("--peak-tflops", type=float, default=None, help="use this peak instead of measuring")
+    p.add_argument("--timeout", type=int, default=900, help="seconds per configuration")
+    p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one configuration (JSON)
+    return p.parse_args(argv)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Analytic FLOPs
+# ------------------------------------------------------------------------------------------------------------
+
+def flop_terms(cfg, batch: int, prompt_len: int) -> dict[str, float]:
+    """Model FLOPs per step, term by term (multiply-add = 2 FLOPs; backward = 2x forward)."""
+    import jax
+
+    from wh0_jax import policy
+    from wh0_jax.paligemma import count_params
+
+    pc = cfg.policy
+    bb = pc.backbone
+    shapes = jax.eval_shape(lambda: policy.init(pc, jax.random.PRNGKey(0)))
+    n_vis = count_params(shapes["backbone"]["img"])
+    n_proj = count_params(shapes["backbone"]["proj"])
+    n_lm = count_params(shapes["backbone"]["llm"]) - bb.vocab_size * bb.width
+    n_head = count_params(shapes["head"])
+    n_fov = count_params(shapes.get("fov", {}))
+    r = pc.repeats
+    p_img = bb.num_patches
+    seq = p_img + prompt_len + 2
+    dit_tokens = pc.chunk + 2
+    d = pc.dit
+    train_vis = 1 if pc.freeze_vision else 3
+    terms = {
+        "lm_fwd_bwd (6 N_lm B L)": 6.0 * n_lm * batch * seq,
+        "projector (6 N_proj B 256)": 6.0 * n_proj * batch * p_img,
+        "fov mlp (6 N_fov B)": 6.0 * n_fov * batch,
+        f"vision fwd ({2 * train_vis} N_vis B 256)": 2.0 * train_vis * n_vis * batch * p_img,
+        "dit fwd_bwd (6 N_dit B R 18)": 6.0 * n_head * batch * r * dit_tokens,
+        "lm attention (12 B L^2 H hd layers)": 12.0 * batch * seq ** 2 * bb.heads * bb.head_dim * bb.depth,
+        "vision attention": 4.0 * train_vis * batch * p_img ** 2 * bb.vision_width * bb.vision_depth,
+        "dit attention": 12.0 * batch * r * dit_tokens ** 2 * d.width * d.depth,
+    }
+    return terms
+
+
+# ------------------------------------------------------------------------------------------------------------
+# One configuration (subprocess)
+# ------------------------------------------------------------------------------------------------------------
+
+def run_one(spec: dict) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    cache = os.environ.get("WH0_COMPILE_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "wh0_jax_xla"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+    from wh0_jax import configs, policy, sharding
+    from wh0_jax.train.step import create_state, jit_train_step
+
+    cfg = configs.get(spec["config"])
+    upd = {"data.batch_size": spec["batch"], "data.prompt_len": spec["prompt_len"]}
+    if spec.get("remat"):
+        upd["policy.backbone.remat_policy"] = spec["remat"]
+    if spec.get("attn"):
+        upd["policy.backbone.attn_impl"] = spec["attn"]
+        if spec["attn"] != "einsum":  # the fused kernels cannot apply Gemma2's soft-cap: flagged in the row
+            upd["policy.backbone.attn_softcap"] = None
+    upd.update(spec.get("set", {}))
+    cfg = configs.override(cfg, upd)
+    devices = jax.devices()[:spec["devices"]]
+    mesh = sharding.make_mesh(1, -1, devices=devices)
+    rng = jax.random.PRNGKey(0)
+    state, shard = create_state(cfg, mesh, rng)
+    batch = policy.example_batch(cfg.policy, cfg.data.batch_size, jax.random.PRNGKey(1),
+                                 prompt_len=cfg.data.prompt_len)
+    batch = sharding.global_batch(mesh, jax.device_get(batch))
+    step = jit_train_step(cfg, mesh, shard, batch)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
+    for _ in range(spec["warmup"]):
+        state, m = compiled(state, batch)
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(spec["steps"]):
+        t0 = time.perf_counter()
+        state, m = compiled(state, batch)
+        jax.block_until_ready((state, m))
+        times.append(time.perf_counter() - t0)
+    loss = float(m["loss"])
+    stats = devices[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    med = statistics.median(times)
+    q = np.quantile(times, [0.1, 0.9])
+    terms = flop_terms(cfg, spec["batch"], spec["prompt_len"])
+    return {
+        **{k: spec[k] for k in ("config", "batch", "devices")},
+        "remat": cfg.policy.backbone.remat_policy, "attn": cfg.policy.backbone.attn_impl,
+        "softcap_applied": cfg.policy.backbone.attn_softcap is not None,
+        "step_s_median": med, "step_s_p10": float(q[0]), "step_s_p90": float(q[1]),
+        "samples_per_s": spec["batch"] / med, "samples_per_s_per_device": spec["batch"] / med / spec["devices"],
+        "peak_mem_gib": None if peak is None else peak / 2 ** 30, "compile_s": compile_s, "loss": loss,
+        "model_flops": sum(terms.values()), "flop_terms": terms,
+        "device": devices[0].device_kind, "platform": devices[0].platform, "jax": jax.__version__,
+    }
+
+
+def matmul_tflops() -> float | None:
+    """Measured bf16 dense matmul rate of device 0 (8192^3, median of 20)."""
+    import jax
+    import jax.numpy as jnp
+
+    if jax.devices()[0].platform == "cpu":
+        return None
+    n = 8192
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
+    f = jax.jit(lambda x, y: x @ y)
+    f(a, b).block_until_ready()
+    ts = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        f(a, b).block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(ts) / 1e12
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Driver
+# ------------------------------------------------------------------------------------------------------------
+
+def main(argv=None):
+    a = parse(argv)
+    if a.one is not None:
+        print("RESULT " + json.dumps(run_one(json.loads(a.one))), flush=True)
+        return 0
+    from wh0_jax import configs
+
+    sets = dict(kv.split("=", 1) for kv in a.set)
+    sets = {k: configs.parse_value(v) for k, v in sets.items()}
+    batches = [int(x) for x in a.batch.split(",")]
+    remats = a.remat.split(",") if a.remat else [None]
+    attns = a.attn.split(",") if a.attn else [None]
+    peak = a.peak_tflops
+    if peak is None and not a.no_matmul:
+        peak = matmul_tflops()
+    rows = []
+    for remat, attn, batch in itertools.product(remats, attns, batches):
+        spec = dict(config=a.config, batch=batch, remat=remat, attn=attn, prompt_len=a.prompt_len,
+                    steps=a.steps, warmup=a.warmup, devices=a.devices, set=sets)
+        t0 = time.perf_counter()
+        try:
+            out = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True,
+                                 text=True, timeout=a.timeout)
+            lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
+            if lines:
+                row = json.loads(lines[-1][7:])
+            else:
+                err = out.stderr.strip().splitlines()
+                oom = any("RESOURCE_EXHAUSTED" in l or "out of memory" in l.lower() for l in err)
+                row = {**spec, "error": "OOM" if oom else (err[-1] if err else f"exit {out.returncode}")}
+        except subprocess.TimeoutExpired:
+            row = {**spec, "error": f"timeout after {a.timeout}s"}
+        row["wall_s"] = time.perf_counter() - t0
+        if peak and "model_flops" in row:
+            row["peak_tflops"] = peak
+            row["mfu"] = row["model_flops"] / row["step_s_median"] / (peak * 1e12)
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "flop_terms"}), file=sys.stderr, flush=True)
+    print_table(rows, peak)
+    if a.json_out:
+        tmp = a.json_out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"peak_tflops_measured": peak, "rows": rows}, f, indent=2)
+        os.replace(tmp, a.json_out)
+    return 0 if all("error" not in r for r in rows) else 1
+
+
+def print_table(rows, peak):
+    ok = [r for r in rows if "flop_terms" in r]
+    if ok:
+        print("\nmodel FLOPs per step, term by term (first row):")
+        for k, v in ok[0]["flop_terms"].items():
+            print(f"  {k:<40} {v:.4g}")
+        print(f"  {'total':<40} {ok[0]['model_flops']:.4g}")
+    print(f"\nbf16 matmul peak measured: {peak:.1f} TFLOP/s" if peak else "\nbf16 matmul peak: not measured")
+    hdr = ["batch", "remat", "attn", "softcap", "step_med_s", "p10", "p90", "samples/s", "MFU", "mem_GiB", "compile_s"]
+    print(" | ".join(f"{h:>11}" for h in hdr))
+    for r in rows:
+        if "error" in r:
+            print(f"{r['batch']:>11} | {str(r.get('remat')):>11} | {str(r.get('attn')):>11} | error: {r['error']}")
+            continue
+        vals = [r["batch"], r["remat"], r["attn"], r["softcap_applied"], f"{r['step_s_median']:.4f}",
+                f"{r['step_s_p10']:.4f}", f"{r['step_s_p90']:.4f}", f"{r['samples_per_s']:.1f}",
+                f"{r['mfu']:.1%}" if "mfu" in r else "-",
+                f"{r['peak_mem_gib']:.1f}" if r["peak_mem_gib"] is not None else "-", f"{r['compile_s']:.1f}"]
+        print(" | ".join(f"{str(v):>11}" for v in vals))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""The trainer: resume equality, frozen vision, FSDP on 8 simulated devices, error paths."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from wh0_jax import configs, policy
+from wh0_jax.train import checkpoint as ckpt
+from wh0_jax.train.loop import NonFiniteLoss, train
+from wh0_jax.train.synthetic import SyntheticLoader
+
+CFG = configs.override(configs.get("tiny"), {"train.steps": 6, "train.ckpt_every": 3, "train.log_every": 1})
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("straight"))
+    summary = train(CFG, out, loader=SyntheticLoader(CFG), quiet=True)
+    return out, summary
+
+
+def _params(run_dir):
+    return ckpt.load_params(run_dir)[1]
+
+
+def test_kill_and_resume_gives_the_same_params(straight, tmp_path):
+    out, summary = straight
+    assert summary["step"] == 6 and np.isfinite(summary["loss"])
+    part = str(tmp_path / "resumed")
+    first = train(CFG, part, loader=SyntheticLoader(CFG), quiet=True, stop_after=4)
+    assert first["step"] == 4 and "params" not in first
+    second = train(CFG, part, loader=SyntheticLoader(CFG), quiet=True, resume=True)
+    assert second["step"] == 6
+    a, b = _params(out), _params(part)
+    diffs = jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(np.asarray(x, np.float64) - y))), a, b))
+    assert max(diffs) <= 1e-6, max(diffs)
+    # Training moved the parameters: the comparison is not between two untouched initialisations.
+    init = policy.init(CFG.policy, jax.random.split(jax.random.PRNGKey(CFG.train.seed))[0])
+    moved = np.abs(np.asarray(a["head"]["x_embed"]["fc1"]["kernel"]) -
+                   np.asarray(init["head"]["x_embed"]["fc1"]["kernel"])).max() if "x_embed" in a["head"] else None
+    total = sum(float(np.abs(np.asarray(x) - np.asarray(y)).sum())
+                for x, y in zip(jax.tree.leaves(a["head"]), jax.tree.leaves(init["head"])))
+    assert total > 0, moved
+    # Metrics were logged once per step, the resumed run appending to the same file.
+    steps = [json.loads(l)["step"] for l in open(os.path.join(part, "metrics.jsonl"))]
+    assert sorted(set(steps)) == list(range(1, 7))
+
+
+def test_frozen_vision_is_bit_identical(straight):
+    out, _ = straight
+    trained = _params(out)["backbone"]["img"]
+    init = policy.init(CFG.policy, jax.random.split(jax.random.PRNGKey(CFG.train.seed))[0])["backbone"]["img"]
+    for x, y in zip(jax.tree.leaves(trained), jax.tree.leaves(init)):
+        assert np.array_equal(np.asarray(x), np.asarray(y, np.asarray(x).dtype))
+    # ... while the language model did change.
+    llm_a = jax.tree.leaves(_params(out)["backbone"]["llm"])
+    llm_b = jax.tree.leaves(policy.init(CFG.policy, jax.random.split(jax.random.PRNGKey(0))[0])["backbone"]["llm"])
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(llm_a, llm_b))
+
+
+def test_resume_with_another_config_is_refused(straight, tmp_path):
+    out, _ = straight
+    other = configs.override(CFG, {"policy.dit.depth": 3})
+    with pytest.raises(ckpt.RunError, match="policy.dit"):
+        train(other, out, loader=SyntheticLoader(other), quiet=True, resume=True)
+    with pytest.raises(ckpt.RunError, match="already holds checkpoints"):
+        train(CFG, out, loader=SyntheticLoader(CFG), quiet=True)
+
+
+def test_truncated_checkpoint_is_a_clear_error(straight, tmp_path):
+    import shutil
+
+    out, _ = straight
+    copy = str(tmp_path / "copy")
+    shutil.copytree(out, copy)
+    latest = os.path.join(copy, "ckpt", "6", "state")
+    for root, _, files in os.walk(latest):
+        for f in files:
+            p = os.path.join(root, f)
+            if os.path.getsize(p) > 64:
+                with open(p, "r+b") as fh:
+                    fh.truncate(16)
+    cfg = configs.override(CFG, {"train.steps": 8})
+    cfg_saved = configs.load(os.path.join(copy, "config.json"))
+    with pytest.raises(ckpt.RunError, match="cannot restore"):
+        train(configs.override(cfg_saved, {"train.steps": 8}), copy, loader=SyntheticLoader(cfg), quiet=True,
+              resume=True)
+
+
+class _NanLoader(SyntheticLoader):
+    def __next__(self):
+        b = super().__next__()
+        if self.index >= 3:
+            b["actions"] = np.full_like(b["actions"], np.nan)
+        return b
+
+
+def test_nan_loss_stops_with_step_and_checkpoint(tmp_path):
+    cfg = configs.override(CFG, {"train.ckpt_every": 2})
+    with pytest.raises(NonFiniteLoss, match=r"step 3.*ckpt/2"):
+        train(cfg, str(tmp_path), loader=_NanLoader(cfg), quiet=True)
+
+
+FSDP_SCRIPT = textwrap.dedent("""
+    import jax, numpy as np
+    from wh0_jax import configs, policy, sharding
+    from wh0_jax.train.step import create_state, jit_train_step
+    assert len(jax.devices()) == 8
+    cfg = configs.override(configs.get("tiny"), {"data.batch_size": 8})
+    batch = jax.device_get(policy.example_batch(cfg.policy, 8, jax.random.PRNGKey(3), prompt_len=8))
+    out = {}
+    for name, devs in (("one", jax.devices()[:1]), ("fsdp8", jax.devices()), ("2x4", jax.devices())):
+        mesh = sharding.make_mesh(2 if name == "2x4" else 1, -1, devices=devs)
+        state, shard = create_state(cfg, mesh, jax.random.PRNGKey(0))
+        step = jit_train_step(cfg, mesh, shard, batch)
+        state, m = step(state, sharding.global_batch(mesh, batch))
+        state, m = step(state, sharding.global_batch(mesh, batch))
+        n_sharded = sum(1 for s in jax.tree.leaves(shard) if any(a is not None for a in s.spec))
+        out[name] = (float(m["loss"]), jax.device_get(state["params"]), n_sharded)
+    for name in ("fsdp8", "2x4"):
+        assert abs(out[name][0] - out["one"][0]) < 1e-5, (name, out[name][0], out["one"][0])
+        d = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(out[name][1]), jax.tree.leaves(out["one"][1])))
+        assert d < 1e-5, (name, d)
+    assert out["one"][2] == 0 and out["fsdp8"][2] > 0, (out["one"][2], out["fsdp8"][2])
+    print("OK", out["one"][0], out["fsdp8"][2])
+""")
+
+
+def test_fsdp_on_8_devices_matches_one_device():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, "-c", FSDP_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]

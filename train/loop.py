@@ -1,0 +1,202 @@
+"""The trainer: a loop around the jitted `train_step`, with the loader, checkpoints, metrics and resume.
+
+Multi-host: `jax.distributed.initialize()` runs first when the environment names a coordinator (or when
+`distributed=True`); each process then reads only its own part of the data (`process_index` of
+`process_count`) and the batch becomes one global sharded array through `make_array_from_process_local_data`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from wh0_jax import configs, sharding
+from wh0_jax.train import checkpoint as ckpt
+from wh0_jax.train.step import create_state, jit_train_step, merge_params
+
+
+class NonFiniteLoss(RuntimeError):
+    """The loss became NaN or inf; the message names the step and the last good checkpoint."""
+
+
+def maybe_initialize_distributed(force: bool = False) -> None:
+    """jax.distributed.initialize() on multi-process launches (coordinator in the environment)."""
+    launched = any(k in os.environ for k in ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS"))
+    if (force or launched) and not _distributed_ready():
+        jax.distributed.initialize()
+
+
+def _distributed_ready() -> bool:
+    try:
+        return jax.process_count() > 1
+    except RuntimeError:
+        return False
+
+
+def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
+    """Policy params from "hf:DIR" (backbone from a PaliGemma2 checkpoint), "run:DIR" or None (random)."""
+    if init is None:
+        return None
+    kind, _, path = init.partition(":")
+    from wh0_jax import policy
+
+    if kind == "hf":
+        from wh0_jax import hf
+
+        hf_cfg, backbone = hf.load_paligemma(path)
+        want = cfg.policy.backbone
+        arch = [f for f in ("image_size", "patch_size", "vision_width", "vision_depth", "vocab_size", "width",
+                            "depth", "heads", "kv_heads", "head_dim", "mlp") if getattr(hf_cfg, f) != getattr(want, f)]
+        if arch:
+            raise ValueError(f"--init-hf {path}: checkpoint architecture differs from config "
+                             f"{cfg.name!r} in {arch}")
+        params = jax.device_get(policy.init(cfg.policy, rng))
+        params["backbone"] = backbone
+        return params
+    if kind == "run":
+        _, params, _, _ = ckpt.load_params(path)
+        return params
+    raise ValueError(f"init {init!r}: expected 'hf:DIR' or 'run:DIR'")
+
+
+class _Metrics:
+    """metrics.jsonl writer (appends on resume) plus TensorBoard when a writer library is importable."""
+
+    def __init__(self, run_dir: str):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        self.f = open(self.path, "a") if jax.process_index() == 0 else None
+        self.tb = None
+        try:
+            from tensorboardX import SummaryWriter  # optional
+
+            self.tb = SummaryWriter(os.path.join(run_dir, "tb")) if self.f else None
+        except ImportError:
+            pass
+
+    def write(self, step: int, values: dict) -> None:
+        if self.f is None:
+            return
+        clean = {k: (None if not math.isfinite(v) else v) for k, v in values.items()}
+        self.f.write(json.dumps({"step": step, **clean}) + "\n")
+        self.f.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                if math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self):
+        if self.f:
+            self.f.close()
+
+
+def _progress(total: int, initial: int):
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, initial=initial, dynamic_ncols=True, disable=jax.process_index() != 0)
+    except ImportError:
+        return None
+
+
+def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str | None = None,
+          stop_after: int | None = None, devices=None, quiet: bool = False, loader=None) -> dict[str, Any]:
+    """Trains `cfg` into `out_dir`; returns a summary (run dir, last step, last loss, checkpoint path).
+
+    resume: continue from the latest checkpoint of out_dir (params, optimiser, step, rng, loader position).
+    stop_after: end after this many steps of this call (the run stays resumable), for tests and preemption.
+    loader: an iterator with get_state/set_state (default: the dataset loader of cfg.data).
+    """
+
+    maybe_initialize_distributed()
+    os.makedirs(out_dir, exist_ok=True)
+    mesh = sharding.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, devices=devices)
+    pc, pi = jax.process_count(), jax.process_index()
+    if cfg.data.batch_size % mesh.size:
+        raise ValueError(f"data.batch_size={cfg.data.batch_size} must be divisible by the {mesh.size} devices")
+    cfg_path = os.path.join(out_dir, "config.json")
+    if resume:
+        ckpt.check_config(out_dir, cfg)
+    elif os.path.exists(os.path.join(out_dir, "ckpt")) and os.listdir(os.path.join(out_dir, "ckpt")):
+        raise ckpt.RunError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
+    if pi == 0:
+        configs.save(cfg, cfg_path)
+
+    if loader is None:
+        from wh0_jax import data as wdata
+
+        loader = wdata.make_loader(cfg, split=cfg.data.split, process_index=pi, process_count=pc)
+    stats = getattr(loader, "stats", None)
+    if pi == 0 and stats is not None:
+        ckpt.write_json(os.path.join(out_dir, "stats.json"), stats)
+
+    rng = jax.random.PRNGKey(cfg.train.seed)
+    params = None if resume else init_params_from(cfg, init or cfg.train.init, rng)
+    state, shard = create_state(cfg, mesh, rng, params)
+    mgr = ckpt.manager(out_dir, cfg.train.keep)
+    if resume:
+        state, data_state = ckpt.restore(mgr, None, state, shard)
+        loader.set_state(data_state)
+    step = int(jax.device_get(state["step"]))
+
+    first = next(loader)
+    step_fn = jit_train_step(cfg, mesh, shard, first)
+    metrics_out = _Metrics(out_dir)
+    bar = None if quiet else _progress(cfg.train.steps, step)
+    per_proc = cfg.data.batch_size // pc
+    last_loss, last_good = float("nan"), mgr.latest_step()
+    t_log, n_log, wait = time.perf_counter(), 0, 0.0
+    pending = first
+    steps_this_call = 0
+    try:
+        while step < cfg.train.steps and (stop_after is None or steps_this_call < stop_after):
+            # The loader position after `pending` was drawn: a run resumed from the checkpoint written after
+            # this step draws the batch that follows it.
+            data_state = loader.get_state()
+            batch = sharding.global_batch(mesh, pending)
+            state, m = step_fn(state, batch)
+            step += 1
+            steps_this_call += 1
+            n_log += 1
+            t0 = time.perf_counter()
+            pending = next(loader) if step < cfg.train.steps else None
+            wait += time.perf_counter() - t0
+            log_now = step % cfg.train.log_every == 0 or step == cfg.train.steps
+            ckpt_now = step % cfg.train.ckpt_every == 0 or step == cfg.train.steps or (
+                stop_after is not None and steps_this_call == stop_after)
+            if log_now or ckpt_now:
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                last_loss = m["loss"]
+                if not math.isfinite(last_loss):
+                    raise NonFiniteLoss(f"loss is {last_loss} at step {step}; last good checkpoint: "
+                                        f"{os.path.join(out_dir, 'ckpt', str(last_good)) if last_good else 'none'}")
+                dt = time.perf_counter() - t_log
+                m.update(step_time=dt / n_log, samples_per_s=n_log * cfg.data.batch_size / dt,
+                         data_wait=wait / n_log)
+                metrics_out.write(step, m)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{last_loss:.4f}", sps=f"{m['samples_per_s']:.1f}")
+                    bar.update(n_log)
+                elif not quiet and pi == 0:
+                    print(f"step {step} loss {last_loss:.4f} {m['samples_per_s']:.1f} samples/s", flush=True)
+                t_log, n_log, wait = time.perf_counter(), 0, 0.0
+            if ckpt_now:
+                ckpt.save(mgr, step, state, data_state)
+                last_good = step
+    finally:
+        mgr.wait_until_finished()
+        metrics_out.close()
+        if bar is not None:
+            bar.close()
+    summary = {"run_dir": out_dir, "step": step, "loss": last_loss, "per_process_batch": per_proc,
+               "checkpoint": os.path.join(out_dir, "ckpt", str(last_good)) if last_good else None}
+    if step >= cfg.train.steps:
+        params = jax.device_get(merge_params(state.get("ema", state["params"]), state["frozen"]))
+        if pi == 0:
+            summary["params"] = ckpt.save_params(out_dir, step, params)
+    return summary
+
