@@ -1,0 +1,135 @@
+"""The DiT action decoder: shapes, adaLN-Zero init, causal mask, input masking, uncond, scan, DiT-B size."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wh0_jax import dit
+from wh0_jax.paligemma import count_params
+from wh0_jax.policy_config import DiTConfig
+
+CFG = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float32")
+COND = 48
+N = 3
+
+
+def _inputs(seed=0, n=N):
+    ks = jax.random.split(jax.random.key(seed), 4)
+    amask = jnp.zeros((n, 16, 192)).at[:, :, 51:102].set(1.0)
+    smask = jnp.zeros((n, 212)).at[:, 51:102].set(1.0)
+    return dict(x_t=jax.random.normal(ks[0], (n, 16, 192)) * amask, t=jnp.array([0, 45, 99][:n]),
+                cog=jax.random.normal(ks[1], (n, COND)), state=jax.random.normal(ks[2], (n, 212)) * smask,
+                state_mask=smask, action_mask=amask, uncond=jnp.zeros((n,), bool))
+
+
+def _model(cfg=CFG):
+    return dit.DiT(cfg, cond_dim=COND)
+
+
+def _perturb(params, seed=1):
+    """Replaces the zero-initialised leaves by small noise so every path of the network is live."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda x: jnp.asarray(0.05 * rng.standard_normal(x.shape), x.dtype) if not np.any(x) else x,
+                        params)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jax.jit(lambda inp: _model().init(jax.random.key(0), **inp))(_inputs())["params"]
+
+
+@pytest.fixture(scope="module")
+def apply():
+    return jax.jit(lambda p, inp: _model().apply({"params": p}, **inp))
+
+
+def test_shapes_dtypes_and_adaln_zero_init(params, apply):
+    out = apply(params, _inputs())
+    assert out.shape == (N, 16, 192) and out.dtype == jnp.float32
+    assert np.all(np.asarray(out) == 0.0)  # zero final layer and adaLN: an untrained head predicts eps = 0
+    assert params["pos_embed"].shape == (18, CFG.width)
+    assert params["uncond"].shape == (COND,)
+    assert params["blocks"]["qkv"]["kernel"].shape == (CFG.depth, CFG.width, 3 * CFG.width)  # scanned layers
+    assert params["blocks"]["q_norm"]["scale"].shape == (CFG.depth, CFG.width // CFG.heads)
+    assert params["state_1"]["kernel"].shape == (2 * 212, CFG.state_hidden)
+    assert params["x_embed_1"]["kernel"].shape == (2 * 192, CFG.width)
+    for name in ("final", "final_adaLN"):
+        assert not np.any(np.asarray(params[name]["kernel"]))
+    assert not np.any(np.asarray(params["blocks"]["adaLN"]["kernel"]))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
+
+
+def test_causal_mask(params, apply):
+    """Action frame k only sees the condition, the state and frames <= k."""
+    p = _perturb(params)
+    inp = _inputs()
+    base = np.asarray(apply(p, inp))
+    k = 5
+    inp2 = dict(inp, x_t=inp["x_t"].at[:, k, 51:102].add(1.0))
+    out = np.asarray(apply(p, inp2))
+    np.testing.assert_array_equal(out[:, :k], base[:, :k])
+    assert np.all(np.abs(out[:, k:] - base[:, k:]).max(axis=(0, 2)) > 1e-4)
+    # The state token comes before every action token: changing it changes every frame.
+    out = np.asarray(apply(p, dict(inp, state=inp["state"] + inp["state_mask"])))
+    assert np.all(np.abs(out - base).max(axis=(0, 2)) > 1e-4)
+
+
+def test_masked_inputs_are_ignored(params, apply):
+    """x_t and state only enter multiplied by their masks."""
+    p = _perturb(params)
+    inp = _inputs()
+    base = np.asarray(apply(p, inp))
+    noisy = dict(inp, x_t=inp["x_t"] + 7.0 * (1 - inp["action_mask"]), state=inp["state"] - 3.0 * (1 - inp["state_mask"]))
+    np.testing.assert_array_equal(np.asarray(apply(p, noisy)), base)
+
+
+def test_uncond_replaces_cognition_feature(params, apply):
+    p = _perturb(params)
+    inp = dict(_inputs(), uncond=jnp.array([True, False, True]))
+    a = np.asarray(apply(p, inp))
+    b = np.asarray(apply(p, dict(inp, cog=inp["cog"] * -2.0 + 1.0)))
+    np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])  # the uncond rows never look at cog
+    assert np.abs(a[1] - b[1]).max() > 1e-4
+    manual = np.asarray(apply(p, dict(inp, uncond=jnp.zeros(3, bool),
+                                      cog=jnp.where(inp["uncond"][:, None], p["uncond"][None], inp["cog"]))))
+    np.testing.assert_allclose(a, manual, atol=1e-6)
+
+
+def test_scanned_equals_unrolled(params, apply):
+    p = _perturb(params)
+    flat = dict(p)
+    blocks = flat.pop("blocks")
+    for i in range(CFG.depth):
+        flat[f"blocks_{i}"] = jax.tree.map(lambda x: x[i], blocks)
+    unrolled = _model(dataclasses.replace(CFG, scan_layers=False))
+    inp = _inputs()
+    out = jax.jit(lambda q, x: unrolled.apply({"params": q}, **x))(flat, inp)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(apply(p, inp)), atol=1e-5)
+
+
+def test_bf16_compute_over_fp32_params(params, apply):
+    cfg = dataclasses.replace(CFG, dtype="bfloat16", remat_policy="nothing_saveable")
+    p = _perturb(params)
+    out = jax.jit(lambda inp: _model(cfg).apply({"params": p}, **inp))(_inputs())
+    ref = apply(p, _inputs())
+    assert out.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(out)))
+    rel = float(jnp.linalg.norm(out - ref) / jnp.linalg.norm(ref))
+    assert rel < 5e-2, rel
+
+
+def test_dit_b_parameter_count():
+    """DiT-B as specified (width 768, 12 blocks, mlp 4x, state MLP 424-3072-768-768) on a 2304-wide backbone."""
+    cfg, d, c, L = DiTConfig(), 768, 2304, 12
+    shapes = jax.eval_shape(lambda: dit.DiT(cfg, cond_dim=c).init(jax.random.key(0), **{
+        k: jnp.zeros(v.shape, v.dtype) for k, v in _inputs(n=1).items()} | {"cog": jnp.zeros((1, c))}))["params"]
+    lin = lambda i, o: i * o + o  # noqa: E731
+    block = lin(d, 6 * d) + lin(d, 3 * d) + 2 * (d // 12) + lin(d, d) + lin(d, 4 * d) + lin(4 * d, d)
+    expected = (c + lin(c, d) + lin(256, d) + lin(d, d) + lin(424, 3072) + lin(3072, d) + lin(d, d)
+                + lin(384, d) + lin(d, d) + 18 * d + L * block + lin(d, 2 * d) + lin(d, 192))
+    assert count_params(shapes) == expected
+    assert 125e6 < expected < 140e6  # DiT-B-sized
+    assert shapes["blocks"]["fc1"]["kernel"].shape == (L, d, 4 * d)
