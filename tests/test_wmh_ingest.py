@@ -154,6 +154,50 @@ def test_ingested_episode_converts_to_shards_that_read_back(tmp_path):
     assert expected[5]["action_mask"][:, 51:102].any() and not expected[5]["action_mask"][:, :51].any()
 
 
+def _folders_to_dataset(ep_dirs, out, image_size):
+    """What `wh0 data convert-wmh` does with episode folders: shards, stats, tokenizer, manifest."""
+    from wh0_jax.data.stats import StatsAccumulator, write_stats
+    from wh0_jax.tokenizer import build_word_tokenizer
+    writer, acc, words = records.ShardWriter(str(out), "train", "wmh", shard_size=32), StatsAccumulator(), set()
+    for d in ep_dirs:
+        ep, frames = wmh_ingest.read_episode_folder(d)
+        words.update(ep["instruction"].split())
+        for t in range(episode_lib.num_frames(ep)):
+            s = episode_lib.make_sample(ep, t)
+            acc.add(s)
+            _, jpg = cv2.imencode(".jpg", cv2.resize(frames[t], (image_size, image_size)))
+            writer.write(records.encode_sample(s, jpg.tobytes(), episode_id=ep["episode_id"], t=t, source="wmh",
+                                               instruction=ep["instruction"]), ep["episode_id"])
+    write_stats(str(out / "stats.json"), acc.result())
+    build_word_tokenizer(sorted(words), str(out / "tokenizer"))
+    records.write_manifest(str(out), {"train": writer.close()}, image_size=image_size, stats="stats.json",
+                           tokenizer="tokenizer")
+
+
+def test_ingested_episodes_feed_the_training_loader(tmp_path):
+    import dataclasses
+    from wh0_jax.configs import registry
+    from wh0_jax.data import make_loader
+    gen, out = tmp_path / "gen", tmp_path / "out"
+    _cases(gen)
+    _manifest(tmp_path / "manifest.jsonl", range(8))
+    rep = wmh_ingest.ingest_generated(gen, out, manifest=tmp_path / "manifest.jsonl")
+    cfg = registry.get("tiny")
+    size = cfg.policy.backbone.image_size
+    _folders_to_dataset([out / r["episode_id"] for r in rep["episodes"] if r["kept"]], tmp_path / "ds", size)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(tmp_path / "ds"),
+                                                            mixture=(("wmh", 1.0),), num_workers=0))
+    loader = make_loader(cfg)
+    batches = [next(loader) for _ in range(3)]
+    loader.close()
+    b = batches[0]
+    n = cfg.data.batch_size
+    assert b["image"].shape == (n, size, size, 3) and b["actions"].shape == (n, cfg.policy.chunk, 192)
+    assert np.all(b["source"] == 0) and b["token_mask"].any(axis=1).all()
+    assert np.isfinite(b["actions"]).all() and b["action_mask"][:, :, 51:102].any()
+    assert not b["state_mask"][:, :51].any()  # left hand: absent in ep 0, removed in ep 1
+
+
 def test_cli_ingest_writes_the_report(tmp_path, capsys):
     gen, out = tmp_path / "gen", tmp_path / "out"
     _cases(gen)
