@@ -28,6 +28,8 @@ class DataConfig:
     seed: int = 0
     skip_bad_records: bool = False  # True: skip and count corrupt records instead of raising
     split: str = "train"
+    stats: str | None = None        # statistics JSON (ours or VITRA's); None: the dataset's own stats file
+    read_threads: int = 2           # decode threads per loader process / worker
 
 
 @dataclasses.dataclass(frozen=True)
