@@ -1,4 +1,4 @@
-"""`wh0 wmh ...`: WM-H construction tooling (instructions, stats, prompts, guides, plan, dynamics, ea-frames, ingest)."""
+"""`wh0 wmh ...`: WM-H construction tooling: instructions, stats, prompts, guides, plan, dynamics, ea-frames, ingest."""
 from __future__ import annotations
 
 import argparse
@@ -154,6 +154,8 @@ def cmd_plan(args) -> int:
     with wi.InstructionDB(args.db) as db:
         rows = db.instructions()
         nouns, adjs = list(db.word_counts("noun")), list(db.word_counts("adjective"))
+        # the vocabulary's origin: the initial offline words plus every expander that added some
+        llms = {"offline"} | {e["source"] for e in db.expansions() if e["nouns"] or e["adjectives"]}
     rows = rows[args.start:args.start + args.n] if args.n else rows[args.start:]
     if not rows:
         raise SystemExit(f"wh0 wmh plan: {args.db}: no instructions from index {args.start}")
@@ -163,7 +165,7 @@ def cmd_plan(args) -> int:
     cfg = _guide_cfg(args)
     entries = wmh_manifest.plan_episodes(
         rows, scenes, seed=args.seed, hand=args.hand, distractors=distractors, num_distractors=args.distractors,
-        models=wmh_manifest.ModelNames(instruction_llm=args.instruction_llm), guide=cfg,
+        models=wmh_manifest.ModelNames(instruction_llm=args.instruction_llm or "+".join(sorted(llms))), guide=cfg,
         ea=wmh_ea.EAConfig(interval=args.ea_interval, offset=args.ea_offset), prompts=_prompts(args),
         start_index=args.start)
     out = Path(args.out)
@@ -230,6 +232,17 @@ def cmd_ingest(args) -> int:
     return 0
 
 
+def cmd_ingest_ea(args) -> int:
+    from wh0_jax.data import wmh_ea, wmh_ingest
+    folder, entry = wmh_ingest.ingest_ea(args.wmh, args.edited, args.out,
+                                         wmh_ea.EAConfig(interval=args.interval, offset=args.offset))
+    if folder is None:
+        print(f"dropped {entry['episode_id']}: {'; '.join(entry['reasons'])}", file=sys.stderr)
+        return 1
+    print(f"{folder}: {entry['frames']} robot-hand frames")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wh0 wmh", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -282,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--distractors", type=int, default=0, help="extra objects per scene")
             p.add_argument("--ea-interval", type=int, default=8)
             p.add_argument("--ea-offset", type=int, default=4)
-            p.add_argument("--instruction-llm", default="offline", help="recorded in the manifest")
+            p.add_argument("--instruction-llm", help="recorded in the manifest (default: from the database)")
             p.add_argument("--guides", action="store_true", help="also write each episode's first guide image")
 
     p = sub.add_parser("dynamics", help="record VLM dynamics descriptions ({episode_id: text} JSON) in a manifest")
@@ -308,6 +321,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-missing-fraction", type=float, default=0.2)
     p.add_argument("--report", help="where the JSON report goes (default OUT/ingest_report.json)")
     p.set_defaults(fn=cmd_ingest)
+
+    p = sub.add_parser("ingest-ea", help="robot-hand edited frames + an ingested WM-H episode -> a WM-H-EA episode")
+    p.add_argument("--wmh", required=True, help="the ingested WM-H episode folder")
+    p.add_argument("--edited", required=True, help="folder of edited frame_{t:06d}.jpg")
+    p.add_argument("--out", required=True)
+    p.add_argument("--interval", type=int, default=8)
+    p.add_argument("--offset", type=int, default=4)
+    p.set_defaults(fn=cmd_ingest_ea)
     return ap
 
 

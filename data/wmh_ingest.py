@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from wh0_jax.data import episode as episode_lib
-from wh0_jax.data import wmh_manifest
+from wh0_jax.data import wmh_ea, wmh_manifest
 from wh0_jax.data.geometry import matrix_from_axis_angle
 from wh0_jax.types import HANDS, NUM_JOINTS
 
@@ -239,9 +239,12 @@ def build_episode(episode_id: str, hands: dict, instruction: str, acting_hand: s
     return ep, entry
 
 
-def write_episode_folder(ep: dict, out_dir: str | Path, frames: list[np.ndarray] | None = None,
+def write_episode_folder(ep: dict, out_dir: str | Path, frames: list | dict | None = None,
                          video: str | Path | None = None, jpeg_quality: int = 95) -> Path:
-    """Write one episode folder (meta.json, annotations.npz, video.mp4 or frames/) via a temp dir renamed in place."""
+    """Write one episode folder (meta.json, annotations.npz, video.mp4 or frames/) via a temp dir renamed in place.
+
+    frames: BGR [h, w, 3] uint8, a list (every frame) or {frame index: image} (a sparse, EA episode).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     final = out_dir / ep["episode_id"]
@@ -261,7 +264,10 @@ def write_episode_folder(ep: dict, out_dir: str | Path, frames: list[np.ndarray]
         meta["video"] = VIDEO
     elif frames is not None:
         (tmp / FRAMES).mkdir()
-        for t, img in enumerate(frames):
+        items = sorted(frames.items()) if isinstance(frames, dict) else list(enumerate(frames))
+        if isinstance(frames, dict):
+            meta["frame_indices"] = [int(t) for t, _ in items]
+        for t, img in items:
             if not cv2.imwrite(str(tmp / FRAMES / f"{t:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]):
                 raise OSError(f"{tmp / FRAMES / f'{t:06d}.jpg'}: could not write JPEG")
         meta["frames"] = FRAMES
@@ -282,8 +288,11 @@ def _json_default(o):
     raise TypeError(f"{type(o).__name__} is not JSON serializable")
 
 
-def read_episode_folder(path: str | Path) -> tuple[dict, list[np.ndarray]]:
-    """An episode folder -> (episode dict, BGR frames); raises naming the file and field on a bad folder."""
+def read_episode_folder(path: str | Path) -> tuple[dict, dict[int, np.ndarray]]:
+    """An episode folder -> (episode dict, {frame index: BGR [h, w, 3] uint8}); raises naming the file and field.
+
+    Dense folders have every frame; EA folders only the edited ones (meta.json `frame_indices`).
+    """
     path = Path(path)
     try:
         meta = json.loads((path / META).read_text())
@@ -302,10 +311,52 @@ def read_episode_folder(path: str | Path) -> tuple[dict, list[np.ndarray]]:
         raise type(e)(f"{path / ANNOTATIONS}: {e}") from e
     if "video" in meta:
         frames, _ = read_video(path / meta["video"])
-    else:
-        files = sorted((path / meta.get("frames", FRAMES)).glob("*.jpg"))
-        frames = [cv2.imread(str(f)) for f in files]
-    return ep, frames
+        return ep, dict(enumerate(frames))
+    out = {}
+    for f in sorted((path / meta.get("frames", FRAMES)).glob("*.jpg")):
+        img = cv2.imread(str(f))
+        if img is None:
+            raise ValueError(f"{f}: cannot decode JPEG")
+        out[int(f.stem)] = img
+    want = meta.get("frame_indices")
+    if want is not None and sorted(out) != sorted(want):
+        raise ValueError(f"{path / META}: frame_indices {want[:8]}... do not match the JPEGs {sorted(out)[:8]}...")
+    return ep, out
+
+
+def ingest_ea(wmh_folder: str | Path, edited_dir: str | Path, out_dir: str | Path,
+              ea_cfg: wmh_ea.EAConfig = wmh_ea.EAConfig(), suffix: str = "_ea") -> tuple[Path | None, dict]:
+    """A WM-H-EA episode: the robot-hand frames of `edited_dir` (`frame_{t:06d}.jpg`) with the WM-H annotations.
+
+    Frames must be exactly the EA selection (fixed interval and offset) of the episode; -> (folder or None, entry).
+    """
+    ep, _ = read_episode_folder(wmh_folder)
+    eid = ep["episode_id"] + suffix
+    want = wmh_ea.ea_frames(episode_lib.num_frames(ep), ea_cfg).tolist()
+    edited_dir = Path(edited_dir)
+    files = {int(p.stem.split("_")[-1]): p for p in edited_dir.glob("frame_*.jpg")}
+    reasons = []
+    if sorted(files) != want:
+        missing, extra = sorted(set(want) - set(files)), sorted(set(files) - set(want))
+        reasons.append(f"{edited_dir}: edited frames do not match the EA selection (interval {ea_cfg.interval}, "
+                       f"offset {ea_cfg.offset}): missing {missing[:8]}, unexpected {extra[:8]}")
+    frames = {}
+    for t, p in sorted(files.items()):
+        img = cv2.imread(str(p))
+        if img is None:
+            reasons.append(f"{p}: cannot decode JPEG")
+        elif img.shape[:2] != tuple(ep["image_hw"]):
+            reasons.append(f"{p}: edited frame is {img.shape[1]}x{img.shape[0]}, the episode "
+                           f"{ep['image_hw'][1]}x{ep['image_hw'][0]}")
+        else:
+            frames[t] = img
+    entry = {"episode_id": eid, "kept": not reasons, "reasons": reasons, "warnings": [], "frames": len(frames)}
+    if reasons:
+        return None, entry
+    ea_ep = dict(ep, episode_id=eid, source="wmh_ea",
+                 meta=dict(ep["meta"], wmh_episode=ep["episode_id"],
+                           ea={"interval": ea_cfg.interval, "offset": ea_cfg.offset}))
+    return write_episode_folder(ea_ep, out_dir, frames=frames), entry
 
 
 def _video_file(ep_dir: Path) -> Path | None:
@@ -344,7 +395,7 @@ def ingest_generated(generated: str | Path, out_dir: str | Path, manifest: str |
             write_episode_folder(ep, out_dir, video=video if frames_as == "video" and video.suffix == ".mp4" else None,
                                  frames=frames)
         elif (out_dir / eid).exists():
-            shutil.rmtree(out_dir / eid)  # an earlier run's folder of an episode now dropped would contradict the report
+            shutil.rmtree(out_dir / eid)  # an earlier run's folder of a now dropped episode contradicts the report
         report.append(entry)
     kept = sum(r["kept"] for r in report)
     return {"episodes": report, "kept": kept, "dropped": len(report) - kept,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wh0_jax.data import episode as episode_lib
-from wh0_jax.data import records, wmh_cli, wmh_editing, wmh_ingest, wmh_manifest
+from wh0_jax.data import records, wmh_cli, wmh_ea, wmh_editing, wmh_ingest, wmh_manifest
 
 T, H, W = 40, 96, 128
 K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
@@ -155,23 +155,56 @@ def test_ingested_episode_converts_to_shards_that_read_back(tmp_path):
 
 
 def _folders_to_dataset(ep_dirs, out, image_size):
-    """What `wh0 data convert-wmh` does with episode folders: shards, stats, tokenizer, manifest."""
+    """What `wh0 data convert-wmh` does with episode folders: shards per source, stats, tokenizer, manifest."""
     from wh0_jax.data.stats import StatsAccumulator, write_stats
     from wh0_jax.tokenizer import build_word_tokenizer
-    writer, acc, words = records.ShardWriter(str(out), "train", "wmh", shard_size=32), StatsAccumulator(), set()
+    writers = {s: records.ShardWriter(str(out), "train", s, shard_size=32) for s in ("wmh", "wmh_ea")}
+    acc, words = StatsAccumulator(), set()
     for d in ep_dirs:
         ep, frames = wmh_ingest.read_episode_folder(d)
         words.update(ep["instruction"].split())
-        for t in range(episode_lib.num_frames(ep)):
+        for t in sorted(frames):
             s = episode_lib.make_sample(ep, t)
-            acc.add(s)
+            if ep["source"] == "wmh":
+                acc.add(s)
             _, jpg = cv2.imencode(".jpg", cv2.resize(frames[t], (image_size, image_size)))
-            writer.write(records.encode_sample(s, jpg.tobytes(), episode_id=ep["episode_id"], t=t, source="wmh",
-                                               instruction=ep["instruction"]), ep["episode_id"])
+            writers[ep["source"]].write(records.encode_sample(s, jpg.tobytes(), episode_id=ep["episode_id"], t=t,
+                                                              source=ep["source"], instruction=ep["instruction"]),
+                                        ep["episode_id"])
     write_stats(str(out / "stats.json"), acc.result())
     build_word_tokenizer(sorted(words), str(out / "tokenizer"))
-    records.write_manifest(str(out), {"train": writer.close()}, image_size=image_size, stats="stats.json",
-                           tokenizer="tokenizer")
+    records.write_manifest(str(out), {"train": [sh for w in writers.values() for sh in w.close()]},
+                           image_size=image_size, stats="stats.json", tokenizer="tokenizer")
+
+
+def _robot_frames(ingested, edited, cfg):
+    """Stand-in for the robot-hand editor: the EA frames of an ingested episode, colour-inverted."""
+    jobs = wmh_ea.export_ea_frames(ingested / "video.mp4", edited, cfg)
+    for j in jobs:
+        img = cv2.imread(str(edited / j["file"]))
+        cv2.imwrite(str(edited / j["file"]), 255 - img)
+    return jobs
+
+
+def test_ea_episode_keeps_the_annotations_on_the_edited_frames(tmp_path):
+    gen, out = tmp_path / "gen", tmp_path / "out"
+    _write_generated(gen, "wmh_000000", right=_hand(), meta={"instruction": "pick the red mug"})
+    wmh_ingest.ingest_generated(gen, out)
+    cfg = wmh_ea.EAConfig(interval=8, offset=4)
+    _robot_frames(out / "wmh_000000", tmp_path / "edited", cfg)
+    folder, entry = wmh_ingest.ingest_ea(out / "wmh_000000", tmp_path / "edited", tmp_path / "ea", cfg)
+    assert entry["kept"] and folder.name == "wmh_000000_ea"
+    ea, frames = wmh_ingest.read_episode_folder(folder)
+    wmh, wframes = wmh_ingest.read_episode_folder(out / "wmh_000000")
+    assert ea["source"] == "wmh_ea" and sorted(frames) == [4, 12, 20, 28, 36]
+    assert ea["meta"]["wmh_episode"] == "wmh_000000"
+    for k in ("right_transl", "right_rot", "right_pose", "right_kept", "intrinsics"):
+        np.testing.assert_array_equal(ea[k], wmh[k])
+    assert abs(float(frames[12].mean()) - (255 - float(wframes[12].mean()))) < 3  # the edited pixels
+    # a wrong selection is refused with what is missing
+    (tmp_path / "edited" / "frame_000020.jpg").unlink()
+    none, bad = wmh_ingest.ingest_ea(out / "wmh_000000", tmp_path / "edited", tmp_path / "ea2", cfg)
+    assert none is None and "missing [20]" in bad["reasons"][0]
 
 
 def test_ingested_episodes_feed_the_training_loader(tmp_path):
@@ -182,19 +215,25 @@ def test_ingested_episodes_feed_the_training_loader(tmp_path):
     _cases(gen)
     _manifest(tmp_path / "manifest.jsonl", range(8))
     rep = wmh_ingest.ingest_generated(gen, out, manifest=tmp_path / "manifest.jsonl")
+    _robot_frames(out / "wmh_000000", tmp_path / "edited", wmh_ea.EAConfig())
+    ea_dir, _ = wmh_ingest.ingest_ea(out / "wmh_000000", tmp_path / "edited", tmp_path / "ea")
     cfg = registry.get("tiny")
     size = cfg.policy.backbone.image_size
-    _folders_to_dataset([out / r["episode_id"] for r in rep["episodes"] if r["kept"]], tmp_path / "ds", size)
+    _folders_to_dataset([out / r["episode_id"] for r in rep["episodes"] if r["kept"]] + [ea_dir], tmp_path / "ds",
+                        size)
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(tmp_path / "ds"),
-                                                            mixture=(("wmh", 1.0),), num_workers=0))
+                                                            mixture=(("wmh", 0.75), ("wmh_ea", 0.25)),
+                                                            num_workers=0))
     loader = make_loader(cfg)
-    batches = [next(loader) for _ in range(3)]
+    batches = [next(loader) for _ in range(4)]
     loader.close()
     b = batches[0]
     n = cfg.data.batch_size
     assert b["image"].shape == (n, size, size, 3) and b["actions"].shape == (n, cfg.policy.chunk, 192)
-    assert np.all(b["source"] == 0) and b["token_mask"].any(axis=1).all()
-    assert np.isfinite(b["actions"]).all() and b["action_mask"][:, :, 51:102].any()
+    src = np.concatenate([x["source"] for x in batches])
+    assert np.sum(src == 1) == len(src) // 4 and np.sum(src == 0) == len(src) - len(src) // 4
+    assert b["token_mask"].any(axis=1).all() and np.isfinite(b["actions"]).all()
+    assert b["action_mask"][:, :, 51:102].any()
     assert not b["state_mask"][:, :51].any()  # left hand: absent in ep 0, removed in ep 1
 
 

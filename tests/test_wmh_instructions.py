@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wh0_jax.data import wmh_instructions as wi
-from wh0_jax.data import wmh_llm, wmh_prompts
+from wh0_jax.data import wmh_llm
 
 
 def _gen(tmp_path, name="w.db", seed=0, expander=None, **cfg):
