@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import urllib.error
 import urllib.request
 from typing import Callable, Protocol, Sequence
 
@@ -176,7 +175,8 @@ class OfflineExpander:
 
 @dataclasses.dataclass
 class LLMExpander:
-    """Asks an LLM with the paper's prompt; retries on a malformed answer, then gives up with what it had."""
+    """Asks an LLM with the paper's prompt; retries on a malformed answer or a failed call (RuntimeError), then
+    returns no words (the generator carries on with its vocabulary and tries again after another round)."""
 
     llm: LLM
     prompts: wmh_prompts.WmhPrompts = wmh_prompts.WmhPrompts()
@@ -199,8 +199,13 @@ class LLMExpander:
         known = set(known_nouns) | set(known_adjectives)
         for attempt in range(self.retries + 1):
             # a new hint per retry: the same prompt tends to give the same broken answer
-            text = self.llm(self.prompt(num_nouns, num_adjectives, known_nouns, known_adjectives, rng,
-                                        expansion_index + attempt))
+            prompt = self.prompt(num_nouns, num_adjectives, known_nouns, known_adjectives, rng,
+                                 expansion_index + attempt)
+            try:
+                text = self.llm(prompt)
+            except RuntimeError as e:  # an unreachable endpoint costs this expansion, not the whole run
+                self.failures.append(f"expansion {expansion_index} attempt {attempt}: LLM call failed: {e}")
+                continue
             try:
                 parsed = parse_vocab_answer(text, known)
             except VocabParseError as e:
@@ -225,7 +230,7 @@ def openai_llm(base_url: str, model: str, api_key: str | None = None, temperatur
         try:
             with urllib.request.urlopen(req, timeout=timeout) as resp:
                 answer = json.loads(resp.read().decode())
-        except urllib.error.URLError as e:
+        except (OSError, ValueError) as e:  # URLError, HTTPError, timeouts; an answer that is not JSON
             raise RuntimeError(f"LLM endpoint {url}: {e}") from e
         try:
             return answer["choices"][0]["message"]["content"]

@@ -254,3 +254,28 @@ def test_bad_reconstruction_file_names_the_field(tmp_path):
     d = _write_generated(tmp_path, "e", right=h)
     with pytest.raises(KeyError, match=r"hands.npz: hand 'right' has .* but no 'right_hand_pose'"):
         wmh_ingest.read_reconstruction(d / "hands.npz")
+
+
+def test_ingested_folders_convert_with_the_data_pipeline(tmp_path):
+    convert = pytest.importorskip("wh0_jax.data.convert", reason="the folder converter (wh0 data convert-wmh) "
+                                                                 "is not in this tree yet").convert
+    import dataclasses
+    from wh0_jax.configs import registry
+    from wh0_jax.data import make_loader
+    gen, out = tmp_path / "gen", tmp_path / "out"
+    _cases(gen)
+    _manifest(tmp_path / "manifest.jsonl", range(8))
+    rep = wmh_ingest.ingest_generated(gen, out, manifest=tmp_path / "manifest.jsonl")
+    cfg = registry.get("tiny")
+    size = cfg.policy.backbone.image_size
+    kept = [str(out / r["episode_id"]) for r in rep["episodes"] if r["kept"]]
+    convert(kept, str(tmp_path / "ds"), source="wmh", fmt="folder", split="train", image_size=size)
+    m = records.read_manifest(str(tmp_path / "ds"))
+    assert m["counts"]["train"]["wmh"] == len(kept) * T
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(tmp_path / "ds"),
+                                                            mixture=(("wmh", 1.0),), num_workers=0))
+    loader = make_loader(cfg)
+    b = next(loader)
+    loader.close()
+    assert b["image"].shape[1:] == (size, size, 3) and np.all(b["source"] == 0)
+    assert b["action_mask"][:, :, 51:102].any() and not b["state_mask"][:, :51].any()

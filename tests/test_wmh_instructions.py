@@ -124,6 +124,13 @@ def test_failing_llm_does_not_stall_generation(tmp_path):
     assert 1 <= len(db.expansions()) <= 30 // 4 + 1
     assert len(calls) == 2 * len(db.expansions())
 
+    def down(prompt):
+        raise RuntimeError("LLM endpoint http://localhost:1/v1/chat/completions: connection refused")
+    db2, gen2 = _gen(tmp_path, "down.db", min_usage=1, initial_nouns=4, initial_adjectives=3,
+                     expander=wmh_llm.LLMExpander(down, retries=0))
+    gen2.generate(10)
+    assert "LLM call failed: LLM endpoint" in db2.expansions()[0]["failures"][0]
+
 
 @pytest.mark.parametrize("text,msg", [
     ("[1, 2]", "no JSON object"),
