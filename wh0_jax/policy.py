@@ -247,6 +247,12 @@ def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
 def example_batch(cfg: PolicyConfig, batch_size: int, rng: jax.Array, prompt_len: int = 8,
                   hands: tuple[str, ...] = ("right",)) -> dict:
     """A valid random batch with every key of BATCH_KEYS (see the module docstring for shapes and dtypes)."""
+    return _example_batch(cfg, batch_size, rng, prompt_len, tuple(hands))
+
+
+@jax.jit(static_argnums=(0, 1, 3, 4))
+def _example_batch(cfg: PolicyConfig, batch_size: int, rng: jax.Array, prompt_len: int,
+                   hands: tuple[str, ...]) -> dict:
     ks = jax.random.split(rng, 7)
     b, s = batch_size, cfg.backbone.image_size
     image = jax.random.randint(ks[0], (b, s, s, 3), 0, 256, jnp.int32).astype(jnp.uint8)
