@@ -15,6 +15,7 @@ action_mask float32 [b,chunk,192], source int32 [b] (index into wh0_jax.types.SO
 from __future__ import annotations
 
 import atexit
+import json
 import logging
 import os
 import threading
@@ -185,6 +186,7 @@ class BatchFn:
         self.stats = {k: np.asarray(v, np.float32) for k, v in load_stats_for(cfg).items()}
         self._tok = None
         self._tok_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.pretokenized = self._pretokenize(data_dir, manifest, split)
         self._perms: dict[tuple[int, int], np.ndarray] = {}
         self._lock = threading.Lock()  # Grain's read threads share this object
 
@@ -196,6 +198,24 @@ class BatchFn:
     def __setstate__(self, d):
         self.__dict__.update(d)
         self._lock = threading.Lock()
+
+    def _pretokenize(self, data_dir: str, manifest: dict, split: str) -> dict:
+        """Tokens of every instruction the manifest lists for the split, so workers never load a tokenizer."""
+        name = manifest.get("instructions")
+        if not name:
+            return {}
+        path = os.path.join(data_dir, name)
+        try:
+            with open(path) as f:
+                texts = json.load(f).get(split, [])
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: cannot read instructions: {e}") from e
+        if not texts:
+            return {}
+        from wh0_jax.tokenizer import load_tokenizer, tokenize
+
+        ids, mask = tokenize(load_tokenizer(self.tokenizer_dir), texts, self.prompt_len)
+        return {t: (ids[i], mask[i]) for i, t in enumerate(texts)}
 
     # -- which samples ------------------------------------------------------------------------------------
     def _perm(self, s: int, epoch: int) -> np.ndarray:
@@ -224,7 +244,7 @@ class BatchFn:
 
     # -- decoding -----------------------------------------------------------------------------------------
     def _tokens(self, text: str):
-        hit = self._tok_cache.get(text)
+        hit = self.pretokenized.get(text) or self._tok_cache.get(text)
         if hit is None:
             from wh0_jax.tokenizer import load_tokenizer, tokenize
 
@@ -358,8 +378,6 @@ class Loader:
 
     def set_state(self, state) -> None:
         """Restores get_state() output (a dict, or its JSON as str/bytes); the next batch is batch state['step']."""
-        import json
-
         if isinstance(state, (bytes, str)):
             state = json.loads(state)
         for k in ("seed", "split"):

@@ -22,6 +22,7 @@ from wh0_jax.types import ACTION_DIM, HAND_DIM, HANDS, STATE_DIM, hand_slice
 
 MAGIC = b"WH0S"
 MANIFEST = "manifest.json"
+INSTRUCTIONS = "instructions.json"
 FORMAT = "wh0-shards"
 VERSION = 1
 WRITER_OPTIONS = "group_size:1,uncompressed"  # one record per chunk: O(1) random access; JPEG is compressed
@@ -152,6 +153,7 @@ class ShardWriter:
         self._writer = None
         self._count = 0
         self._episodes: set[str] = set()
+        self._instructions: set[str] = set()
 
     def _open(self):
         from array_record.python.array_record_module import ArrayRecordWriter
@@ -162,12 +164,15 @@ class ShardWriter:
         self._writer = ArrayRecordWriter(self._tmp, WRITER_OPTIONS)
         self._count = 0
         self._episodes = set()
+        self._instructions = set()
 
     def write(self, record: bytes, episode_id: str | None = None) -> None:
         if self._writer is None:
             self._open()
+        header, _ = parse_record(record, f"{self._name}: record {self._count}")
         self._writer.write(record)
         self._count += 1
+        self._instructions.add(header["instruction"])
         if episode_id is not None:
             self._episodes.add(episode_id)
         if self._count >= self.shard_size:
@@ -179,7 +184,7 @@ class ShardWriter:
         self._writer.close()
         os.replace(self._tmp, os.path.join(self.out_dir, self._name))
         self.shards.append({"path": self._name, "source": self.source, "count": self._count,
-                            "episodes": len(self._episodes)})
+                            "episodes": len(self._episodes), "instructions": sorted(self._instructions)})
         self._writer = None
 
     def close(self) -> list[dict]:
@@ -190,13 +195,26 @@ class ShardWriter:
 
 def write_manifest(out_dir: str, splits: dict[str, list[dict]], *, image_size: int, stats: str | None,
                    tokenizer: str | None, extra: dict | None = None) -> str:
-    """Writes manifest.json (shards, counts per split and source, stats and tokenizer paths) atomically."""
+    """Writes manifest.json (shards, counts per split and source, stats and tokenizer paths) atomically.
+
+    The shards' instruction lists go to instructions.json ({split: sorted texts}), which the loader tokenises
+    once up front.
+    """
     counts = {sp: {} for sp in splits}
+    texts = {sp: set() for sp in splits}
+    clean = {}
     for sp, shards in splits.items():
+        clean[sp] = []
         for s in shards:
             counts[sp][s["source"]] = counts[sp].get(s["source"], 0) + s["count"]
+            texts[sp] |= set(s.get("instructions", ()))
+            clean[sp].append({k: v for k, v in s.items() if k != "instructions"})
+    inst = os.path.join(out_dir, INSTRUCTIONS)
+    with open(inst + ".tmp", "w") as f:
+        json.dump({sp: sorted(t) for sp, t in texts.items()}, f)
+    os.replace(inst + ".tmp", inst)
     m = {"format": FORMAT, "version": VERSION, "image_size": int(image_size), "stats": stats,
-         "tokenizer": tokenizer, "splits": splits, "counts": counts, **(extra or {})}
+         "tokenizer": tokenizer, "instructions": INSTRUCTIONS, "splits": clean, "counts": counts, **(extra or {})}
     path = os.path.join(out_dir, MANIFEST)
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
