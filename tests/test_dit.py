@@ -83,7 +83,8 @@ def test_masked_inputs_are_ignored(params, apply):
     p = _perturb(params)
     inp = _inputs()
     base = np.asarray(apply(p, inp))
-    noisy = dict(inp, x_t=inp["x_t"] + 7.0 * (1 - inp["action_mask"]), state=inp["state"] - 3.0 * (1 - inp["state_mask"]))
+    noisy = dict(inp, x_t=inp["x_t"] + 7.0 * (1 - inp["action_mask"]),
+                 state=inp["state"] - 3.0 * (1 - inp["state_mask"]))
     np.testing.assert_array_equal(np.asarray(apply(p, noisy)), base)
 
 

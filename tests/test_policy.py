@@ -1,6 +1,8 @@
 """The whole policy on the `tiny` config: batch layout, loss and its gradients, learning, sampling and export."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,7 +94,6 @@ def test_init_layout_and_trainable_mask(params):
     assert not any(jax.tree.leaves(mask["backbone"]["img"]))
     assert all(jax.tree.leaves({k: v for k, v in mask.items() if k != "backbone"}))
     assert all(jax.tree.leaves(mask["backbone"]["llm"])) and all(jax.tree.leaves(mask["backbone"]["proj"]))
-    import dataclasses
     assert all(jax.tree.leaves(policy.trainable_mask(params, dataclasses.replace(CFG, freeze_vision=False))))
 
 
@@ -195,6 +196,11 @@ def test_sample_shapes_and_masked_dims_exactly_zero(live, batch, sample_fn):
         assert np.all(np.abs(a[np.asarray(mask) == 1]).max() > 0)
     again = sample_fn(live, obs, jax.random.key(12), 0.0)
     np.testing.assert_array_equal(np.asarray(again), a)
+    # Without an action mask the right hand is sampled (the paper's default).
+    no_mask = {k: v for k, v in obs.items() if k != "action_mask"}
+    right = sample_fn(live, no_mask, jax.random.key(12), 5.0)
+    np.testing.assert_array_equal(np.asarray(right)[0], np.asarray(sample_fn(live, obs, jax.random.key(12), 5.0))[0])
+    assert np.all(np.asarray(right)[:, :, types.LEFT] == 0) and np.all(np.asarray(right)[:, :, 102:] == 0)
 
 
 def test_cfg_scale_one_equals_conditional_sampling(live, batch, sample_fn):
@@ -205,8 +211,11 @@ def test_cfg_scale_one_equals_conditional_sampling(live, batch, sample_fn):
     def conditional(p, o, r):  # the plain sampler: one batch, the cognition feature only, no guidance
         cog = policy.encode(p, CFG, o)
         n = cog.shape[0]
-        eps = lambda x, t: policy.head_eps(p, CFG, x, t, cog, o["state"], o["state_mask"], o["action_mask"],  # noqa: E731
-                                           jnp.zeros((n,), bool))
+
+        def eps(x, t):
+            return policy.head_eps(p, CFG, x, t, cog, o["state"], o["state_mask"], o["action_mask"],
+                                   jnp.zeros((n,), bool))
+
         x_T = jax.random.normal(r, (n, CFG.chunk, CFG.action_dim), jnp.float32)
         return diffusion.ddim_sample(eps, x_T, CFG.diffusion, mask=o["action_mask"])
 

@@ -223,8 +223,13 @@ def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
     """DDIM (cfg.diffusion.sample_steps, eta 0) with classifier-free guidance -> actions [b, 16, 192].
 
     One code path for every guidance scale (default cfg.diffusion.cfg_scale): cond and uncond share one
-    doubled DiT batch and the same noise. obs["action_mask"] is re-applied every step and to the output.
+    doubled DiT batch and the same noise. obs["action_mask"] (right hand when absent) is re-applied every step
+    and to the output.
     """
+    if "action_mask" not in obs:  # the paper's default: the right hand
+        b = obs["image"].shape[0]
+        right = jnp.asarray(types.hand_action_mask(("right",), cfg.chunk))[:, : cfg.action_dim]
+        obs = dict(obs, action_mask=jnp.broadcast_to(right, (b, cfg.chunk, cfg.action_dim)))
     _check(obs, tuple(k for k in OBS_KEYS if k != "source"), cfg)
     scale = cfg.diffusion.cfg_scale if cfg_scale is None else cfg_scale
     cog = encode(params, cfg, obs)
