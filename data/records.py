@@ -146,8 +146,9 @@ class ShardWriter:
     """Writes records of one (split, source) to numbered shards; each is written under a temp name and renamed
     when complete, so a crash never leaves a half shard under a shard's name."""
 
-    def __init__(self, out_dir: str, split: str, source: str, shard_size: int = 4096):
+    def __init__(self, out_dir: str, split: str, source: str, shard_size: int = 4096, first_index: int = 0):
         self.out_dir, self.split, self.source, self.shard_size = out_dir, split, source, shard_size
+        self.first_index = first_index  # shard numbering continues after a dataset's existing shards
         os.makedirs(out_dir, exist_ok=True)
         self.shards: list[dict] = []
         self._writer = None
@@ -158,7 +159,7 @@ class ShardWriter:
     def _open(self):
         from array_record.python.array_record_module import ArrayRecordWriter
 
-        name = f"{self.split}-{self.source}-{len(self.shards):05d}.array_record"
+        name = f"{self.split}-{self.source}-{self.first_index + len(self.shards):05d}.array_record"
         self._name = name
         self._tmp = os.path.join(self.out_dir, f".{name}.tmp")
         self._writer = ArrayRecordWriter(self._tmp, WRITER_OPTIONS)
@@ -194,14 +195,14 @@ class ShardWriter:
 
 
 def write_manifest(out_dir: str, splits: dict[str, list[dict]], *, image_size: int, stats: str | None,
-                   tokenizer: str | None, extra: dict | None = None) -> str:
+                   tokenizer: str | None, extra: dict | None = None, instructions: dict | None = None) -> str:
     """Writes manifest.json (shards, counts per split and source, stats and tokenizer paths) atomically.
 
     The shards' instruction lists go to instructions.json ({split: sorted texts}), which the loader tokenises
-    once up front.
+    once up front; `instructions` adds texts of shards written earlier ({split: texts}).
     """
     counts = {sp: {} for sp in splits}
-    texts = {sp: set() for sp in splits}
+    texts = {sp: set((instructions or {}).get(sp, ())) for sp in splits}
     clean = {}
     for sp, shards in splits.items():
         clean[sp] = []
