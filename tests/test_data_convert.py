@@ -190,3 +190,21 @@ def test_stats_command_reads_no_images(tmp_path, monkeypatch):
     assert counts["action"]["right"] == 2 * 31                      # one valid step per frame but the last
     for k in stats:
         np.testing.assert_allclose(stats[k], before[k], rtol=1e-6, atol=1e-9)
+
+
+def test_cli_demo_stats_inspect(tmp_path):
+    from wh0_jax.data import cli
+
+    out = str(tmp_path / "ds")
+    root = str(tmp_path / "in")
+    for i in range(2):
+        _write_folder(root, i)
+    assert cli.main(["convert-wmh", root, "--out", out, "--image-size", "32"]) == 0
+    assert cli.main(["stats", out, "--out", str(tmp_path / "s.json")]) == 0
+    assert read_stats(str(tmp_path / "s.json"))["action_std"][51] > 0
+    assert cli.main(["inspect", out, "--out", str(tmp_path / "insp"), "--num", "4"]) == 0
+    report = json.load(open(tmp_path / "insp" / "report.json"))
+    assert report["samples"] == 64 and report["counts"] == {"wmh": 64}
+    sheet = cv2.imread(str(tmp_path / "insp" / "contact_sheet.png"))
+    assert sheet is not None and sheet.shape[0] >= 192
+    assert cv2.imread(str(tmp_path / "insp" / "histograms.png")) is not None
