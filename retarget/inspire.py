@@ -239,8 +239,12 @@ class _Kin:
 
 @functools.lru_cache(maxsize=None)
 def _kin(hand: str, variant: str) -> _Kin:
+    import contextlib
+    import io
+
     import mujoco
-    from mujoco import mjx
+    with contextlib.redirect_stdout(io.StringIO()):   # mjx prints a notice when its optional warp backend is absent
+        from mujoco import mjx
 
     _check_hand(hand)
     cfg = load_config(variant)

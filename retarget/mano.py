@@ -257,3 +257,32 @@ def mano_fk(pose, hand: str = "right", skeleton: Skeleton | None = None):
     lead = pose.shape[:-1]
     out = jax.vmap(lambda p: _fk_one(p, rest))(pose.reshape(-1, 48))
     return out.reshape(lead + (NUM_KEYPOINTS, 3))
+
+
+def grasp_poses(closure, spread=None, hand: str = "right"):
+    """Synthetic natural grasps of our skeleton: flexion synergy of all fingers and an opposing thumb.
+
+    closure: [..., 5] in [0, 1] per finger (thumb, index, middle, ring, pinky), spread: [..., 4] abduction (rad) or
+    None -> pose [..., 48] (global orient zero). Used for tests and benchmarks, not a learned prior.
+    """
+    c = jnp.asarray(closure, jnp.result_type(float))
+    dt = c.dtype
+    pose = jnp.zeros(c.shape[:-1] + (16, 3), dt)
+    z, y = jnp.array([0.0, 0.0, 1.0], dt), jnp.array([0.0, 1.0, 0.0], dt)
+    chains = {"index": (1, 2, 3), "middle": (4, 5, 6), "ring": (10, 11, 12), "pinky": (7, 8, 9)}
+    for n, (f, (j1, j2, j3)) in enumerate(chains.items()):
+        g = c[..., 1 + n, None]
+        pose = pose.at[..., j1, :].set(1.15 * g * z)
+        if spread is not None:
+            pose = pose.at[..., j1, :].add(jnp.asarray(spread, dt)[..., n, None] * (1.0 - g) * y)
+        pose = pose.at[..., j2, :].set(1.45 * g * z).at[..., j3, :].set(1.0 * g * z)
+    rest = builtin_skeleton("right").rest
+    u = rest[14] - rest[13]
+    u = u / np.linalg.norm(u)
+    curl = np.cross(u, np.array([0.0, -1.0, -0.5]))
+    curl = jnp.asarray(curl / np.linalg.norm(curl), dt)
+    g = c[..., 0, None]
+    pose = pose.at[..., 13, :].set(g * (0.9 * jnp.array([1.0, 0.0, 0.0], dt) + 0.3 * curl))
+    pose = pose.at[..., 14, :].set(0.6 * g * curl).at[..., 15, :].set(0.8 * g * curl)
+    pose = pose.reshape(c.shape[:-1] + (48,))
+    return mirror_pose(pose) if hand == "left" else pose

@@ -25,6 +25,7 @@ from . import mano as mn
 
 _MANO_TIPS = (16, 17, 18, 19, 20)   # thumb, index, middle, ring, pinky in mano_fk's 21
 _DIP_PER_PIP = 0.7                    # natural DIP/PIP flexion coupling of the human fingers
+_HYPEREXT_WEIGHT = 0.05               # m per rad of MANO finger hyperextension (a soft joint limit)
 
 
 def _safe_norm(x, axis=-1):
@@ -194,7 +195,7 @@ def subspace_basis(hand: str = "right") -> np.ndarray:
     for t, j in enumerate((13, 14, 15)):
         B[3 * (j - 1):3 * j, 16 + 3 * t:19 + 3 * t] = np.eye(3)
     if hand == "left":
-        B = np.asarray(mn.mirror_pose(B.T)).T   # same articulation, mirrored axes
+        B = B * np.tile([1.0, -1.0, -1.0], 15)[:, None]   # same articulation, mirrored axes (mirror_pose)
     elif hand != "right":
         raise ValueError(f"unknown hand {hand!r}; expected 'left' or 'right'")
     return B
@@ -226,6 +227,11 @@ def _solve_mano_one(q, z_init, has_init, hand, variant, iters, skeleton):
     prior_w[1:16:4] = 1.0            # no abduction unless the tips ask for it
     prior_w[16:] = 0.3               # thumb: stay near the flat pose unless pulled
     prior_w = jnp.asarray(prior_w, dt)
+    # human flexion range: no hyperextension of PIP / DIP, little of the MCP (one-sided, strong)
+    flex_lo = np.full(NUM_SUBSPACE, -np.inf)
+    flex_lo[0:16:4], flex_lo[2:16:4], flex_lo[3:16:4] = -0.2, 0.0, 0.0
+    flex_idx = jnp.asarray(np.flatnonzero(np.isfinite(flex_lo)))
+    flex_lo = jnp.asarray(flex_lo[np.isfinite(flex_lo)], dt)
 
     def resid(z):
         pose = jnp.concatenate([jnp.zeros((3,), dt), B @ z])
@@ -234,7 +240,8 @@ def _solve_mano_one(q, z_init, has_init, hand, variant, iters, skeleton):
         r_dir = w_dir * (_unit(kp[dd] - kp[cc]) - target_dirs).reshape(-1)
         pip, dip = z[2:16:4], z[3:16:4]
         r_cpl = w_p * (dip - _DIP_PER_PIP * pip)
-        return jnp.concatenate([r_tip, r_dir, r_cpl, w_p * prior_w * z])
+        r_lim = _HYPEREXT_WEIGHT * jnp.minimum(z[flex_idx] - flex_lo, 0.0)
+        return jnp.concatenate([r_tip, r_dir, r_cpl, w_p * prior_w * z, r_lim])
 
     def cost(z):
         r = resid(z)
@@ -281,3 +288,25 @@ def inspire_to_mano(q, hand: str = "right", pose_init=None, variant: str = "dexu
         z_init = jnp.zeros(q.shape[:-1] + (NUM_SUBSPACE,), q.dtype)
     fn = lambda qq, zz: _solve_mano_one(qq, zz, has, hand, variant, iters, skeleton)
     return _batch(fn, q, z_init, nd=(1, 1))
+
+
+@functools.partial(jax.jit, static_argnames=("hand", "variant"))
+def keypoints_tip_error(keypoints, q, hand: str = "right", variant: str = "dexurdf"):
+    """Mean distance between the robot's fingertips and the scaled human fingertips (both wrist-relative).
+
+    keypoints: [..., 21, 3] (MANO frame), q: [..., 6] -> [...] metres.
+    """
+    keypoints = jnp.asarray(keypoints, jnp.result_type(float))
+    target = _batch(lambda kp: _robot_targets(kp, hand, variant), keypoints, nd=(2,))
+    kp_r = ins.inspire_fk(q, hand, variant, "chain")[..., jnp.array(ins.TIPS), :]
+    return jnp.mean(_safe_norm(kp_r - target), -1)
+
+
+def tip_error(pose, q, hand: str = "right", variant: str = "dexurdf", skeleton: mn.Skeleton | None = None):
+    """`keypoints_tip_error` for MANO poses (pose[:3] ignored).
+
+    pose: [..., 48], q: [..., 6] -> [...] metres.
+    """
+    pose = jnp.asarray(pose, jnp.result_type(float))
+    kp = mn.mano_fk(pose.at[..., :3].set(0.0), hand, skeleton)
+    return keypoints_tip_error(kp, q, hand, variant)
