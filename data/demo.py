@@ -285,6 +285,21 @@ def make_demo_episode(seed: int, split: str, source: str, index: int, size: int 
     return ep, render
 
 
+def read_episodes_meta(data_dir: str, split: str = "eval") -> list[dict]:
+    """Per-episode metadata of a demo split: episode_id, source, instruction, frames, intrinsics [3x3],
+    target_xyz (camera frame, metres), target [colour, shape], objects [{colour, shape, xyz}]."""
+    m = records.read_manifest(data_dir)
+    path = os.path.join(data_dir, m.get("episodes") or "episodes.json")
+    try:
+        with open(path) as f:
+            eps = json.load(f)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{path}: no episode metadata (only the demo dataset has it)") from e
+    if split not in eps:
+        raise KeyError(f"{path}: no split {split!r}; has {sorted(eps)}")
+    return eps[split]
+
+
 def _jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:

@@ -307,6 +307,8 @@ class BatchFn:
                     sh, rec = src.locate(idx)
                     where = f"{src.paths[sh]}: record {rec}"
                     try:
+                        if attempt:
+                            raw = src.read(sh, [rec])[0]
                         self._decode_into(raw, where, i, out)
                         break
                     except records.BadRecordError as e:
@@ -317,8 +319,6 @@ class BatchFn:
                         for k in ("state", "state_mask", "actions", "action_mask"):
                             out[k][i] = 0
                         idx = (idx + 1) % src.size  # deterministic replacement: the next record of the source
-                        sh, rec = src.locate(idx)
-                        raw = src.read(sh, [rec])[0]
                 else:
                     raise records.BadRecordError(f"{src.paths[shard]}: 64 bad records in a row, giving up")
         out.update(normalize(out, self.stats))
@@ -356,6 +356,13 @@ class Loader:
 
     def __iter__(self):
         return self
+
+    @property
+    def stats(self) -> dict:
+        """The normalisation stats applied, as VITRA-format JSON (what `read_stats` reads back)."""
+        from wh0_jax.data.stats import stats_to_json
+
+        return stats_to_json({k: np.asarray(v, np.float64) for k, v in self.batch_fn.stats.items()})
 
     def __next__(self) -> dict:
         if self._it is None:

@@ -48,7 +48,9 @@ def test_demo_round_trips_through_shards(tmp_path):
         np.testing.assert_array_equal(s["actions"], wmh[s["header"]["t"]]["actions"])
         assert s["image_jpeg"] != wmh[s["header"]["t"]]["image_jpeg"]
     # The wrist ends at the named object's 3-D position, which projects onto the drawn object.
-    episodes = json.load(open(os.path.join(out, "episodes.json")))
+    from wh0_jax.data import read_episodes_meta
+
+    episodes = {sp: read_episodes_meta(out, sp) for sp in ("train", "eval")}
     for e in episodes["eval"] + episodes["train"][:3]:
         samples = by_id[e["episode_id"]]
         last = max(samples, key=lambda s: s["header"]["t"])

@@ -133,6 +133,15 @@ def test_eval_split_and_stats(demo_dir):
     assert set(b["source"].tolist()) <= {SOURCES.index("wmh"), SOURCES.index("teleop")}
     st = load_stats_for(cfg)
     assert st["action_mean"].shape == (ACTION_DIM,) and st["state_std"].shape == (STATE_DIM,)
+    # loader.stats: JSON the trainer saves with checkpoints; read_stats reads it back (float32 precision)
+    from wh0_jax.data import read_stats
+
+    p = os.path.join(demo_dir, "..", "saved_stats.json")
+    with open(p, "w") as f:
+        json.dump(make_loader(cfg).stats, f)
+    back = read_stats(p)
+    for k in st:
+        np.testing.assert_allclose(back[k], st[k], rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="no 'hoi4d' shards"):
         make_loader(_cfg(demo_dir, mixture=registry.MIXTURES["robot_hoi4d"]))
 
