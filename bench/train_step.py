@@ -38,6 +38,7 @@ def parse(argv=None):
     p.add_argument("--no-matmul", action="store_true", help="skip the bf16 matmul-rate measurement")
     p.add_argument("--peak-tflops", type=float, default=None, help="use this peak instead of measuring")
     p.add_argument("--timeout", type=int, default=900, help="seconds per configuration")
+    p.add_argument("--profile", action="store_true", help="trace 3 extra steps and print a kernel breakdown")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one configuration (JSON)
     return p.parse_args(argv)
 
@@ -117,6 +118,11 @@ def run_one(spec: dict) -> dict:
     t0 = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    mem = {k: getattr(mem, k) / 2 ** 30 for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                  "alias_size_in_bytes", "temp_size_in_bytes")
+           if mem is not None and hasattr(mem, k)}
+    print("MEMORY " + json.dumps(mem), file=sys.stderr, flush=True)
     for _ in range(spec["warmup"]):
         state, m = compiled(state, batch)
     jax.block_until_ready(state)
@@ -127,6 +133,7 @@ def run_one(spec: dict) -> dict:
         jax.block_until_ready((state, m))
         times.append(time.perf_counter() - t0)
     loss = float(m["loss"])
+    breakdown = profile_breakdown(compiled, state, batch) if spec.get("profile") else None
     stats = devices[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     med = statistics.median(times)
@@ -139,9 +146,64 @@ def run_one(spec: dict) -> dict:
         "step_s_median": med, "step_s_p10": float(q[0]), "step_s_p90": float(q[1]),
         "samples_per_s": spec["batch"] / med, "samples_per_s_per_device": spec["batch"] / med / spec["devices"],
         "peak_mem_gib": None if peak is None else peak / 2 ** 30, "compile_s": compile_s, "loss": loss,
+        "xla_memory_gib": mem, "profile": breakdown,
         "model_flops": sum(terms.values()), "flop_terms": terms,
         "device": devices[0].device_kind, "platform": devices[0].platform, "jax": jax.__version__,
     }
+
+
+def profile_breakdown(compiled, state, batch, steps: int = 3, top: int = 30) -> dict:
+    """Device time per kernel over `steps` traced steps, grouped by kind (matmul / attention / other)."""
+    import collections
+    import glob
+    import tempfile
+
+    import jax
+    from jax.profiler import ProfileData
+
+    d = tempfile.mkdtemp()
+    jax.block_until_ready(state)
+    with jax.profiler.trace(d):
+        for _ in range(steps):
+            state, m = compiled(state, batch)
+        jax.block_until_ready((state, m))
+    files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
+    prof = ProfileData.from_file(files[0])
+    per, ops, lines = collections.Counter(), collections.Counter(), collections.Counter()
+    for plane in prof.planes:
+        if not plane.name.startswith("/device:GPU"):
+            continue
+        for line in plane.lines:
+            evs = list(line.events)
+            lines[line.name] += len(evs)
+            if line.name.lower().startswith("stream"):
+                for ev in evs:
+                    per[ev.name] += ev.duration_ns
+            elif line.name.lower() == "xla ops":
+                for ev in evs:
+                    ops[ev.name] += ev.duration_ns
+    total = sum(per.values()) or 1
+
+    def kind(name):
+        n = name.lower()
+        if any(k in n for k in ("gemm", "cublas", "cutlass", "nvjet", "matmul", "dot")):
+            return "matmul"
+        if any(k in n for k in ("flash", "fmha", "attention", "softmax")):
+            return "attention"
+        if any(k in n for k in ("memcpy", "memset", "copy")):
+            return "copy"
+        if any(k in n for k in ("reduce", "all-", "collective")):
+            return "reduce"
+        return "fusion/other"
+
+    kinds = collections.Counter()
+    for n, t in per.items():
+        kinds[kind(n)] += t
+    return {"step_device_ms": total / steps / 1e6,
+            "by_kind_ms": {k: v / steps / 1e6 for k, v in kinds.most_common()},
+            "top_kernels_ms": [(n[:120], t / steps / 1e6) for n, t in per.most_common(top)],
+            "top_xla_ops_ms": [(n[:120], t / steps / 1e6) for n, t in ops.most_common(top)],
+            "lines": dict(lines)}
 
 
 def matmul_tflops() -> float | None:
@@ -186,18 +248,21 @@ def main(argv=None):
     rows = []
     for remat, attn, batch in itertools.product(remats, attns, batches):
         spec = dict(config=a.config, batch=batch, remat=remat, attn=attn, prompt_len=a.prompt_len,
-                    steps=a.steps, warmup=a.warmup, devices=a.devices, set=sets)
+                    steps=a.steps, warmup=a.warmup, devices=a.devices, set=sets, profile=a.profile)
         t0 = time.perf_counter()
+        # The default allocator takes 75% of the card; a training step wants nearly all of it.
+        env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.95", **os.environ}
         try:
             out = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True,
-                                 text=True, timeout=a.timeout)
+                                 text=True, timeout=a.timeout, env=env)
             lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
             if lines:
                 row = json.loads(lines[-1][7:])
             else:
                 err = out.stderr.strip().splitlines()
                 oom = any("RESOURCE_EXHAUSTED" in l or "out of memory" in l.lower() for l in err)
-                row = {**spec, "error": "OOM" if oom else (err[-1] if err else f"exit {out.returncode}")}
+                row = {**spec, "error": "OOM" if oom else (err[-1] if err else f"exit {out.returncode}"),
+                       "stderr_tail": "\n".join(err[-25:])}
         except subprocess.TimeoutExpired:
             row = {**spec, "error": f"timeout after {a.timeout}s"}
         row["wall_s"] = time.perf_counter() - t0
@@ -207,6 +272,18 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "flop_terms"}), file=sys.stderr, flush=True)
     print_table(rows, peak)
+    for r in rows:
+        if r.get("profile"):
+            pr = r["profile"]
+            print(f"\nkernel time per step, batch {r['batch']} {r['remat']} {r['attn']}: "
+                  f"{pr['step_device_ms']:.1f} ms on device")
+            for k, v in pr["by_kind_ms"].items():
+                print(f"  {k:<14} {v:8.1f} ms")
+            for n, v in pr["top_kernels_ms"]:
+                print(f"  {v:8.2f} ms  {n}")
+            print("  top XLA ops:")
+            for n, v in pr["top_xla_ops_ms"][:15]:
+                print(f"  {v:8.2f} ms  {n}")
     if a.json_out:
         tmp = a.json_out + ".tmp"
         with open(tmp, "w") as f:
