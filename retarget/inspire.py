@@ -147,10 +147,10 @@ class RetargetSettings:
     huber_delta: float = 0.02        # m, as dex-retargeting's vector optimiser
     smooth_weight: float = 4e-3      # per rad^2 to the previous frame, as dex-retargeting's norm_delta
     tip_to_tip_weight: float = 1.0   # weight of the 4 thumb-tip -> finger-tip vectors relative to wrist -> tip
-    iters: int = 12                  # MANO -> robot LM iterations (static)
+    iters: int = 8                   # MANO -> robot LM iterations (static; converged by ~4 on test poses)
     init: tuple[float, ...] = (0.6, 0.3, 0.6, 0.6, 0.6, 0.6)  # cold-start q (actuated order)
     # robot -> MANO
-    mano_iters: int = 25
+    mano_iters: int = 10
     mano_direction_weight: float = 0.004   # m per unit direction mismatch of the robot's phalanges
     mano_prior_weight: float = 0.002       # m per rad, pulls free MANO parameters to the natural prior
 
