@@ -60,7 +60,20 @@ def flop_terms(cfg, batch: int, prompt_len: int) -> dict[str, float]:
     n_vis = count_params(shapes["backbone"]["img"])
     n_proj = count_params(shapes["backbone"]["proj"])
     n_lm = count_params(shapes["backbone"]["llm"]) - bb.vocab_size * bb.width
-    n_head = count_params(shapes["head"])
+    head = shapes["head"]
+    # DiT params counted on the tokens they touch: blocks on all 18, adaLN / embedders of c, state and the
+    # cognition feature on one, action embed and output layer on the 16 action tokens.
+    per_token = {"blocks": None, "x_embed_1": pc.chunk, "x_embed_2": pc.chunk, "final": pc.chunk}
+    dit_flops = 0.0
+    for k, v in head.items():
+        n = count_params(v)
+        if k == "blocks":
+            n_ada = count_params(v.get("adaLN", {}))
+            dit_flops += 6.0 * (n - n_ada) * batch * pc.repeats * (pc.chunk + 2) + 6.0 * n_ada * batch * pc.repeats
+        elif k in ("pos_embed", "uncond"):
+            continue
+        else:
+            dit_flops += 6.0 * n * batch * pc.repeats * per_token.get(k, 1)
     n_fov = count_params(shapes.get("fov", {}))
     r = pc.repeats
     p_img = bb.num_patches
@@ -73,7 +86,7 @@ def flop_terms(cfg, batch: int, prompt_len: int) -> dict[str, float]:
         "projector (6 N_proj B 256)": 6.0 * n_proj * batch * p_img,
         "fov mlp (6 N_fov B)": 6.0 * n_fov * batch,
         f"vision fwd ({2 * train_vis} N_vis B 256)": 2.0 * train_vis * n_vis * batch * p_img,
-        "dit fwd_bwd (6 N_dit B R 18)": 6.0 * n_head * batch * r * dit_tokens,
+        "dit fwd_bwd (6 N x tokens touched, B R seqs)": dit_flops,
         "lm attention (12 B L^2 H hd layers)": 12.0 * batch * seq ** 2 * bb.heads * bb.head_dim * bb.depth,
         "vision attention": 4.0 * train_vis * batch * p_img ** 2 * bb.vision_width * bb.vision_depth,
         "dit attention": 12.0 * batch * r * dit_tokens ** 2 * d.width * d.depth,
@@ -95,7 +108,7 @@ def run_one(spec: dict) -> dict:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
     from wh0_jax import configs, policy, sharding
-    from wh0_jax.train.step import create_state, jit_train_step
+    from wh0_jax.train.step import create_state, init_state, jit_train_step, state_shardings
 
     cfg = configs.get(spec["config"])
     upd = {"data.batch_size": spec["batch"], "data.prompt_len": spec["prompt_len"]}
@@ -110,14 +123,20 @@ def run_one(spec: dict) -> dict:
     devices = jax.devices()[:spec["devices"]]
     mesh = sharding.make_mesh(1, -1, devices=devices)
     rng = jax.random.PRNGKey(0)
-    state, shard = create_state(cfg, mesh, rng)
-    batch = policy.example_batch(cfg.policy, cfg.data.batch_size, jax.random.PRNGKey(1),
-                                 prompt_len=cfg.data.prompt_len)
-    batch = sharding.global_batch(mesh, jax.device_get(batch))
-    step = jit_train_step(cfg, mesh, shard, batch)
+    # Compile from abstract values before any state exists: the autotuner then has the whole card.
+    abstract = jax.eval_shape(lambda r: init_state(cfg, r), rng)
+    shard = state_shardings(mesh, abstract)
+    batch_np = jax.device_get(policy.example_batch(cfg.policy, cfg.data.batch_size, jax.random.PRNGKey(1),
+                                                   prompt_len=cfg.data.prompt_len))
+    step = jit_train_step(cfg, mesh, shard, batch_np)
     t0 = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
+    compiled = step.lower(
+        jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard),
+        {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
+         for k, v in batch_np.items()}).compile()
     compile_s = time.perf_counter() - t0
+    state, _ = create_state(cfg, mesh, rng)
+    batch = sharding.global_batch(mesh, batch_np)
     mem = compiled.memory_analysis()
     mem = {k: getattr(mem, k) / 2 ** 30 for k in ("argument_size_in_bytes", "output_size_in_bytes",
                                                   "alias_size_in_bytes", "temp_size_in_bytes")
@@ -273,7 +292,7 @@ def main(argv=None):
         print(json.dumps({k: v for k, v in row.items() if k != "flop_terms"}), file=sys.stderr, flush=True)
     print_table(rows, peak)
     for r in rows:
-        if r.get("profile"):
+        if isinstance(r.get("profile"), dict):
             pr = r["profile"]
             print(f"\nkernel time per step, batch {r['batch']} {r['remat']} {r['attn']}: "
                   f"{pr['step_device_ms']:.1f} ms on device")
