@@ -7,7 +7,8 @@ Inputs are synthetic: random in-limit Inspire poses (robot -> MANO) and natural 
 side by side runs a smooth grasp sequence frame by frame with warm start through dex-retargeting (its Inspire
 vector config: wrist -> fingertip vectors; URDF exported from our MJCF so both solve the same kinematics, targets
 pre-scaled by our per-finger scaling) and through our sequence solver, and reports both fingertip errors.
-A batch whose estimated time exceeds --max-call-s is skipped (and listed as such).
+dex-retargeting always runs on the host CPU (one thread) and is skipped with a message when not installed. A batch
+whose estimated time exceeds --max-call-s is skipped (and listed as such).
 """
 from __future__ import annotations
 
@@ -181,12 +182,8 @@ def main(argv=None) -> int:
     rows, acc = bench_ours(batches, args.max_call_s)
     print(f"  accuracy ({acc['frames']} frames): round trip {acc['round_trip_joint_err_rad']:.4f} rad, "
           f"{acc['round_trip_fingertip_err_mm']:.2f} mm; natural grasps -> robot {acc['grasp_fingertip_err_mm']:.1f} mm")
-    if args.no_dex:
-        dex = {"skipped": "--no-dex"}
-    elif jax.devices()[0].platform != "cpu":
-        dex = {"skipped": "dex-retargeting runs on CPU; run this script on a CPU machine for the side by side"}
-    else:
-        dex = bench_dex(args.dex_frames)
+    # dex-retargeting always runs on the host CPU (one thread); ours on jax's default device
+    dex = {"skipped": "--no-dex"} if args.no_dex else bench_dex(args.dex_frames)
     print()
     print(f"| direction    |  batch | frames/s     | ms/call   |")
     print(f"|--------------|-------:|-------------:|----------:|")
@@ -199,16 +196,17 @@ def main(argv=None) -> int:
         print(f"\ndex-retargeting: skipped - {dex['skipped']}")
     else:
         best = max(r["frames_per_s"] for r in rows if r.get("direction") == "mano->robot" and "frames_per_s" in r)
-        cores = os.cpu_count() or 1
+        on_cpu = jax.devices()[0].platform == "cpu"
+        cores = (os.cpu_count() or 1) if on_cpu else 1    # per CPU core only when ours also ran on the CPU
         dex["ours_best_batched_frames_per_s"] = best
-        dex["ratio_batched_per_core_vs_dex"] = best / cores / dex["dex_frames_per_s"]
+        dex["ratio_batched_vs_dex_per_core"] = best / cores / dex["dex_frames_per_s"]
         print(f"\ndex-retargeting {dex['version']} (1 thread, {dex['frames']} frames, warm start): "
               f"{dex['dex_frames_per_s']:,.0f} frames/s, fingertip error {dex['dex_fingertip_err_mm']:.2f} mm")
         print(f"ours, sequence (warm start, scan): {dex['ours_sequence_frames_per_s']:,.0f} frames/s, "
               f"fingertip error {dex['ours_sequence_fingertip_err_mm']:.2f} mm "
               f"(wrist->tip only objective: {dex['ours_sequence_wrist_tip_only_fingertip_err_mm']:.2f} mm)")
-        print(f"ours, batched best: {best:,.0f} frames/s = {dex['ratio_batched_per_core_vs_dex']:.1f}x dex "
-              f"per CPU core ({cores} cores)")
+        where = f"per CPU core ({cores} cores)" if on_cpu else f"on {_device()} vs dex on one CPU core"
+        print(f"ours, batched best: {best:,.0f} frames/s = {dex['ratio_batched_vs_dex_per_core']:.1f}x dex {where}")
     result = {"device": _device(), "jax": jax.__version__, "commit": _commit(),
               "date": time.strftime("%Y-%m-%d"), "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
               "config": dataclasses.asdict(R.load_config().retarget), "rows": rows, "accuracy": acc, "dex": dex,
