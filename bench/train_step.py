@@ -39,6 +39,7 @@ def parse(argv=None):
     p.add_argument("--peak-tflops", type=float, default=None, help="use this peak instead of measuring")
     p.add_argument("--timeout", type=int, default=900, help="seconds per configuration")
     p.add_argument("--profile", action="store_true", help="trace 3 extra steps and print a kernel breakdown")
+    p.add_argument("--one-matmul", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one configuration (JSON)
     return p.parse_args(argv)
 
@@ -254,6 +255,9 @@ def main(argv=None):
     if a.one is not None:
         print("RESULT " + json.dumps(run_one(json.loads(a.one))), flush=True)
         return 0
+    if a.one_matmul:
+        print("RESULT " + json.dumps(matmul_tflops()), flush=True)
+        return 0
     from wh0_jax import configs
 
     sets = dict(kv.split("=", 1) for kv in a.set)
@@ -263,7 +267,10 @@ def main(argv=None):
     attns = a.attn.split(",") if a.attn else [None]
     peak = a.peak_tflops
     if peak is None and not a.no_matmul:
-        peak = matmul_tflops()
+        # In a subprocess: a JAX client in this process would hold most of the card during the sweep.
+        out = subprocess.run([sys.executable, __file__, "--one-matmul"], capture_output=True, text=True)
+        lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
+        peak = json.loads(lines[-1][7:]) if lines else None
     rows = []
     for remat, attn, batch in itertools.product(remats, attns, batches):
         spec = dict(config=a.config, batch=batch, remat=remat, attn=attn, prompt_len=a.prompt_len,
