@@ -30,6 +30,7 @@ class DataConfig:
     split: str = "train"
     stats: str | None = None        # statistics JSON (ours or VITRA's); None: the dataset's own stats file
     read_threads: int = 2           # decode threads per loader process / worker
+    blank_instruction: bool = False  # ablation: every prompt is empty (the grounding test of the evaluation)
 
 
 @dataclasses.dataclass(frozen=True)

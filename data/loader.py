@@ -180,6 +180,7 @@ class BatchFn:
         self.prompt_len = int(cfg.data.prompt_len)
         self.chunk = int(cfg.policy.chunk)
         self.skip_bad = bool(cfg.data.skip_bad_records)
+        self.blank = bool(cfg.data.blank_instruction)
         self.tokenizer_dir = tokenizer_dir_for(cfg)
         if not os.path.isdir(self.tokenizer_dir):
             raise FileNotFoundError(f"{self.tokenizer_dir}: tokenizer directory not found")
@@ -278,7 +279,7 @@ class BatchFn:
             records.expand_into(header, arrays, st, sm, act, am)
             out["actions"][i], out["action_mask"][i] = act[:self.chunk], am[:self.chunk]
         out["fov"][i] = header["fov"]
-        out["tokens"][i], out["token_mask"][i] = self._tokens(header["instruction"])
+        out["tokens"][i], out["token_mask"][i] = self._tokens("" if self.blank else header["instruction"])
 
     def __call__(self, step: int):
         b, size = self.batch, self.image_size
