@@ -50,9 +50,27 @@ def intrinsics_from(meta: dict, arrays: dict, image_hw, where: str) -> np.ndarra
     raise KeyError(f"{where}: missing field 'intrinsics' (or 'fov')")
 
 
+def inspire_to_mano_pose(q, hand: str, where: str) -> np.ndarray:
+    """Inspire joint angles [T, 6] (or [T, 12]) -> MANO finger rotations [T, 15, 3] axis-angle (the solver's).
+
+    Frames are solved independently (the solver is batched); the wrist orientation it also returns is not used:
+    the wrist comes from `{hand}_rot` and meta `wrist_correction`.
+    """
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2 or q.shape[1] not in (6, 12):
+        raise ValueError(f"{where}: expected [T, 6] or [T, 12] Inspire joint angles, got shape {q.shape}")
+    if not np.isfinite(q).all():
+        raise ValueError(f"{where}: NaN or inf in joint angles (frame {int(np.argwhere(~np.isfinite(q))[0, 0])})")
+    from wh0_jax.retarget import inspire_to_mano
+
+    pose = np.asarray(inspire_to_mano(q.astype(np.float32), hand=hand), np.float64)
+    return pose[:, 3:].reshape(-1, NUM_JOINTS, 3)
+
+
 def hands_from_arrays(arrays: dict, meta: dict, where: str) -> tuple[dict, int]:
-    """Per-hand dicts from `{hand}_transl`, `{hand}_rot` (or `_global_orient`), `{hand}_pose` (or `_hand_pose`),
-    optional `{hand}_kept` / `_valid`, `{hand}_betas`; a hand with no keys is absent. Wrist rotations are
+    """Per-hand dicts from `{hand}_transl`, `{hand}_rot` (or `_global_orient`), `{hand}_pose` (or `_hand_pose`,
+    or teleop's Inspire joint angles `{hand}_inspire_q` [T, 6], retargeted to MANO), optional `{hand}_kept` /
+    `_valid`, `{hand}_betas`; a hand with no keys is absent. Wrist rotations are
     right-multiplied by meta `wrist_correction[hand]` (3x3, robot wrist -> MANO convention) when given."""
     hands, n = {}, None
     corr = meta.get("wrist_correction", {})
@@ -61,10 +79,14 @@ def hands_from_arrays(arrays: dict, meta: dict, where: str) -> tuple[dict, int]:
             continue
         transl = np.asarray(arrays[f"{h}_transl"], np.float64)
         t = transl.shape[0]
+        if f"{h}_pose" not in arrays and f"{h}_hand_pose" not in arrays and f"{h}_inspire_q" in arrays:
+            # Teleop: Inspire joint angles, retargeted to MANO finger rotations here.
+            arrays = {**arrays, f"{h}_pose": inspire_to_mano_pose(arrays[f"{h}_inspire_q"], h, f"{where}: {h}_inspire_q")}
         keys = []
         for ours, alias in ((f"{h}_rot", f"{h}_global_orient"), (f"{h}_pose", f"{h}_hand_pose")):
             if ours not in arrays and alias not in arrays:
-                raise KeyError(f"{where}: missing field {ours!r} (or {alias!r})")
+                raise KeyError(f"{where}: missing field {ours!r} (or {alias!r}"
+                               + (f" or {h + '_inspire_q'!r}" if ours.endswith("_pose") else "") + ")")
             keys.append(ours if ours in arrays else alias)
         rot_key, pose_key = keys
         rot = _rotations(arrays[rot_key], None, f"{where}: {rot_key}")

@@ -210,3 +210,30 @@ def test_cli_demo_stats_inspect(tmp_path):
     sheet = cv2.imread(str(tmp_path / "insp" / "contact_sheet.png"))
     assert sheet is not None and sheet.shape[0] >= 192
     assert cv2.imread(str(tmp_path / "insp" / "histograms.png")) is not None
+
+
+def test_convert_teleop_retargets_inspire_joint_angles(tmp_path):
+    from wh0_jax.data.readers import read_folder_episode
+    from wh0_jax.retarget import inspire_to_mano, limits
+
+    root = str(tmp_path / "teleop")
+    _, folder = _write_folder(root, 0, source="teleop")
+    z = dict(np.load(os.path.join(folder, "annotations.npz")))
+    del z["right_pose"]
+    t = z["right_transl"].shape[0]
+    lo, hi = (np.asarray(x, np.float64) for x in limits())
+    q = lo + (hi - lo) * np.linspace(0.1, 0.9, t)[:, None]
+    z["right_inspire_q"] = q
+    np.savez(os.path.join(folder, "annotations.npz"), **z)
+    ep = read_folder_episode(folder, source="teleop")[0]
+    want = np.asarray(inspire_to_mano(q.astype(np.float32), hand="right"))[:, 3:].reshape(t, 15, 3)
+    from wh0_jax.data.geometry import axis_angle_from_matrix
+
+    got = axis_angle_from_matrix(ep["right_pose"])  # episodes hold rotation matrices [T, 15, 3, 3]
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    # Fingers closing over the episode: the retargeted MANO pose changes frame to frame.
+    assert np.abs(got[-1] - got[0]).max() > 0.3
+    z["right_inspire_q"] = q[:, :4]
+    np.savez(os.path.join(folder, "annotations.npz"), **z)
+    with pytest.raises(ValueError, match="right_inspire_q.*shape"):
+        read_folder_episode(folder, source="teleop")
