@@ -3,7 +3,8 @@
 The conversion is a table of renames and reshapes: each transformers tensor name maps to one path in our
 pytree and a function that reshapes it (`Linear` weights are [out, in]; our kernels are [in, ...heads...]).
 Both key layouts are read: transformers 4.x (`language_model.model.*`, `vision_tower.*`) and 5.x
-(`model.language_model.*`, `model.vision_tower.*`).
+(`model.language_model.*`, `model.vision_tower.*`). The table and its inverses are public (`backbone_rules`,
+`rule_name`, `rule_inverse`, `hf4_name`) for checkpoints that nest a transformers PaliGemma (VITRA: `backbone.*`).
 
 Tensors are read straight from the safetensors files with `numpy.memmap` (the format is an 8-byte header length,
 a JSON header and raw little-endian data): `safetensors.numpy` cannot represent bfloat16, which is what the
@@ -157,6 +158,7 @@ class _Rule:
     path: tuple[str, ...]            # our pytree path
     fn: Callable[[np.ndarray, PaliGemmaConfig], np.ndarray]
     shape: Callable[[PaliGemmaConfig], tuple[int, ...]]  # expected HF shape
+    inv: Callable[[np.ndarray, PaliGemmaConfig], np.ndarray] | None = None  # ours -> HF (None: fn is its own inverse)
 
 
 def _T(x, c):
@@ -172,12 +174,17 @@ def _rules() -> list[_Rule]:
     heads_in = lambda n: (lambda x, c: x.T.reshape(x.shape[1], n(c), -1))  # [out=n*h, in] -> [in, n, h]
     heads_bias = lambda n: (lambda x, c: x.reshape(n(c), -1))
     heads_out = lambda n: (lambda x, c: x.T.reshape(n(c), -1, x.shape[0]))  # [out, in=n*h] -> [n, h, out]
+    # The inverses, for writing our params back in transformers' layout.
+    heads_in_inv = lambda x, c: x.reshape(x.shape[0], -1).T
+    heads_bias_inv = lambda x, c: x.reshape(-1)
+    heads_out_inv = lambda x, c: x.reshape(-1, x.shape[-1]).T
     vh = lambda c: c.vision_heads
     th, tkv = (lambda c: c.heads), (lambda c: c.kv_heads)
     ident = lambda x, c: x
     r = [
         _Rule(r"vision\.embeddings\.patch_embedding\.weight", ("img", "patch", "kernel"),
-              lambda x, c: x.transpose(2, 3, 1, 0), lambda c: (c.vision_width, 3, c.patch_size, c.patch_size)),
+              lambda x, c: x.transpose(2, 3, 1, 0), lambda c: (c.vision_width, 3, c.patch_size, c.patch_size),
+              lambda x, c: x.transpose(3, 2, 0, 1)),
         _Rule(r"vision\.embeddings\.patch_embedding\.bias", ("img", "patch", "bias"), ident, vec(vd)),
         _Rule(r"vision\.embeddings\.position_embedding\.weight", ("img", "pos"), ident,
               lambda c: (c.num_patches, c.vision_width)),
@@ -194,10 +201,12 @@ def _rules() -> list[_Rule]:
               _Rule(V + hf + r"\.bias", ("img", "blocks", ours, "bias"), ident, vec(vd))]
     for hf, ours in (("q_proj", "q"), ("k_proj", "k"), ("v_proj", "v")):
         r += [_Rule(V + r"self_attn\." + hf + r"\.weight", ("img", "blocks", ours, "kernel"), heads_in(vh),
-                    lin(vd, vd)),
-              _Rule(V + r"self_attn\." + hf + r"\.bias", ("img", "blocks", ours, "bias"), heads_bias(vh), vec(vd))]
+                    lin(vd, vd), heads_in_inv),
+              _Rule(V + r"self_attn\." + hf + r"\.bias", ("img", "blocks", ours, "bias"), heads_bias(vh), vec(vd),
+                    heads_bias_inv)]
     r += [
-        _Rule(V + r"self_attn\.out_proj\.weight", ("img", "blocks", "o", "kernel"), heads_out(vh), lin(vd, vd)),
+        _Rule(V + r"self_attn\.out_proj\.weight", ("img", "blocks", "o", "kernel"), heads_out(vh), lin(vd, vd),
+              heads_out_inv),
         _Rule(V + r"self_attn\.out_proj\.bias", ("img", "blocks", "o", "bias"), ident, vec(vd)),
         _Rule(V + r"mlp\.fc1\.weight", ("img", "blocks", "fc1", "kernel"), _T, lin(lambda c: c.vision_mlp, vd)),
         _Rule(V + r"mlp\.fc1\.bias", ("img", "blocks", "fc1", "bias"), ident, vec(lambda c: c.vision_mlp)),
@@ -207,10 +216,14 @@ def _rules() -> list[_Rule]:
     w = lambda c: c.width
     qd, kvd = (lambda c: c.heads * c.head_dim), (lambda c: c.kv_heads * c.head_dim)
     r += [
-        _Rule(L + r"self_attn\.q_proj\.weight", ("llm", "layers", "q", "kernel"), heads_in(th), lin(qd, w)),
-        _Rule(L + r"self_attn\.k_proj\.weight", ("llm", "layers", "k", "kernel"), heads_in(tkv), lin(kvd, w)),
-        _Rule(L + r"self_attn\.v_proj\.weight", ("llm", "layers", "v", "kernel"), heads_in(tkv), lin(kvd, w)),
-        _Rule(L + r"self_attn\.o_proj\.weight", ("llm", "layers", "o", "kernel"), heads_out(th), lin(w, qd)),
+        _Rule(L + r"self_attn\.q_proj\.weight", ("llm", "layers", "q", "kernel"), heads_in(th), lin(qd, w),
+              heads_in_inv),
+        _Rule(L + r"self_attn\.k_proj\.weight", ("llm", "layers", "k", "kernel"), heads_in(tkv), lin(kvd, w),
+              heads_in_inv),
+        _Rule(L + r"self_attn\.v_proj\.weight", ("llm", "layers", "v", "kernel"), heads_in(tkv), lin(kvd, w),
+              heads_in_inv),
+        _Rule(L + r"self_attn\.o_proj\.weight", ("llm", "layers", "o", "kernel"), heads_out(th), lin(w, qd),
+              heads_out_inv),
         _Rule(L + r"mlp\.gate_proj\.weight", ("llm", "layers", "gate", "kernel"), _T, lin(lambda c: c.mlp, w)),
         _Rule(L + r"mlp\.up_proj\.weight", ("llm", "layers", "up", "kernel"), _T, lin(lambda c: c.mlp, w)),
         _Rule(L + r"mlp\.down_proj\.weight", ("llm", "layers", "down", "kernel"), _T, lin(w, lambda c: c.mlp)),
@@ -235,6 +248,44 @@ def _canonical(name: str) -> str | None:
         if name.startswith(hf):
             return ours + name[len(hf):]
     return None
+
+
+# Public pieces of the table, for converters of checkpoints that embed a transformers PaliGemma (VITRA).
+IGNORED = _IGNORED
+canonical_name = _canonical
+_HF4_PREFIXES = (("vision.", "vision_tower.vision_model."), ("projector.", "multi_modal_projector."),
+                 ("text.", "language_model.model."))
+
+
+def backbone_rules() -> list[_Rule]:
+    """The rename rules (regex over canonical names, our path, HF -> ours, expected HF shape, ours -> HF)."""
+    return _rules()
+
+
+def rule_depth(rule: _Rule, cfg: PaliGemmaConfig) -> int | None:
+    """How many layers a per-layer rule stacks (vision or text depth); None for a rule without a layer index."""
+    if "(\\d+)" not in rule.pattern:
+        return None
+    return cfg.vision_depth if rule.path[0] == "img" else cfg.depth
+
+
+def rule_name(rule: _Rule, layer: int | None = None) -> str:
+    """The canonical tensor name a rule matches (for `layer` when the rule is per layer)."""
+    name = rule.pattern if layer is None else rule.pattern.replace("(\\d+)", str(layer))
+    return name.replace("\\.", ".")
+
+
+def rule_inverse(rule: _Rule, x: np.ndarray, cfg: PaliGemmaConfig) -> np.ndarray:
+    """Our array -> the HF tensor of `rule` (one layer's slice for a per-layer rule)."""
+    return (rule.inv or rule.fn)(x, cfg)
+
+
+def hf4_name(canonical: str) -> str:
+    """Canonical name -> the transformers 4.x state-dict name (`vision.` -> `vision_tower.vision_model.` ...)."""
+    for ours, hf in _HF4_PREFIXES:
+        if canonical.startswith(ours):
+            return hf + canonical[len(ours):]
+    raise ValueError(f"{canonical!r}: not a canonical PaliGemma tensor name")
 
 
 def load_paligemma(path: str, dtype: str | None = "float32", **config_overrides) -> tuple[PaliGemmaConfig, dict]:
@@ -276,7 +327,7 @@ def load_paligemma(path: str, dtype: str | None = "float32", **config_overrides)
         raise CheckpointError(f"{path}: {len(unknown)} unknown tensor(s) in the checkpoint: {sorted(unknown)[:20]}")
     missing = []
     for _, rule in rules:
-        depth = (cfg.vision_depth if rule.path[0] == "img" else cfg.depth) if "(\\d+)" in rule.pattern else None
+        depth = rule_depth(rule, cfg)
         if depth is None:
             if rule.path not in flat:
                 missing.append(".".join(rule.path))
