@@ -137,3 +137,27 @@ def test_fsdp_on_8_devices_matches_one_device():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
     r = subprocess.run([sys.executable, "-c", FSDP_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
+
+
+def test_loss_falls_on_demo_data(tmp_path):
+    """The real loader on (a small) demo dataset: a tiny policy's loss falls clearly within its run."""
+    from wh0_jax.data import build_demo
+
+    data = build_demo(str(tmp_path / "demo"), image_size=28,
+                      counts={"train": {"wmh": 16, "teleop": 8}, "eval": {"wmh": 4}})
+    cfg = configs.override(configs.get("tiny"), {
+        "data.data_dir": data, "data.batch_size": 16, "data.prompt_len": 12, "train.steps": 60,
+        "train.log_every": 10, "train.ckpt_every": 60, "optim.lr": 2e-3, "optim.warmup_steps": 5,
+        "policy.repeats": 4})
+    out = str(tmp_path / "run")
+    train(cfg, out, quiet=True)
+    losses = [json.loads(l)["loss"] for l in open(os.path.join(out, "metrics.jsonl"))]
+    assert losses[-1] < 0.6 * losses[0], losses
+    assert os.path.exists(os.path.join(out, "stats.json"))
+    from wh0_jax.train.plot import plot_run
+
+    png = plot_run(out)
+    import cv2
+
+    img = cv2.imread(png)
+    assert img is not None and img.shape == (500, 900, 3) and (img < 250).any(axis=2).mean() > 0.01
