@@ -9,6 +9,7 @@ Params: {"backbone": {img, proj, llm} (PaliGemma), "fov": FoV MLP 2 -> width -> 
 
 Batch (a dict of arrays; `obs` is the same without "actions"):
     image        uint8   [b, H, W, 3]    RGB, H = W = cfg.backbone.image_size; mapped to [-1, 1] inside
+                                         (a float image is taken as already in [-1, 1], as SigLIP normalises)
     tokens       int32   [b, l]          prompt ids, right padded
     token_mask   bool    [b, l]          True on real prompt tokens
     fov          float32 [b, 2]          horizontal / vertical field of view, radians
@@ -21,6 +22,10 @@ Batch (a dict of arrays; `obs` is the same without "actions"):
 The backbone prefix is [image | prompt | FoV token | cognition token]; the cognition feature is the final-norm
 hidden state of the last position. The backbone runs once per example; the DiT sees each example `cfg.repeats`
 times with independent noise and timesteps (repeated diffusion).
+
+For checks against VITRA: `load(dir)` reads what `wh0 convert vitra` wrote, `obs_from_vitra(...)` turns VITRA's
+model inputs into `obs`, `cognition` is the feature the DiT is conditioned on, and `sample(..., noise=x_T)` starts
+DDIM from a given noise.
 """
 from __future__ import annotations
 
@@ -37,7 +42,7 @@ from wh0_jax.paligemma import init_params as _init_backbone
 from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
-           "encode", "head_eps", "trainable_mask", "BATCH_KEYS", "OBS_KEYS"]
+           "encode", "cognition", "head_eps", "trainable_mask", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -133,13 +138,20 @@ def encode(params: dict, cfg: PolicyConfig, obs: dict) -> Float[Array, "b width"
     bb = dict(params["backbone"])
     if cfg.freeze_vision:
         bb["img"] = jax.lax.stop_gradient(bb["img"])
-    pixels = obs["image"].astype(jnp.float32) / 127.5 - 1.0
+    image = obs["image"]
+    pixels = image.astype(jnp.float32) if jnp.issubdtype(image.dtype, jnp.floating) else (
+        image.astype(jnp.float32) / 127.5 - 1.0)
     b = pixels.shape[0]
     fov = _fov(cfg).apply({"params": params["fov"]}, obs["fov"].astype(jnp.float32))
     cog = jnp.broadcast_to(params["cog"].astype(fov.dtype)[None], (b, 1, params["cog"].shape[-1]))
     extra = jnp.concatenate([fov[:, None, :], cog], axis=1)
     hidden = _backbone(cfg).apply({"params": bb}, pixels, obs["tokens"], obs["token_mask"], extra=extra)
     return hidden[:, -1].astype(jnp.float32)
+
+
+def cognition(params: dict, cfg: PolicyConfig, obs: dict) -> Float[Array, "b width"]:
+    """The feature the DiT is conditioned on (final-norm hidden state of the cognition token) -> [b, width]."""
+    return encode(params, cfg, obs)
 
 
 def head_eps(params: dict, cfg: PolicyConfig, x_t, t, cog, state, state_mask, action_mask, uncond):
@@ -219,12 +231,12 @@ def loss(params: dict, cfg: PolicyConfig, batch: dict, rng: jax.Array) -> tuple[
 
 
 def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
-           cfg_scale: float | None = None) -> Float[Array, "b 16 192"]:
+           cfg_scale: float | None = None, noise: Float[Array, "b 16 192"] | None = None) -> Float[Array, "b 16 192"]:
     """DDIM (cfg.diffusion.sample_steps, eta 0) with classifier-free guidance -> actions [b, 16, 192].
 
     One code path for every guidance scale (default cfg.diffusion.cfg_scale): cond and uncond share one
     doubled DiT batch and the same noise. obs["action_mask"] (right hand when absent) is re-applied every step
-    and to the output.
+    and to the output. noise: the initial x_T [b, 16, 192] (drawn from rng when None).
     """
     if "action_mask" not in obs:  # the paper's default: the right hand
         b = obs["image"].shape[0]
@@ -245,7 +257,10 @@ def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
     def eps_fn(x, t):
         return diffusion.guided_eps(eps_fn2, x, t, scale)
 
-    x_T = jax.random.normal(rng, (b, cfg.chunk, cfg.action_dim), jnp.float32)
+    want = (b, cfg.chunk, cfg.action_dim)
+    if noise is not None and tuple(noise.shape) != want:
+        raise ValueError(f"sample: noise must have shape {want}, got {tuple(noise.shape)}")
+    x_T = jax.random.normal(rng, want, jnp.float32) if noise is None else jnp.asarray(noise, jnp.float32)
     return diffusion.ddim_sample(eps_fn, x_T, cfg.diffusion, mask=amask)
 
 
@@ -274,3 +289,39 @@ def _example_batch(cfg: PolicyConfig, batch_size: int, rng: jax.Array, prompt_le
     return {"image": image, "tokens": tokens.astype(jnp.int32), "token_mask": token_mask, "fov": fov,
             "state": state, "state_mask": state_mask.astype(jnp.float32), "actions": actions,
             "action_mask": action_mask.astype(jnp.float32), "source": source}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Imported models
+# --------------------------------------------------------------------------------------------------------------
+
+def load(path: str) -> tuple[PolicyConfig, dict]:
+    """(policy config, params) of a params export: a run directory or what `wh0 convert vitra` wrote."""
+    from wh0_jax.train import checkpoint  # the export format lives with the trainer
+
+    cfg, params, _, _ = checkpoint.load_params(path)
+    return cfg.policy, params
+
+
+def obs_from_vitra(pixel_values, input_ids, attention_mask, fov, current_state, current_state_mask, action_mask,
+                   *, image_token_id: int = 257152) -> dict:
+    """VITRA's model inputs (numpy) -> our `obs`.
+
+    pixel_values [b, 3, H, W] float (SigLIP-normalised, [-1, 1]); input_ids / attention_mask [b, n] with the image
+    placeholders (`image_token_id`, PaliGemma's <image>) leading every row and right padding; fov [b, 2];
+    current_state / current_state_mask [b, 212]; action_mask [b, 16, 192] (bool or float).
+    """
+    ids = np.asarray(input_ids)
+    am = np.asarray(attention_mask).astype(bool)
+    is_img = ids == image_token_id
+    p = int(is_img[0].sum())
+    if p == 0 or not (is_img[:, :p].all() and not is_img[:, p:].any()):
+        raise ValueError(f"obs_from_vitra: every row of input_ids must start with the same number of image tokens "
+                         f"({image_token_id}) and have none after them; counts per row {is_img.sum(1).tolist()}")
+    if not am[:, :p].all():
+        raise ValueError("obs_from_vitra: attention_mask is False on image placeholder tokens")
+    return {"image": np.asarray(pixel_values, np.float32).transpose(0, 2, 3, 1),
+            "tokens": ids[:, p:].astype(np.int32), "token_mask": am[:, p:],
+            "fov": np.asarray(fov, np.float32), "state": np.asarray(current_state, np.float32),
+            "state_mask": np.asarray(current_state_mask, np.float32),
+            "action_mask": np.asarray(action_mask, np.float32)}
