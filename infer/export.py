@@ -1,0 +1,218 @@
+"""Export a policy to one `.wh0` artifact: `policy.sample` through jax.export, params beside it (artifact.py).
+
+    export_run(run_dir, "policy.wh0")                     # a trained run's params export (latest step)
+    export_random("paligemma2_3b_224", "policy.wh0")      # random init, for benchmarks
+
+The exported function is `sample(params, obs, key)` of wh0_jax.policy with the config's DDIM steps and CFG scale
+(one compiled loop, cond and uncond in one DiT batch per step), a symbolic batch `b`, and one guard: a non-finite
+action value (a numerical overflow; never seen for in-range inputs) is returned as 0 and counted per row, so the
+function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import export
+
+import wh0_jax
+from wh0_jax import configs, policy, types
+from wh0_jax.infer import artifact as art
+from wh0_jax.infer.runtime import OBS_ORDER, FastTokenizer
+from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
+
+PROBE_TEXTS = ("pick up the red cup", "Put the apple in the bowl.", "Left hand: None. Right hand: grasp the mug.",
+               "open the drawer", "", "PLACE   the  sponge, then wipe!")
+DEFAULT_PRIOR = {"enabled": True, "grasp_flexion": 0.7, "hold_calls": 2}
+_CAST_LEAVES = ("kernel", "embedding")
+
+
+class ExportError(RuntimeError):
+    """An export that cannot be made (no tokenizer, tokenizer mismatch, bad params); names the path or key."""
+
+
+def sample_function(cfg: configs.Config, treedef):
+    """(param leaves, obs, key data uint32 [2]) -> (normalised actions [b, 16, 192], non-finite count [b] int32)."""
+    pcfg = cfg.policy
+
+    def fn(leaves, obs, key):
+        params = jax.tree.unflatten(treedef, leaves)
+        a = policy.sample(params, pcfg, obs, jax.random.wrap_key_data(key, impl="threefry2x32"))
+        ok = jnp.isfinite(a)
+        return jnp.where(ok, a, 0.0), jnp.sum(~ok, axis=(1, 2)).astype(jnp.int32)
+
+    return fn
+
+
+def obs_spec(cfg: configs.Config, batch="b") -> dict:
+    """ShapeDtypeStructs of the exported obs (batch symbolic when `batch` is a str)."""
+    (b,) = export.symbolic_shape(batch) if isinstance(batch, str) else (batch,)
+    p, s, l = cfg.policy, cfg.policy.backbone.image_size, cfg.data.prompt_len
+    shapes = {"image": ((b, s, s, 3), jnp.uint8), "tokens": ((b, l), jnp.int32), "token_mask": ((b, l), jnp.bool_),
+              "fov": ((b, types.FOV_DIM), jnp.float32), "state": ((b, p.state_dim), jnp.float32),
+              "state_mask": ((b, p.state_dim), jnp.float32),
+              "action_mask": ((b, p.chunk, p.action_dim), jnp.float32)}
+    return {k: jax.ShapeDtypeStruct(*shapes[k]) for k in OBS_ORDER}
+
+
+def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
+    """Kernels and embeddings in their module's compute dtype (what every matmul casts them to anyway)."""
+    def cast(path, x):
+        name = getattr(path[-1], "key", None)
+        if name not in _CAST_LEAVES:
+            return x
+        top = getattr(path[0], "key", None)
+        dt = cfg.policy.dit.dtype if top == "head" else cfg.policy.backbone.dtype
+        return x.astype(jnp.dtype(dt))
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
+def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda")):
+    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms`."""
+    leaves, treedef = jax.tree.flatten(params)
+    fn = jax.jit(sample_function(cfg, treedef))
+    spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
+    return exp, leaves
+
+
+def _tokenizer_members(tok_dir: str | None, cfg: configs.Config, probes) -> tuple[dict, dict]:
+    """Tokenizer files + the runtime tokenizer JSON, checked to tokenise the probes as training did."""
+    made = None
+    if tok_dir is None:
+        made = tempfile.mkdtemp(prefix="wh0_tok_")
+        words = sorted({w for t in PROBE_TEXTS for w in t.lower().split()})
+        tok_dir = build_word_tokenizer(words, made)
+    auto = load_tokenizer(tok_dir)
+    backend = getattr(auto, "backend_tokenizer", None) or getattr(auto, "_tokenizer", None)
+    if backend is None:
+        raise ExportError(f"{tok_dir}: the tokenizer has no fast (tokenizers) backend; export needs one")
+    runtime_json = backend.to_str()
+    pad = auto.pad_token_id or 0
+    fast = FastTokenizer(runtime_json, pad)
+    texts = list(dict.fromkeys(list(PROBE_TEXTS) + list(probes)))
+    want = tokenize(auto, texts, cfg.data.prompt_len)
+    got = tokenize(fast, texts, cfg.data.prompt_len)
+    for i, t in enumerate(texts):
+        if not (np.array_equal(want[0][i], got[0][i]) and np.array_equal(want[1][i], got[1][i])):
+            raise ExportError(f"{tok_dir}: the exported tokenizer tokenises {t!r} as {got[0][i].tolist()}, "
+                              f"training's as {want[0][i].tolist()}")
+    vocab = int(np.max(want[0])) if want[0].size else 0
+    if vocab >= cfg.policy.backbone.vocab_size:
+        raise ExportError(f"{tok_dir}: token id {vocab} >= the model's vocab_size {cfg.policy.backbone.vocab_size}")
+    members = {}
+    for name in sorted(os.listdir(tok_dir)):
+        p = os.path.join(tok_dir, name)
+        if os.path.isfile(p):
+            with open(p, "rb") as f:
+                members[art.TOKENIZER + name] = f.read()
+    members[art.TOKENIZER + "runtime.json"] = runtime_json.encode()
+    info = {"runtime": "runtime.json", "pad_id": int(pad), "verified_texts": len(texts),
+            "source": "built-in word tokenizer (no tokenizer given)" if made else os.path.basename(
+                os.path.normpath(tok_dir))}
+    if made:
+        for name in os.listdir(made):
+            os.remove(os.path.join(made, name))
+        os.rmdir(made)
+    return members, info
+
+
+def _aval_json(a) -> dict:
+    return {"shape": [d if isinstance(d, int) else str(d) for d in a.shape], "dtype": str(a.dtype)}
+
+
+def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
+                  tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
+                  origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None) -> dict:
+    """Writes `out` (.wh0) for params of cfg; returns its manifest.
+
+    stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
+    "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results).
+    """
+    from wh0_jax.data.stats import identity_stats, stats_to_json
+
+    if params_dtype == "compute":
+        params = cast_for_inference(params, cfg)
+    elif params_dtype != "stored":
+        raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
+    exp, leaves = build(cfg, params, platforms)
+    tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
+    stats_json = stats_to_json(stats if stats is not None else identity_stats(),
+                               {"source": "run" if stats is not None else "identity"})
+    p = cfg.policy
+    n_params = len(leaves)
+    manifest = {
+        "format": art.FORMAT, "format_version": art.FORMAT_VERSION,
+        "versions": {"wh0_jax": wh0_jax.__version__, "jax": jax.__version__,
+                     "calling_convention": exp.calling_convention_version},
+        "config": cfg.name, "origin": origin, "step": step, "platforms": list(exp.platforms),
+        "image_size": p.backbone.image_size, "prompt_len": cfg.data.prompt_len, "chunk": p.chunk,
+        "action_dim": p.action_dim, "state_dim": p.state_dim,
+        "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
+        "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
+        "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
+        "inputs": {"params": f"{n_params} leaves (params index)",
+                   **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order
+                   "key": _aval_json(exp.in_avals[-1])},
+        "outputs": {"actions": _aval_json(exp.out_avals[0]), "nonfinite": _aval_json(exp.out_avals[1])},
+        "call": {"policy(image uint8 [h, w, 3], instruction, fov [2], state [51], hand)": "float32 [16, 102]",
+                 "units": "physical (un-normalised with stats.json)"},
+        "stats": stats_json["source"], "tokenizer": tok_info, "prior": dict(prior or DEFAULT_PRIOR),
+    }
+    members = {art.FUNCTION: bytes(exp.serialize()), art.STATS: json.dumps(stats_json, indent=1).encode(),
+               art.CONFIG: cfg.to_json().encode(), **tok_members}
+    host = [np.asarray(jax.device_get(x)) for x in leaves]
+    art.write(out, members, host, manifest)
+    return art.Reader(out).manifest
+
+
+def _probes_of(cfg: configs.Config) -> list[str]:
+    """Instructions of the run's dataset (instructions.json), when it is at hand, to verify the tokenizer on."""
+    d = cfg.data.data_dir
+    path = os.path.join(d, "instructions.json") if d else None
+    if not path or not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        texts = [t for split in json.load(f).values() for t in split]
+    return texts[:2000]
+
+
+def _tokenizer_dir_of(cfg: configs.Config) -> str | None:
+    if cfg.data.tokenizer:
+        return cfg.data.tokenizer
+    if cfg.data.data_dir and os.path.isdir(os.path.join(cfg.data.data_dir, "tokenizer")):
+        from wh0_jax.data import tokenizer_dir_for
+
+        return tokenizer_dir_for(cfg)
+    return None
+
+
+def export_run(run_dir: str, out: str, step: int | None = None, *, tokenizer_dir: str | None = None, **kw) -> dict:
+    """Exports a run directory's params (latest step when None) with its stats and tokenizer; returns the manifest."""
+    from wh0_jax.data.stats import read_stats
+    from wh0_jax.train.checkpoint import load_params
+
+    cfg, params, stats_json, step = load_params(run_dir, step)
+    stats = read_stats(os.path.join(run_dir, "stats.json")) if stats_json is not None else None
+    tok = tokenizer_dir or _tokenizer_dir_of(cfg)
+    if tok is None:
+        raise ExportError(f"{run_dir}/config.json: neither data.tokenizer nor data.data_dir/tokenizer is at hand; "
+                          f"pass --tokenizer DIR (the tokenizer the run trained with)")
+    return export_policy(cfg, params, out, stats=stats, tokenizer_dir=tok, step=step, origin="run",
+                         probe_texts=_probes_of(cfg), **kw)
+
+
+def export_random(config: str | configs.Config, out: str, seed: int = 0, *, tokenizer_dir: str | None = None,
+                  stats_path: str | None = None, **kw) -> dict:
+    """Exports randomly initialised params of a named config (benchmarks); returns the manifest."""
+    from wh0_jax.data.stats import read_stats
+
+    cfg = configs.get(config) if isinstance(config, str) else config
+    params = policy.init(cfg.policy, jax.random.key(seed))
+    stats = read_stats(stats_path) if stats_path else None
+    return export_policy(cfg, params, out, stats=stats, tokenizer_dir=tokenizer_dir, origin=f"random-init:{seed}",
+                         **kw)

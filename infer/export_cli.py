@@ -1,0 +1,52 @@
+"""`wh0 export --run RUN_DIR [--step N] --out policy.wh0` (or `--random-init --config NAME` for benchmarks)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="wh0 export", description="export a policy to one .wh0 artifact")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", help="run directory (config.json, stats.json, params/<step>/)")
+    src.add_argument("--random-init", action="store_true", help="random params of --config (benchmarks)")
+    p.add_argument("--config", help="config name for --random-init (`wh0 config` lists them)")
+    p.add_argument("--step", type=int, help="params step of the run (default: latest)")
+    p.add_argument("--out", required=True, help="artifact path, e.g. policy.wh0")
+    p.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax platforms (default cpu,cuda)")
+    p.add_argument("--tokenizer", help="tokenizer directory (default: the run's dataset tokenizer)")
+    p.add_argument("--stats", help="--random-init: a statistics JSON (default identity)")
+    p.add_argument("--params-dtype", default="stored", choices=["stored", "compute"],
+                   help="compute: kernels / embeddings in the compute dtype (bf16 models: half the size)")
+    p.add_argument("--seed", type=int, default=0, help="--random-init seed")
+    p.add_argument("--no-prior", action="store_true", help="grasp prior off by default in the artifact")
+    a = p.parse_args(argv)
+
+    from wh0_jax.infer import export as ex
+    from wh0_jax.train.checkpoint import RunError
+
+    plats = tuple(x.strip() for x in a.platforms.split(",") if x.strip())
+    prior = dict(ex.DEFAULT_PRIOR, enabled=not a.no_prior)
+    kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior)
+    t0 = time.perf_counter()
+    try:
+        if a.run:
+            if not os.path.isdir(a.run):
+                print(f"wh0 export: {a.run}: no such run directory", file=sys.stderr)
+                return 2
+            m = ex.export_run(a.run, a.out, a.step, **kw)
+        else:
+            if not a.config:
+                print("wh0 export: --random-init needs --config NAME", file=sys.stderr)
+                return 2
+            m = ex.export_random(a.config, a.out, a.seed, stats_path=a.stats, **kw)
+    except (ex.ExportError, RunError, FileNotFoundError, KeyError, ValueError) as e:
+        print(f"wh0 export: {e}", file=sys.stderr)
+        return 1
+    size = os.path.getsize(a.out) / 2 ** 20
+    print(f"wrote {a.out} ({size:.1f} MiB) in {time.perf_counter() - t0:.1f} s: config {m['config']}, step "
+          f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}), platforms {m['platforms']}, "
+          f"sha256 {m['hash'][:16]}")
+    return 0

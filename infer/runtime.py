@@ -1,0 +1,477 @@
+"""Loading and calling an exported policy: jax + numpy (+ the `tokenizers` library); no flax, optax, orbax, grain.
+
+    policy = load("policy.wh0")
+    actions = policy(image, "pick up the cup", fov, state, hand="right")   # [16, 102] physical units
+
+Preprocessing is the training pipeline's, step for step: the image is the centre square of its short side resized
+to the training size (area filter when shrinking, bilinear when growing, as `data.convert.preprocess_frame`), the
+FoV is that of the crop (`data.episode.fov_of`), the prompt is tokenised with the training tokenizer to the
+training length, the state is normalised with the run's stats as the loader does, and the sampled chunk is
+un-normalised (`data.episode.denormalize_actions`). Then the grasp prior (prior.py) runs, if enabled.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wh0_jax import types
+from wh0_jax.infer import artifact as art
+from wh0_jax.infer.prior import GraspPrior
+from wh0_jax.tokenizer import tokenize
+
+log = logging.getLogger(__name__)
+NORM_EPS = 1e-7           # VITRA's GaussianNormalizer epsilon (data.episode.NORM_EPS)
+OBS_ORDER = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask")
+
+
+class InputError(ValueError):
+    """A policy input of the wrong type, shape, dtype or value; the message names the argument."""
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Preprocessing (NumPy)
+# --------------------------------------------------------------------------------------------------------------
+
+def crop_box(hw) -> tuple[int, int, int]:
+    """(y0, x0, side) of the centre square crop of an image of height, width hw (data.episode's crop)."""
+    h, w = int(hw[0]), int(hw[1])
+    side = min(h, w)
+    return (h - side) // 2, (w - side) // 2, side
+
+
+def _resize_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """[n_out, n_in] weights of OpenCV's INTER_AREA (shrinking) or INTER_LINEAR (growing / same size)."""
+    w = np.zeros((n_out, n_in), np.float64)
+    s = n_in / n_out
+    if n_in > n_out:
+        for i in range(n_out):
+            a, b = i * s, (i + 1) * s
+            for j in range(int(np.floor(a)), min(int(np.ceil(b)), n_in)):
+                w[i, j] = (min(b, j + 1) - max(a, j)) / s
+    else:
+        for i in range(n_out):
+            x = max((i + 0.5) * s - 0.5, 0.0)
+            j = min(int(np.floor(x)), n_in - 1)
+            f = x - j
+            w[i, j] += 1.0 - f
+            w[i, min(j + 1, n_in - 1)] += f
+    return w
+
+
+def resize_square(img: np.ndarray, size: int, use_cv2: bool = True) -> np.ndarray:
+    """Square uint8 image [s, s, c] -> [size, size, c] with the training resize (OpenCV when installed)."""
+    side = img.shape[0]
+    if use_cv2:
+        try:
+            import cv2
+        except ImportError:
+            cv2 = None
+        if cv2 is not None:
+            interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+            return cv2.resize(img, (size, size), interpolation=interp)
+    m = _resize_cached(side, size)
+    out = np.einsum("ij,jkc,lk->ilc", m, img.astype(np.float64), m, optimize=True)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=16)
+def _resize_cached(n_in: int, n_out: int) -> np.ndarray:
+    return _resize_matrix(n_in, n_out)
+
+
+def crop_fov(fov, hw) -> np.ndarray:
+    """FoV [2] (rad) of a full h x w image (principal point at the centre) -> FoV [2] of its centre square crop."""
+    h, w = int(hw[0]), int(hw[1])
+    y0, x0, _ = crop_box(hw)
+    fov = np.asarray(fov, np.float64)
+    cx, cy = w / 2.0, h / 2.0
+    fx, fy = cx / np.tan(fov[0] / 2), cy / np.tan(fov[1] / 2)
+    return np.array([2 * np.arctan((cx - x0) / fx), 2 * np.arctan((cy - y0) / fy)], np.float32)
+
+
+def intrinsics_fov(k, hw) -> np.ndarray:
+    """Pinhole intrinsics [3, 3] of an h x w image -> FoV [2] of its centre square crop (VITRA's formula)."""
+    y0, x0, _ = crop_box(hw)
+    k = np.asarray(k, np.float64)
+    return np.array([2 * np.arctan((k[0, 2] - x0) / k[0, 0]), 2 * np.arctan((k[1, 2] - y0) / k[1, 1])], np.float32)
+
+
+def hands_of(hand) -> tuple[str, ...]:
+    if hand == "both":
+        return types.HANDS
+    if hand in types.HANDS:
+        return (hand,)
+    raise InputError(f"hand: unknown hand {hand!r}; expected 'left', 'right' or 'both'")
+
+
+def _finite(name: str, x: np.ndarray) -> None:
+    if not np.all(np.isfinite(x)):
+        bad = np.argwhere(~np.isfinite(x))[0].tolist()
+        raise InputError(f"{name}: NaN or inf (first at index {bad}); inputs must be finite")
+
+
+def place_state(state, hands: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Physical state of the given hands -> (state [212], state_mask [212]) float32.
+
+    state: None (unknown: masked), [51] (the one hand), [102] (left 0:51, right 51:102) or [212] (padded).
+    """
+    full = np.zeros((types.STATE_DIM,), np.float32)
+    mask = np.zeros((types.STATE_DIM,), np.float32)
+    if state is None:
+        return full, mask
+    s = np.asarray(state)
+    if s.dtype.kind not in "fiu":
+        raise InputError(f"state: expected a float array, got dtype {s.dtype}")
+    s = s.astype(np.float32)
+    _finite("state", s)
+    if s.shape == (types.HAND_DIM,):
+        if len(hands) != 1:
+            raise InputError(f"state: shape (51,) is one hand's; hand='both' needs (102,) or (212,)")
+        full[types.hand_slice(hands[0])] = s
+    elif s.shape in ((types.ACTIVE_ACTION_DIM,), (types.STATE_DIM,)):
+        full[: s.shape[0]] = s
+        full[types.BETAS] = 0.0  # betas are unused by Wh0 (always masked in training)
+    else:
+        raise InputError(f"state: expected shape (51,), (102,) or (212,), got {s.shape}")
+    for h in hands:
+        mask[types.hand_slice(h)] = 1.0
+    return full * mask, mask
+
+
+def check_image(image, i=None) -> np.ndarray:
+    name = "image" if i is None else f"image[{i}]"
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"{name}: expected a numpy uint8 array [h, w, 3] (RGB), got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise InputError(f"{name}: expected dtype uint8 [h, w, 3] (RGB), got {image.dtype} {image.shape}")
+    if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+        raise InputError(f"{name}: expected shape [h, w, 3] (RGB), got {image.shape}")
+    return image
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Tokenizer (the `tokenizers` library over the exported tokenizer.json)
+# --------------------------------------------------------------------------------------------------------------
+
+class FastTokenizer:
+    """The training tokenizer's backend: `tok(text, add_special_tokens=True)["input_ids"]` and `pad_token_id`."""
+
+    def __init__(self, tokenizer_json: str, pad_token_id: int):
+        from tokenizers import Tokenizer
+
+        self._tok = Tokenizer.from_str(tokenizer_json)
+        self.pad_token_id = int(pad_token_id)
+
+    def __call__(self, text: str, add_special_tokens: bool = True) -> dict:
+        return {"input_ids": self._tok.encode(text, add_special_tokens=add_special_tokens).ids}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Inspire commands
+# --------------------------------------------------------------------------------------------------------------
+
+def _matrix_from_euler(e: np.ndarray) -> np.ndarray:
+    """Extrinsic xyz Euler [..., 3] -> rotation [..., 3, 3] (data.geometry's convention)."""
+    ca, sa, cb, sb, cc, sc = (f(e[..., i]) for i in range(3) for f in (np.cos, np.sin))
+    r = np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa,
+                  sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa,
+                  -sb, cb * sa, cb * ca], -1)
+    return r.reshape(e.shape[:-1] + (3, 3))
+
+
+def _axis_angle(r: np.ndarray) -> np.ndarray:
+    """Rotation [..., 3, 3] -> axis-angle [..., 3] (MANO's pose parameters)."""
+    cos = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    s = np.sin(theta)[..., None]
+    small = s < 1e-6
+    out = np.where(small, v / 2.0, v * theta[..., None] / (2.0 * np.where(small, 1.0, s)))
+    near_pi = (theta > np.pi - 1e-3)[..., None]
+    if np.any(near_pi):  # axis from the symmetric part where sin(theta) ~ 0 with theta ~ pi
+        d = np.clip((np.diagonal(r, axis1=-2, axis2=-1) + 1.0) / 2.0, 0.0, None)
+        axis = np.sqrt(d) * np.where(v >= 0, 1.0, -1.0)
+        axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+        out = np.where(near_pi, axis * theta[..., None], out)
+    return out
+
+
+def mano_pose(actions: np.ndarray, hand: str) -> np.ndarray:
+    """Physical actions [t, 102] -> MANO axis-angle poses [t, 48] of `hand` (global orient zero)."""
+    s = types.hand_slice(hand)
+    theta = np.asarray(actions, np.float64)[:, s][:, 6:].reshape(-1, types.NUM_JOINTS, 3)
+    aa = _axis_angle(_matrix_from_euler(theta)).reshape(-1, 3 * types.NUM_JOINTS)
+    return np.concatenate([np.zeros((aa.shape[0], 3)), aa], -1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The policy
+# --------------------------------------------------------------------------------------------------------------
+
+def platform_name() -> str:
+    """jax's platform in export's spelling: 'cpu', 'cuda', 'rocm' or 'tpu'."""
+    d = jax.devices()[0]
+    if d.platform == "gpu":
+        return "rocm" if "rocm" in getattr(d.client, "platform_version", "").lower() else "cuda"
+    return d.platform
+
+
+class Policy:
+    """An exported Wh0 policy: `policy(image, instruction, fov, state, hand)` -> physical actions [16, 102].
+
+    One compiled function per batch size (the batch is symbolic in the artifact); params live on the device.
+    `prior` is the grasp prior applied to single calls (`policy.prior.enabled = False` switches it off).
+    """
+
+    def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
+                 seed: int = 0):
+        self.manifest = manifest
+        self.source = source
+        self.image_size = int(manifest["image_size"])
+        self.prompt_len = int(manifest["prompt_len"])
+        self.chunk = int(manifest["chunk"])
+        self.action_dim = int(manifest["action_dim"])
+        self._exported = exported
+        self._params = [jax.device_put(p) for p in params]
+        self._stats32 = {k: np.asarray(v, np.float32) for k, v in stats.items()}
+        self._stats64 = {k: np.asarray(v, np.float64) for k, v in stats.items()}
+        self._tok = tokenizer
+        self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
+        self._fn = jax.jit(exported.call)
+        self.seed = int(seed)
+        self.calls = 0
+        self.prior = GraspPrior(**manifest.get("prior", {}))
+        self._q_prev = {}
+        self.last_info: dict = {}
+
+    # -- inputs ---------------------------------------------------------------------------------------------
+    def _tokenize(self, text: str):
+        ids, mask = tokenize(self._tok, [text], self.prompt_len)
+        return ids[0], mask[0]
+
+    def preprocess(self, images, instructions, fov=None, state=None, hand="right", intrinsics=None) -> dict:
+        """Raw batched inputs -> the exported function's obs dict (numpy), as the training loader builds it.
+
+        images: [b] uint8 [h, w, 3] RGB (a list, or an array [b, h, w, 3]); instructions: [b] str;
+        fov: [b, 2] rad of the full images, or intrinsics [b, 3, 3]; state: None or [b, 51 | 102 | 212] physical;
+        hand: 'left' | 'right' | 'both', or one per example.
+        """
+        b = len(images)
+        if b == 0:
+            raise InputError("images: empty batch")
+        if isinstance(instructions, str) or len(instructions) != b:
+            raise InputError(f"instructions: expected a list of {b} strings, got {instructions!r:.80}")
+        hands = [hand] * b if isinstance(hand, str) else list(hand)
+        if len(hands) != b:
+            raise InputError(f"hand: expected one hand or a list of {b}, got {hand!r}")
+        if (fov is None) == (intrinsics is None):
+            raise InputError("fov / intrinsics: pass exactly one (fov [2] rad of the full image, or intrinsics [3, 3])")
+        s = self.image_size
+        out = {"image": np.empty((b, s, s, 3), np.uint8),
+               "tokens": np.empty((b, self.prompt_len), np.int32),
+               "token_mask": np.empty((b, self.prompt_len), bool),
+               "fov": np.empty((b, types.FOV_DIM), np.float32),
+               "state": np.empty((b, types.STATE_DIM), np.float32),
+               "state_mask": np.empty((b, types.STATE_DIM), np.float32),
+               "action_mask": np.empty((b, self.chunk, self.action_dim), np.float32)}
+        for i in range(b):
+            img = check_image(images[i], i if b > 1 else None)
+            hw = img.shape[:2]
+            y0, x0, side = crop_box(hw)
+            out["image"][i] = resize_square(np.ascontiguousarray(img[y0:y0 + side, x0:x0 + side]), s)
+            text = instructions[i]
+            if not isinstance(text, str):
+                raise InputError(f"instructions[{i}]: expected str, got {type(text).__name__}")
+            out["tokens"][i], out["token_mask"][i] = self._tokens(text)
+            if intrinsics is not None:
+                k = np.asarray(intrinsics[i] if np.ndim(intrinsics) == 3 else intrinsics, np.float64)
+                if k.shape != (3, 3):
+                    raise InputError(f"intrinsics: expected [3, 3] (or [b, 3, 3]), got {np.shape(intrinsics)}")
+                _finite("intrinsics", k)
+                f = intrinsics_fov(k, hw)
+            else:
+                f = np.asarray(fov[i] if np.ndim(fov) == 2 else fov, np.float64)
+                if f.shape != (types.FOV_DIM,):
+                    raise InputError(f"fov: expected [2] radians (horizontal, vertical) or [b, 2], got "
+                                     f"{np.shape(fov)}")
+                _finite("fov", f)
+                if np.any(f <= 0) or np.any(f >= np.pi):
+                    raise InputError(f"fov: {f.tolist()} rad is outside (0, pi); the FoV is in radians")
+                f = crop_fov(f, hw)
+            out["fov"][i] = f
+            hs = hands_of(hands[i])
+            st = None if state is None else (state[i] if np.ndim(state) == 2 else state)
+            out["state"][i], out["state_mask"][i] = place_state(st, hs)
+            out["action_mask"][i] = types.hand_action_mask(hs, self.chunk)[:, : self.action_dim]
+        # The loader's normalisation: float32 stats, (x - mean) / (std + eps) * mask.
+        out["state"] = ((out["state"] - self._stats32["state_mean"]) / (self._stats32["state_std"] + NORM_EPS)
+                        * out["state_mask"]).astype(np.float32)
+        return out
+
+    def _key(self, rng) -> np.ndarray:
+        if rng is None:
+            key = np.random.SeedSequence((self.seed, self.calls)).generate_state(2, np.uint32)
+        elif np.isscalar(rng):
+            key = np.random.SeedSequence(int(rng)).generate_state(2, np.uint32)
+        else:
+            key = np.asarray(rng, np.uint32)
+            if key.shape != (2,):
+                raise InputError(f"rng: expected an int seed or uint32 key data [2], got shape {key.shape}")
+        self.calls += 1
+        return key
+
+    # -- calls ----------------------------------------------------------------------------------------------
+    def sample_normalized(self, obs: dict, key) -> np.ndarray:
+        """The exported sample on a preprocessed obs dict -> normalised actions [b, 16, 192] (float32)."""
+        actions, nonfinite = self._fn(self._params, {k: obs[k] for k in OBS_ORDER}, np.asarray(key, np.uint32))
+        actions = np.asarray(actions)
+        bad = np.asarray(nonfinite)
+        if bad.any():
+            log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
+                        np.nonzero(bad)[0].tolist())
+        self.last_info["nonfinite"] = bad.tolist()
+        return actions
+
+    def batch(self, images, instructions, fov=None, state=None, hand="right", *, intrinsics=None, rng=None,
+              priors=None) -> np.ndarray:
+        """Batched call -> physical actions [b, 16, 102] (zero on the hands not generated).
+
+        Inputs as `preprocess`; rng: int seed or uint32 [2] key data (None: the policy's own sequence);
+        priors: None or one GraspPrior per example (the server keeps one per robot).
+        """
+        t0 = time.perf_counter()
+        obs = self.preprocess(images, instructions, fov, state, hand, intrinsics)
+        norm = self.sample_normalized(obs, self._key(rng))
+        # The inverse of the loader's normalisation, in float64 as data.episode.denormalize_actions.
+        phys = norm.astype(np.float64) * (self._stats64["action_std"] + NORM_EPS) + self._stats64["action_mean"]
+        n = types.ACTIVE_ACTION_DIM
+        out = (phys[..., :n] * obs["action_mask"][..., :n]).astype(np.float32)
+        if priors is not None:
+            if len(priors) != len(out):
+                raise InputError(f"priors: expected {len(out)} GraspPrior objects, got {len(priors)}")
+            hands = [hand] * len(out) if isinstance(hand, str) else list(hand)
+            for i, p in enumerate(priors):
+                if p is not None:
+                    st = None if state is None else (state[i] if np.ndim(state) == 2 else state)
+                    full = None if st is None else place_state(st, hands_of(hands[i]))[0][:n]
+                    out[i] = p(out[i], hands_of(hands[i]), full)
+        self.last_info["latency_ms"] = 1000 * (time.perf_counter() - t0)
+        return out
+
+    def __call__(self, image, instruction: str, fov=None, state=None, hand: str = "right", *, intrinsics=None,
+                 rng=None) -> np.ndarray:
+        """One observation -> physical actions [16, 102] (the grasp prior applied when enabled).
+
+        image uint8 [h, w, 3] RGB; fov [2] rad of the full image (or intrinsics [3, 3]); state None or
+        [51 | 102 | 212] physical (the hand's [t_cam 3, euler 3, joints 45]); hand 'left' | 'right' | 'both'.
+        """
+        return self.batch([image], [instruction], None if fov is None else np.asarray(fov)[None],
+                          None if state is None else np.asarray(state)[None], hand,
+                          intrinsics=None if intrinsics is None else np.asarray(intrinsics)[None], rng=rng,
+                          priors=[self.prior])[0]
+
+    def reset(self) -> None:
+        """New episode: the grasp prior returns to pre-contact and Inspire warm starts are forgotten."""
+        self.prior.reset()
+        self._q_prev = {}
+
+    def inspire(self, actions: np.ndarray, hand: str = "right", variant: str = "dexurdf",
+                warm: dict | None = None) -> np.ndarray:
+        """MANO joint actions [16, 102] -> Inspire joint commands [16, 6] (ACTUATED order), clamped to limits.
+
+        Uses wh0_jax.retarget, warm-started from the previous call's last command (kept in `warm`, default the
+        policy's own); the retargeting solver is imported only when called.
+        """
+        warm = self._q_prev if warm is None else warm
+        from wh0_jax import retarget
+
+        if hand not in types.HANDS:
+            raise InputError(f"hand: Inspire commands are per hand ('left' or 'right'), got {hand!r}")
+        a = np.asarray(actions)
+        if a.ndim != 2 or a.shape[1] != types.ACTIVE_ACTION_DIM:
+            raise InputError(f"actions: expected [chunk, {types.ACTIVE_ACTION_DIM}], got {a.shape}")
+        pose = mano_pose(a, hand)
+        q = np.asarray(retarget.mano_to_inspire_sequence(pose, hand, warm.get((hand, variant)), variant))
+        lo, hi = retarget.limits(variant)
+        q = np.clip(q, lo, hi).astype(np.float32)
+        warm[(hand, variant)] = q[-1]
+        return q
+
+    def warmup(self, batch_sizes=(1,)) -> None:
+        """Compiles the function for the given batch sizes (otherwise the first call of each size compiles)."""
+        for b in batch_sizes:
+            img = np.zeros((self.image_size, self.image_size, 3), np.uint8)
+            self.batch([img] * b, [""] * b, np.full((b, 2), 1.0), rng=0)
+        self.calls = 0
+
+
+def _check_platform(path: str, manifest: dict) -> None:
+    plat = platform_name()
+    if plat not in manifest.get("platforms", []):
+        raise art.ArtifactError(f"{path}: exported for platforms {manifest.get('platforms')}, but this machine's "
+                                f"jax runs on {plat!r}; re-export with `wh0 export ... --platforms {plat}`")
+
+
+def load(path: str, *, verify: bool = True, seed: int = 0) -> Policy:
+    """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
+
+    verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
+    """
+    from jax import export
+
+    r = art.Reader(path)
+    try:
+        m = r.manifest
+        _check_platform(path, m)
+        if verify:
+            r.verify()
+        try:
+            exported = export.deserialize(bytearray(r.read(art.FUNCTION)))
+        except Exception as e:  # jax raises several types for foreign or newer serializations
+            raise art.ArtifactError(f"{path}: {art.FUNCTION} cannot be deserialized by jax {jax.__version__} "
+                                    f"(exported with jax {m.get('versions', {}).get('jax')}): "
+                                    f"{type(e).__name__}: {e}") from e
+        params = r.params()
+        want = exported.in_avals[: len(params)]
+        if len(exported.in_avals) != len(params) + len(OBS_ORDER) + 1:
+            raise art.ArtifactError(f"{path}: {art.PARAMS} has {len(params)} leaves but {art.FUNCTION} takes "
+                                    f"{len(exported.in_avals) - len(OBS_ORDER) - 1}")
+        for i, (p, a) in enumerate(zip(params, want)):
+            if tuple(p.shape) != tuple(a.shape) or p.dtype != a.dtype:
+                raise art.ArtifactError(f"{path}: params leaf {i} is {p.dtype}{list(p.shape)}, the function "
+                                        f"expects {a.dtype}{list(a.shape)}")
+        stats = _read_stats(path, r.read(art.STATS))
+        tok = FastTokenizer(r.read(art.TOKENIZER + m["tokenizer"]["runtime"]).decode(), m["tokenizer"]["pad_id"])
+        return Policy(exported, params, m, stats, tok, source=path, seed=seed)
+    finally:
+        r.close()
+
+
+def _read_stats(path: str, raw: bytes) -> dict:
+    """VITRA-format stats JSON -> {"state_mean" [212], ...} float64 (the reading of data.stats.read_stats)."""
+    try:
+        d = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise art.ArtifactError(f"{path}: {art.STATS} is not JSON: {e}") from e
+    out = {"state_mean": np.zeros(types.STATE_DIM), "state_std": np.ones(types.STATE_DIM),
+           "action_mean": np.zeros(types.ACTION_DIM), "action_std": np.ones(types.ACTION_DIM)}
+    for h in types.HANDS:
+        s = types.hand_slice(h)
+        for kind in ("state", "action"):
+            key = f"{kind}_{h}"
+            try:
+                mean = np.asarray(d[key]["mean"], np.float64)[: types.HAND_DIM]
+                std = np.asarray(d[key]["std"], np.float64)[: types.HAND_DIM]
+            except (KeyError, TypeError) as e:
+                raise art.ArtifactError(f"{path}: {art.STATS} field {key!r} needs 'mean' and 'std'") from e
+            if mean.shape != (types.HAND_DIM,) or std.shape != (types.HAND_DIM,):
+                raise art.ArtifactError(f"{path}: {art.STATS} field {key!r} has {mean.shape[0]} values, expected "
+                                        f">= {types.HAND_DIM}")
+            out[f"{kind}_mean"][s], out[f"{kind}_std"][s] = mean, std
+    return out

@@ -1,0 +1,35 @@
+"""`wh0 serve policy.wh0 [--host 127.0.0.1] [--port 8000] [--no-prior] [--warmup 1]`."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="wh0 serve", description="serve an exported policy over websocket")
+    p.add_argument("artifact", help="a .wh0 file written by `wh0 export`")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default localhost only)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--no-prior", action="store_true", help="switch the grasp prior off for every connection")
+    p.add_argument("--warmup", default="1", help="batch sizes to compile before serving (comma-separated)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed sequence of the server")
+    p.add_argument("--no-verify", action="store_true", help="skip the artifact's hash check at load")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+
+    from wh0_jax.infer import ArtifactError, load
+    from wh0_jax.infer.serve import PolicyServer
+
+    try:
+        policy = load(a.artifact, verify=not a.no_verify, seed=a.seed)
+    except ArtifactError as e:
+        print(f"wh0 serve: {e}", file=sys.stderr)
+        return 1
+    policy.warmup(tuple(int(b) for b in a.warmup.split(",") if b.strip()))
+    server = PolicyServer(policy, a.host, a.port, prior=False if a.no_prior else None)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    return 0
