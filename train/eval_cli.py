@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import sys
+import tempfile
 import time
 
 import cv2
@@ -25,43 +26,111 @@ from wh0_jax.train import evaluate as ev
 # Policies
 # --------------------------------------------------------------------------------------------------------------
 
-def run_policy(run_dir: str, cfg_scale: float | None = None, step: int | None = None):
-    """(cfg, stats, sample_fn, info) of a run's params export; sample_fn(obs numpy dict, seed) -> [b, 16, 192]."""
-    import jax
+class RunPolicy:
+    """A run's params export as an evaluation policy: `policy(batch, seed)` -> physical actions [b, 16, 192].
 
-    from wh0_jax import policy, sharding
-    from wh0_jax.data import read_stats
-    from wh0_jax.train.checkpoint import RunError, load_params
+    Preprocessing is the training loader's: image resized to the training size (area filter), prompt tokenised
+    with the dataset's tokenizer (empty when the run trained with `data.blank_instruction`), state normalised
+    with the run's stats; the sampled chunk is un-normalised. Params are sharded over all local devices
+    (FSDP rules), the batch over the same devices.
+    """
 
-    cfg, params, _, step = load_params(run_dir, step)
-    stats_path = os.path.join(run_dir, "stats.json")
-    if not os.path.exists(stats_path):
-        raise RunError(f"{stats_path}: missing; the run's normalisation stats are needed to un-normalise actions")
-    stats = read_stats(stats_path)
-    mesh = sharding.make_mesh(1, -1)
-    params = jax.device_put(params, sharding.tree_shardings(mesh, params))
+    def __init__(self, run_dir: str, data_dir: str, cfg_scale: float | None = None, step: int | None = None):
+        import jax
 
-    @jax.jit
-    def _sample(params, obs, rng):
-        return policy.sample(params, cfg.policy, obs, rng, cfg_scale)
+        from wh0_jax import policy, sharding
+        from wh0_jax.data import read_stats, tokenizer_dir_for
+        from wh0_jax.tokenizer import load_tokenizer
+        from wh0_jax.train.checkpoint import RunError, load_params
 
-    def sample_fn(obs, seed):
-        return jax.device_get(_sample(params, sharding.global_batch(mesh, obs), jax.random.PRNGKey(seed)))
+        cfg, params, _, step = load_params(run_dir, step)
+        stats_path = os.path.join(run_dir, "stats.json")
+        if not os.path.exists(stats_path):
+            raise RunError(f"{stats_path}: missing; the run's normalisation stats are needed to un-normalise actions")
+        self.cfg, self.stats, self.chunk = cfg, read_stats(stats_path), cfg.policy.chunk
+        self.blank = bool(cfg.data.blank_instruction)
+        data_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=data_dir))
+        self._tok = load_tokenizer(tokenizer_dir_for(data_cfg))
+        self._tokens: dict[str, tuple] = {}
+        self.mesh = sharding.make_mesh(1, -1)
+        self.devices = self.mesh.size
+        self._params = jax.device_put(params, sharding.tree_shardings(self.mesh, params))
+        scale = cfg.policy.diffusion.cfg_scale if cfg_scale is None else cfg_scale
+        self._sample = jax.jit(lambda p, obs, rng: policy.sample(p, cfg.policy, obs, rng, scale))
+        self.info = {"run": os.path.abspath(run_dir), "step": int(step), "config": cfg.name,
+                     "blank_instruction": self.blank, "cfg_scale": scale, "devices": self.devices,
+                     "backend": jax.default_backend()}
 
-    info = {"run": os.path.abspath(run_dir), "step": int(step), "config": cfg.name, "devices": mesh.size,
-            "backend": jax.default_backend()}
-    return cfg, stats, sample_fn, info, mesh.size
+    def _tokenize(self, text: str):
+        from wh0_jax.tokenizer import tokenize
+
+        if text not in self._tokens:
+            ids, mask = tokenize(self._tok, [text], self.cfg.data.prompt_len)
+            self._tokens[text] = (ids[0], mask[0])
+        return self._tokens[text]
+
+    def __call__(self, batch: dict, seed: int) -> np.ndarray:
+        import jax
+
+        from wh0_jax import sharding, types
+        from wh0_jax.data import normalize
+
+        size, chunk = self.cfg.policy.backbone.image_size, self.chunk
+        b = len(batch["instruction"])
+        images = np.stack([img if img.shape[:2] == (size, size) else
+                           cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) for img in batch["image"]])
+        toks = [self._tokenize("" if self.blank else t) for t in batch["instruction"]]
+        z = np.zeros((b, chunk, types.ACTION_DIM), np.float32)
+        state = normalize({"state": batch["state"], "state_mask": batch["state_mask"], "actions": z,
+                           "action_mask": z}, self.stats)["state"]
+        right = types.hand_action_mask((ev.HAND,), chunk)[:, : self.cfg.policy.action_dim]
+        obs = {"image": images, "tokens": np.stack([t[0] for t in toks]), "token_mask": np.stack([t[1] for t in toks]),
+               "fov": np.asarray(batch["fov"], np.float32), "state": state,
+               "state_mask": np.asarray(batch["state_mask"], np.float32),
+               "action_mask": np.broadcast_to(right, (b,) + right.shape).astype(np.float32)}
+        out = self._sample(self._params, sharding.global_batch(self.mesh, obs), jax.random.PRNGKey(seed))
+        norm = np.asarray(jax.device_get(out), np.float64)
+        return norm * (np.asarray(self.stats["action_std"]) + ev.NORM_EPS) + np.asarray(self.stats["action_mean"])
 
 
-def artifact_policy(path: str, cfg_scale: float | None = None):
-    """The same for an exported artifact (wh0_jax.infer.load)."""
-    try:
-        from wh0_jax import infer
-        load = infer.load
-    except (ImportError, AttributeError) as e:
-        raise RuntimeError(f"--artifact {path}: this version has no artifact loader (wh0_jax.infer.load)") from e
-    art = load(path)
-    raise RuntimeError(f"--artifact {path}: loaded {type(art).__name__}, but its interface is not known here")
+class ArtifactPolicy:
+    """An exported `.wh0` artifact (wh0_jax.infer.load) as an evaluation policy, through its own preprocessing."""
+
+    def __init__(self, path: str, seed: int = 0):
+        try:
+            from wh0_jax.infer import artifact
+            from wh0_jax.infer.runtime import load
+        except ImportError as e:
+            raise RuntimeError(f"--artifact {path}: this version has no artifact runtime (wh0_jax.infer)") from e
+        from wh0_jax.data import read_stats
+
+        self._p = load(path, seed=seed)
+        self.chunk = self._p.chunk
+        reader = artifact.Reader(path)
+        try:
+            raw = reader.read(artifact.STATS)
+            cfg = json.loads(reader.read(artifact.CONFIG))
+        finally:
+            reader.close()
+        with tempfile.TemporaryDirectory() as d:  # read_stats reads files
+            with open(os.path.join(d, "stats.json"), "wb") as f:
+                f.write(raw)
+            self.stats = read_stats(os.path.join(d, "stats.json"))
+        self.blank = bool(cfg.get("data", {}).get("blank_instruction", False))
+        self.devices = 1
+        self.info = {"artifact": os.path.abspath(path), "config": cfg.get("name"), "blank_instruction": self.blank,
+                     "cfg_scale": self._p.manifest.get("cfg_scale")}
+
+    def __call__(self, batch: dict, seed: int) -> np.ndarray:
+        from wh0_jax import types
+
+        text = ["" if self.blank else t for t in batch["instruction"]]
+        # The frames are stored square, so the artifact's crop is the whole frame and the FoV is the stored one.
+        phys = self._p.batch(list(batch["image"]), text, np.asarray(batch["fov"], np.float64), batch["state"],
+                             hand=ev.HAND, rng=seed)
+        out = np.zeros(phys.shape[:2] + (types.ACTION_DIM,))
+        out[..., : phys.shape[-1]] = phys
+        return out
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -186,30 +255,27 @@ def parse(argv):
 
 def run_eval(a) -> dict:
     """The whole command for parsed args; returns the report (also written to OUT/eval_report.json)."""
-    from wh0_jax.data import read_episodes_meta, tokenizer_dir_for
+    from wh0_jax.data import read_episodes_meta
 
     if a.run:
-        cfg, stats, sample_fn, info, ndev = run_policy(a.run, a.cfg_scale, a.step)
+        pol = RunPolicy(a.run, a.data, a.cfg_scale, a.step)
         out = a.out or os.path.join(a.run, "eval")
     else:
-        cfg, stats, sample_fn, info, ndev = artifact_policy(a.artifact, a.cfg_scale)
+        if a.cfg_scale is not None or a.step is not None:
+            raise SystemExit("wh0 eval: --cfg-scale and --step apply to --run only (an artifact is fixed)")
+        pol = ArtifactPolicy(a.artifact, a.seed)
         out = a.out or os.path.splitext(os.path.abspath(a.artifact))[0] + "_eval"
-    batch = -(-a.batch_size // ndev) * ndev  # a multiple of the device count
-    data_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=a.data))
+    batch = -(-a.batch_size // pol.devices) * pol.devices  # a multiple of the device count
     try:
         targets = {e["episode_id"]: np.asarray(e["target_xyz"], np.float64)
                    for e in read_episodes_meta(a.data, a.split) if "target_xyz" in e}
     except (FileNotFoundError, KeyError):
-        targets = None
+        targets = None  # not the demo dataset: no known targets to compare the estimates with
     t0 = time.perf_counter()
-    report, draw = ev.evaluate(
-        sample_fn, stats, data_dir=a.data, tokenizer_dir=tokenizer_dir_for(data_cfg),
-        image_size=cfg.policy.backbone.image_size, prompt_len=cfg.data.prompt_len, chunk=cfg.policy.chunk,
-        split=a.split, blank_instruction=cfg.data.blank_instruction, batch_size=batch,
-        mse_stride=a.mse_stride, limit=a.limit, seed=a.seed, targets=targets, log=None if a.quiet else print)
-    report = {"policy": info, "data": os.path.abspath(a.data),
-              "cfg_scale": a.cfg_scale if a.cfg_scale is not None else cfg.policy.diffusion.cfg_scale,
-              "seconds": round(time.perf_counter() - t0, 2), **report}
+    report, draw = ev.evaluate(pol, data_dir=a.data, split=a.split, batch_size=batch, mse_stride=a.mse_stride,
+                               limit=a.limit, seed=a.seed, targets=targets, log=None if a.quiet else print)
+    report = {"policy": pol.info, "data": os.path.abspath(a.data), "seconds": round(time.perf_counter() - t0, 2),
+              **report}
     os.makedirs(out, exist_ok=True)
     report["png"] = draw_report(draw, os.path.join(out, "eval.png"))
     path = os.path.join(out, "eval_report.json")

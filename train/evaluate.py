@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Callable
-
 import cv2
 import numpy as np
 
@@ -117,19 +115,16 @@ def project(k: np.ndarray, p: np.ndarray) -> np.ndarray:
     return (p[..., :2] / z) * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
 
 
-def evaluate(sample_fn: Callable, stats: dict, *, data_dir: str, tokenizer_dir: str, image_size: int,
-             prompt_len: int, chunk: int, split: str = "eval", blank_instruction: bool = False,
-             batch_size: int = 32, mse_stride: int = 8, limit: int | None = None, seed: int = 0,
-             targets: dict | None = None, log=print) -> dict:
-    """Runs the policy over a split -> (report dict, per-episode drawing data [{image, k, gt, pred, target, row}]).
+def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32, mse_stride: int = 8,
+             limit: int | None = None, seed: int = 0, targets: dict | None = None, log=print):
+    """Runs a policy over a split -> (report dict, per-episode drawing data [{image, k, gt, pred, target, row}]).
 
-    sample_fn(obs: dict of numpy arrays [b, ...], rng_seed: int) -> normalised actions [b, chunk, 192].
-    stats: the run's normalisation stats (read_stats format). targets: {episode_id: xyz} known targets (the
-    demo's), to report the estimation error.
+    policy: `policy(batch, seed) -> physical actions [b, chunk, 192]` with `policy.chunk` and `policy.stats`
+    (its normalisation stats, read_stats format, for the MSE in normalised units); batch holds the frames as
+    stored: image uint8 [b, h, w, 3] RGB, instruction [b] str, fov [b, 2], state / state_mask [b, 212] (physical).
+    targets: {episode_id: xyz} known targets (the demo's) to report the estimation error.
     """
-    from wh0_jax.data import normalize
-    from wh0_jax.tokenizer import load_tokenizer, tokenize
-
+    chunk = int(policy.chunk)
     eps = read_split_episodes(data_dir, split)
     if limit:
         eps = eps[:limit]
@@ -149,11 +144,6 @@ def evaluate(sample_fn: Callable, stats: dict, *, data_dir: str, tokenizer_dir: 
         t0 = plans[ep.episode_id]["t0"]
         frames = sorted(set(range(0, len(ep.frames), max(1, mse_stride))) | {t0})
         items += [(ep, int(t), t == t0) for t in frames]
-    tok = load_tokenizer(tokenizer_dir)
-    texts = sorted({("" if blank_instruction else ep.instruction) for ep in ok_eps})
-    ids, mask = tokenize(tok, texts, prompt_len)
-    token_of = {t: (ids[i], mask[i]) for i, t in enumerate(texts)}
-    right = types.hand_action_mask((HAND,), chunk)
     s = types.hand_slice(HAND)
 
     preds, gts, gt_masks, states, fovs = [], [], [], [], []
@@ -162,51 +152,41 @@ def evaluate(sample_fn: Callable, stats: dict, *, data_dir: str, tokenizer_dir: 
     for bi in range(n_batches):
         part = items[bi * batch_size:(bi + 1) * batch_size]
         recs = [read_record(ep.where[t]) for ep, t, _ in part]
-        for (ep, t, _), r in zip(part, recs):
-            if r["header"]["t"] != t or r["header"]["episode_id"] != ep.episode_id:
-                raise ValueError(f"{ep.where[t][0]}: record {ep.where[t][1]} is not frame {t} of {ep.episode_id}")
         n = len(part)
-        obs = {"image": np.zeros((batch_size, image_size, image_size, 3), np.uint8),
-               "tokens": np.zeros((batch_size, prompt_len), np.int32),
-               "token_mask": np.zeros((batch_size, prompt_len), bool),
-               "fov": np.zeros((batch_size, 2), np.float32),
-               "state_mask": np.zeros((batch_size, types.STATE_DIM), np.float32),
-               "action_mask": np.broadcast_to(right, (batch_size,) + right.shape).astype(np.float32).copy()}
-        raw_state = np.zeros((batch_size, types.STATE_DIM), np.float32)
-        for i in range(batch_size):
-            j = min(i, n - 1)  # the last batch is padded with its last row (one compiled shape)
-            (ep, t, is_d), r = part[j], recs[j]
+        imgs = []
+        for (ep, t, is_d), r in zip(part, recs):
             where = f"{ep.where[t][0]}: record {ep.where[t][1]}"
-            obs["image"][i] = decode_image(r["image_jpeg"], image_size, where)
-            obs["tokens"][i], obs["token_mask"][i] = token_of["" if blank_instruction else ep.instruction]
-            obs["fov"][i] = r["fov"]
-            obs["state_mask"][i] = r["state_mask"]
-            raw_state[i] = r["state"]
-            if i < n and is_d:  # drawn at the stored resolution
-                images[ep.episode_id] = decode_image(r["image_jpeg"], None, where)
-        z = np.zeros((batch_size, chunk, types.ACTION_DIM), np.float32)
-        obs["state"] = normalize({"state": raw_state, "state_mask": obs["state_mask"], "actions": z,
-                                  "action_mask": z}, stats)["state"]
-        out = np.asarray(sample_fn(obs, seed * 100003 + bi), np.float64)[:n]
-        if out.shape != (n, chunk, types.ACTION_DIM):
-            raise ValueError(f"policy returned actions of shape {out.shape}, expected ({n}, {chunk}, "
+            if r["header"]["t"] != t or r["header"]["episode_id"] != ep.episode_id:
+                raise ValueError(f"{where} is not frame {t} of {ep.episode_id}")
+            imgs.append(decode_image(r["image_jpeg"], None, where))
+            if is_d:
+                images[ep.episode_id] = imgs[-1]
+        pad = list(range(n)) + [n - 1] * (batch_size - n)  # the last batch repeats its last row: one shape
+        batch = {"image": np.stack([imgs[j] for j in pad]),
+                 "instruction": [part[j][0].instruction for j in pad],
+                 "fov": np.stack([recs[j]["fov"] for j in pad]).astype(np.float32),
+                 "state": np.stack([recs[j]["state"] for j in pad]).astype(np.float32),
+                 "state_mask": np.stack([recs[j]["state_mask"] for j in pad]).astype(np.float32)}
+        out = np.asarray(policy(batch, seed * 100003 + bi), np.float64)
+        if out.shape != (batch_size, chunk, types.ACTION_DIM):
+            raise ValueError(f"policy returned actions of shape {out.shape}, expected ({batch_size}, {chunk}, "
                              f"{types.ACTION_DIM})")
-        preds.append(out)
+        preds.append(out[:n])
         gts += [r["actions"][:chunk] for r in recs]
         gt_masks += [r["action_mask"][:chunk] for r in recs]
-        states.append(raw_state[:n])
-        fovs.append(obs["fov"][:n])
+        states.append(batch["state"][:n])
+        fovs.append(batch["fov"][:n])
         if log:
             log(f"eval: batch {bi + 1}/{n_batches}")
-    pred_n = np.concatenate(preds)
+    pred_raw = np.concatenate(preds)
     gt_raw = np.stack(gts).astype(np.float64)
     gt_mask = np.stack(gt_masks).astype(np.float64)
     state = np.concatenate(states).astype(np.float64)
     fov = np.concatenate(fovs).astype(np.float64)
-    std = np.asarray(stats["action_std"], np.float64) + NORM_EPS
-    mean = np.asarray(stats["action_mean"], np.float64)
-    pred_raw = pred_n * std + mean           # data.denormalize_actions
-    gt_n = (gt_raw - mean) / std * gt_mask   # data.normalize
+    std = np.asarray(policy.stats["action_std"], np.float64) + NORM_EPS
+    mean = np.asarray(policy.stats["action_mean"], np.float64)
+    pred_n = (pred_raw - mean) / std         # data.normalize
+    gt_n = (gt_raw - mean) / std * gt_mask
 
     # Action MSE in normalised units over the ground-truth mask, per source and per part of the hand.
     src = np.array([ep.source for ep, _, _ in items])
@@ -246,7 +226,7 @@ def evaluate(sample_fn: Callable, stats: dict, *, data_dir: str, tokenizer_dir: 
         raise ValueError(f"{data_dir}: split {split!r}: no episode could be evaluated; reasons: "
                          f"{sorted(set(skipped.values()))[:3]}")
     report = {"split": split, "episodes": len(rows), "episodes_read": len(eps), "skipped": skipped,
-              "evaluated_frames": len(items), "blank_instruction": bool(blank_instruction), "seed": seed,
+              "evaluated_frames": len(items), "seed": seed,
               "hand_object_distance_cm": _distance_table(rows), "action_mse": mse, "per_episode": rows}
     if any("target_error_cm" in r for r in rows):
         report["target_error_cm"] = metrics.summarize([r["target_error_cm"] for r in rows if "target_error_cm" in r])
