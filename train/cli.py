@@ -18,6 +18,7 @@ def parse(argv):
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     p.add_argument("--init-hf", metavar="DIR", help="backbone from a Hugging Face PaliGemma2 checkpoint")
     p.add_argument("--init-run", metavar="DIR", help="params from a previous run's params export")
+    p.add_argument("--init-vitra", metavar="DIR", help="params and statistics from `wh0 convert vitra`'s output")
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
 
@@ -32,7 +33,11 @@ def main(argv):
         updates["data.data_dir"] = a.data
     cfg = configs.override(cfg, updates) if updates else cfg
     out = a.out or os.path.join("runs", cfg.name)
-    init = f"hf:{a.init_hf}" if a.init_hf else (f"run:{a.init_run}" if a.init_run else None)
+    inits = [f"{k}:{v}" for k, v in (("hf", a.init_hf), ("run", a.init_run), ("vitra", a.init_vitra)) if v]
+    if len(inits) > 1:
+        print(f"wh0 train: give one of --init-hf, --init-run, --init-vitra (got {inits})", file=sys.stderr)
+        return 2
+    init = inits[0] if inits else None
 
     from wh0_jax import data as wdata
 

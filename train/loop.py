@@ -39,7 +39,10 @@ def _distributed_ready() -> bool:
 
 
 def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
-    """Policy params from "hf:DIR" (backbone from a PaliGemma2 checkpoint), "run:DIR" or None (random)."""
+    """Policy params from "hf:DIR" (backbone from a PaliGemma2 checkpoint), "run:DIR", "vitra:DIR" or None.
+
+    "vitra:DIR" is what `wh0 convert vitra` wrote; its model must compute what cfg.policy does.
+    """
     if init is None:
         return None
     kind, _, path = init.partition(":")
@@ -61,7 +64,27 @@ def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
     if kind == "run":
         _, params, _, _ = ckpt.load_params(path)
         return params
-    raise ValueError(f"init {init!r}: expected 'hf:DIR' or 'run:DIR'")
+    if kind == "vitra":
+        from wh0_jax.vitra import architecture_diff
+
+        src_cfg, params, _, _ = ckpt.load_params(path)
+        diff = architecture_diff(src_cfg.policy, cfg.policy)
+        if diff:
+            raise ValueError(f"--init-vitra {path}: the converted model ({src_cfg.name}) differs from config "
+                             f"{cfg.name!r} in {diff}")
+        return params
+    raise ValueError(f"init {init!r}: expected 'hf:DIR', 'run:DIR' or 'vitra:DIR'")
+
+
+def with_init_stats(cfg: configs.Config, init: str | None) -> configs.Config:
+    """cfg with data.stats set to a "vitra:DIR" init's statistics (the paper reuses VITRA's), unless already set."""
+    kind, _, path = (init or "").partition(":")
+    if kind != "vitra" or cfg.data.stats:
+        return cfg
+    stats = os.path.join(os.path.abspath(path), "stats.json")
+    if not os.path.exists(stats):
+        raise ValueError(f"--init-vitra {path}: no stats.json (write the directory with `wh0 convert vitra`)")
+    return configs.override(cfg, {"data.stats": stats})
 
 
 class _Metrics:
@@ -113,6 +136,7 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
     """
 
     maybe_initialize_distributed()
+    cfg = with_init_stats(cfg, init or cfg.train.init)  # also on resume: the loader must keep its stats
     os.makedirs(out_dir, exist_ok=True)
     mesh = sharding.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, devices=devices)
     pc, pi = jax.process_count(), jax.process_index()
