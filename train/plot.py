@@ -8,7 +8,8 @@ import os
 
 import numpy as np
 
-_COLORS = [(40, 40, 200), (40, 160, 40), (200, 90, 20), (150, 40, 150), (20, 150, 200)]
+_COLORS = [(40, 40, 200), (40, 160, 40), (200, 90, 20), (150, 40, 150), (20, 150, 200), (0, 0, 0),
+           (120, 120, 0), (0, 120, 255), (200, 0, 120), (100, 100, 100)]
 
 
 def read_metrics(run_dir: str) -> list[dict]:
@@ -37,7 +38,8 @@ def plot_run(run_dir: str, out: str | None = None, keys=None) -> str:
     img = np.full((h, w, 3), 255, np.uint8)
     steps = np.array([r["step"] for r in rows], float)
     series = {k: np.array([r.get(k) if r.get(k) is not None else np.nan for r in rows], float) for k in keys}
-    series = {k: v for k, v in series.items() if np.isfinite(v).any()}
+    # Inactive components (a hand no data has) log exactly zero: nothing to draw on a log axis.
+    series = {k: v for k, v in series.items() if (np.isfinite(v) & (v > 0)).any()}
     vals = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in series.values()])
     lo, hi = math.log10(vals.min()), math.log10(vals.max())
     hi = hi if hi > lo else lo + 1
