@@ -1,0 +1,327 @@
+"""Exported inference on the `tiny` config: export vs in-process sample, training preprocessing, the runtime's
+imports, bad inputs and artifacts, NaN safety, the grasp prior and Inspire commands."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import jax
+import numpy as np
+import pytest
+
+from wh0_jax import configs, policy, types
+from wh0_jax.data import convert, episode, stats as dstats
+from wh0_jax.infer import ArtifactError, GraspPrior, InputError, export as ex, load, runtime
+from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
+from wh0_jax.train.loop import train
+from wh0_jax.train.synthetic import SyntheticLoader
+
+CFG = configs.override(configs.get("tiny"), {"train.steps": 3, "train.ckpt_every": 3, "train.log_every": 3})
+S = CFG.policy.backbone.image_size
+WORDS = "pick up the red cup put apple in bowl open drawer".split()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A trained tiny run with non-trivial stats and a word tokenizer beside it."""
+    out = str(tmp_path_factory.mktemp("run"))
+    train(CFG, out, loader=SyntheticLoader(CFG), quiet=True)
+    rng = np.random.default_rng(0)
+    st = dstats.identity_stats()
+    for k in st:
+        st[k] = (rng.normal(0, 0.3, st[k].shape) if k.endswith("mean") else rng.uniform(0.2, 2.0, st[k].shape))
+    dstats.write_stats(os.path.join(out, "stats.json"), st)
+    tok = build_word_tokenizer(WORDS, os.path.join(out, "tok"))
+    return out, tok
+
+
+@pytest.fixture(scope="module")
+def artifact(run, tmp_path_factory):
+    out, tok = run
+    path = str(tmp_path_factory.mktemp("art") / "policy.wh0")
+    manifest = ex.export_run(out, path, tokenizer_dir=tok)
+    return path, manifest
+
+
+@pytest.fixture(scope="module")
+def pol(artifact):
+    return load(artifact[0])
+
+
+@pytest.fixture(scope="module")
+def trained(run):
+    from wh0_jax.train.checkpoint import load_params
+
+    cfg, params, _, step = load_params(run[0])
+    return cfg, params
+
+
+@pytest.fixture(scope="module")
+def sample_fn():
+    return jax.jit(lambda p, o, k: policy.sample(p, CFG.policy, o, jax.random.wrap_key_data(k, impl="threefry2x32")))
+
+
+def _inputs(b, seed=0, h=48, w=64):
+    rng = np.random.default_rng(seed)
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
+    instr = [["pick up the red cup", "open the drawer", "put the apple in the bowl", "cup"][i % 4] for i in range(b)]
+    fov = rng.uniform(0.8, 1.3, (b, 2))
+    state = rng.normal(0, 0.5, (b, 51)).astype(np.float32)
+    return images, instr, fov, state
+
+
+def test_manifest_describes_the_function(artifact, pol):
+    path, m = artifact
+    assert m["format"] == "wh0-policy" and m["platforms"] == ["cpu", "cuda"]
+    assert m["inputs"]["image"] == {"shape": ["b", S, S, 3], "dtype": "uint8"}
+    assert m["outputs"]["actions"] == {"shape": ["b", 16, 192], "dtype": "float32"}
+    assert m["sampler"] == {"ddim_steps": 10, "cfg_scale": 5.0} and m["stats"] == "run"
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+    assert {"sample.jaxexport", "params.bin", "stats.json", "config.json", "tokenizer/tokenizer.json"} <= names
+    assert set(m["files"]) == names - {"manifest.json"} and len(m["hash"]) == 64
+    assert pol.manifest["hash"] == m["hash"]
+
+
+def test_exported_equals_in_process_sample(pol, trained, sample_fn):
+    """Same obs, same key: the artifact's function and policy.sample agree to 1e-5 (fp32), batch 3 and 1."""
+    _, params = trained
+    obs = pol.preprocess(*_inputs(3))
+    key = np.array([7, 11], np.uint32)
+    got = pol.sample_normalized(obs, key)
+    want = np.asarray(sample_fn(params, {k: obs[k] for k in runtime.OBS_ORDER}, key))
+    assert got.shape == (3, 16, 192) and np.abs(want).max() > 0.1
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    one = {k: v[:1] for k, v in obs.items()}
+    np.testing.assert_allclose(pol.sample_normalized(one, key),
+                               np.asarray(sample_fn(params, {k: one[k] for k in runtime.OBS_ORDER}, key)),
+                               rtol=1e-5, atol=1e-5)
+    other = pol.sample_normalized(obs, np.array([7, 12], np.uint32))
+    assert np.abs(other - got).max() > 1e-3  # the key matters
+
+
+def test_pipeline_is_the_training_pipeline(run, pol, trained, sample_fn):
+    """image / FoV / prompt / state in, physical actions out == the data pipeline's functions around policy.sample."""
+    out, tok_dir = run
+    _, params = trained
+    images, instr, _, state = _inputs(2, seed=3, h=60, w=80)
+    k = np.array([[70.0, 0, 40.0], [0, 72.0, 30.0], [0, 0, 1]])
+    hw = images[0].shape[:2]
+    st = dstats.read_stats(os.path.join(out, "stats.json"))
+    st32 = {n: np.asarray(v, np.float32) for n, v in st.items()}  # the loader's float32 stats
+    tok = load_tokenizer(tok_dir)
+    ref_obs = {"image": np.stack([convert.preprocess_frame(im[..., ::-1], k, S)[..., ::-1] for im in images]),
+               "fov": np.stack([episode.fov_of(k, hw)] * 2)}
+    ref_obs["tokens"], ref_obs["token_mask"] = tokenize(tok, instr, CFG.data.prompt_len)
+    full = np.zeros((2, 212), np.float32)
+    full[:, types.RIGHT] = state
+    smask = np.broadcast_to(types.hand_state_mask(("right",)), (2, 212)).astype(np.float32)
+    amask = np.broadcast_to(types.hand_action_mask(("right",)), (2, 16, 192)).astype(np.float32)
+    norm = episode.normalize({"state": full, "state_mask": smask, "actions": np.zeros((2, 16, 192), np.float32),
+                              "action_mask": amask}, st32)
+    ref_obs.update(state=norm["state"], state_mask=smask, action_mask=amask)
+    key = np.array([1, 2], np.uint32)
+    want = episode.denormalize_actions(np.asarray(sample_fn(params, ref_obs, key), np.float64), st)[..., :102]
+    want = want * amask[..., :102]
+    obs = pol.preprocess(images, instr, None, state, "right", intrinsics=np.stack([k, k]))
+    for name in ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask"):
+        np.testing.assert_array_equal(obs[name], ref_obs[name], err_msg=name)
+    got = pol.batch(images, instr, None, state, "right", intrinsics=np.stack([k, k]), rng=key)
+    assert got.shape == (2, 16, 102) and not got[:, :, types.LEFT].any()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    # A full-image FoV (principal point at the centre) gives the crop's FoV of the same camera.
+    k_c = np.array([[70.0, 0, 40.0], [0, 72.0, 30.0], [0, 0, 1]])
+    full_fov = np.array([2 * np.arctan(40.0 / 70.0), 2 * np.arctan(30.0 / 72.0)])
+    np.testing.assert_allclose(runtime.crop_fov(full_fov, hw), episode.fov_of(k_c, hw), rtol=1e-6)
+
+
+def test_runtime_needs_only_jax_numpy_tokenizers(artifact, pol, tmp_path):
+    """load + call in a process where flax, optax, orbax, grain, transformers, cv2 and the training code fail."""
+    path, _ = artifact
+    img = np.random.default_rng(5).integers(0, 256, (S, S, 3), dtype=np.uint8)
+    np.save(tmp_path / "img.npy", img)
+    code = textwrap.dedent(f"""
+        import sys, numpy as np
+        BLOCKED = ("flax", "optax", "orbax", "grain", "transformers", "cv2", "torch",
+                   "wh0_jax.train", "wh0_jax.data", "wh0_jax.policy", "wh0_jax.configs", "wh0_jax.paligemma")
+        class Block:
+            def find_spec(self, name, path=None, target=None):
+                if any(name == b or name.startswith(b + ".") for b in BLOCKED):
+                    raise ImportError("blocked in this test: " + name)
+        sys.meta_path.insert(0, Block())
+        from wh0_jax.infer import load
+        pol = load({path!r})
+        a = pol(np.load({str(tmp_path / 'img.npy')!r}), "pick up the red cup", [1.0, 1.0], np.zeros(51), rng=3)
+        np.save({str(tmp_path / 'out.npy')!r}, a)
+        bad = sorted(m for m in sys.modules if m.split(".")[0] in ("flax", "optax", "orbax", "grain", "cv2"))
+        print("LOADED", bad)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "LOADED []" in r.stdout
+    pol.prior.enabled = False
+    try:
+        want = pol(img, "pick up the red cup", [1.0, 1.0], np.zeros(51), rng=3)
+    finally:
+        pol.prior.enabled = True
+    got = np.load(tmp_path / "out.npy")
+    pol.prior.reset()
+    # The subprocess ran with the prior on: compare the dims the prior does not touch, and the rest is >= ours.
+    from wh0_jax.infer.prior import flexion_index
+
+    free = np.setdiff1d(np.arange(102), flexion_index("right"))
+    np.testing.assert_allclose(got[:, free], want[:, free], rtol=1e-6, atol=1e-6)
+    assert np.all(got[:, flexion_index("right")] >= want[:, flexion_index("right")] - 1e-6)
+
+
+def test_numpy_resize_matches_opencv():
+    rng = np.random.default_rng(0)
+    for side, size in ((100, 28), (97, 28), (28, 28), (20, 28), (513, 224)):
+        img = rng.integers(0, 256, (side, side, 3), dtype=np.uint8)
+        a = runtime.resize_square(img, size, use_cv2=True).astype(int)
+        b = runtime.resize_square(img, size, use_cv2=False).astype(int)
+        assert a.shape == b.shape == (size, size, 3)
+        assert np.abs(a - b).max() <= 1, (side, size)
+
+
+def test_bad_inputs_are_clear_errors(pol):
+    img, instr, fov, state = _inputs(1)
+    img = img[0]
+    cases = [
+        (dict(image=img.astype(np.float32)), "image: expected dtype uint8"),
+        (dict(image=img[..., :2]), r"image: expected shape \[h, w, 3\]"),
+        (dict(image=img[None]), r"image: expected shape \[h, w, 3\]"),
+        (dict(state=np.full(51, np.nan)), "state: NaN or inf"),
+        (dict(state=np.zeros(50)), r"state: expected shape \(51,\), \(102,\) or \(212,\)"),
+        (dict(hand="middle"), "hand: unknown hand 'middle'"),
+        (dict(fov=[70.0, 50.0]), r"fov: .* outside \(0, pi\)"),
+        (dict(fov=[1.0]), r"fov: expected \[2\]"),
+        (dict(fov=None), "pass exactly one"),
+    ]
+    base = dict(image=img, instruction="pick up the cup", fov=fov[0], state=state[0], hand="right")
+    for change, msg in cases:
+        kw = dict(base, **change)
+        with pytest.raises(InputError, match=msg):
+            pol(kw["image"], kw["instruction"], kw["fov"], kw["state"], kw["hand"])
+    with pytest.raises(InputError, match="hand='both' needs"):
+        pol(img, "cup", fov[0], state[0], "both")
+
+
+def test_bad_artifacts_are_clear_errors(artifact, tmp_path):
+    path, m = artifact
+    junk = tmp_path / "junk.wh0"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ArtifactError, match="not a zip file"):
+        load(str(junk))
+    with pytest.raises(ArtifactError, match="no such artifact"):
+        load(str(tmp_path / "missing.wh0"))
+
+    def rewrite(name, edit_manifest=None, edit_member=None):
+        out = tmp_path / name
+        with zipfile.ZipFile(path) as src, zipfile.ZipFile(out, "w") as dst:
+            for n in src.namelist():
+                data = src.read(n)
+                if n == "manifest.json" and edit_manifest:
+                    data = json.dumps(edit_manifest(json.loads(data))).encode()
+                if edit_member and n == edit_member[0]:
+                    data = edit_member[1](data)
+                dst.writestr(n, data)
+        return str(out)
+
+    with pytest.raises(ArtifactError, match="format_version' is 99"):
+        load(rewrite("v99.wh0", lambda d: dict(d, format_version=99)))
+    with pytest.raises(ArtifactError, match=r"exported for platforms \['cuda'\].*'cpu'"):
+        load(rewrite("cuda.wh0", lambda d: dict(d, platforms=["cuda"])))
+    with pytest.raises(ArtifactError, match="member 'stats.json' has sha256"):
+        load(rewrite("tampered.wh0", edit_member=("stats.json", lambda b: b.replace(b"0", b"1", 1))))
+    with pytest.raises(ArtifactError, match="cannot be deserialized"):
+        load(rewrite("fn.wh0", edit_member=("sample.jaxexport", lambda b: b[:100])), verify=False)
+
+
+def test_finite_input_never_gives_nan(pol):
+    img = np.full((S, S, 3), 255, np.uint8)
+    out = pol.batch([img, img * 0], ["", "cup " * 200], np.array([[1e-6, 1e-6], [np.pi - 1e-6, 3.1]]),
+                    np.array([np.full(51, 3e37), np.full(51, -3e37)], np.float32), "right", rng=0)
+    assert np.all(np.isfinite(out))
+
+
+def test_grasp_prior_monotone_closure_then_release():
+    idx = runtime.types.hand_slice("right").start + 6 + 3 * np.arange(12) + 2
+    rng = np.random.default_rng(0)
+    p = GraspPrior(grasp_flexion=0.7, hold_calls=2)
+    a = rng.normal(0, 0.05, (16, 102)).astype(np.float32)
+    a[:, idx] = (np.linspace(0.0, 0.5, 16) + 0.2 * np.sin(np.arange(16)))[:, None]   # closing, with jitter
+    out = p(a, ("right",), state=None)
+    assert np.all(np.diff(out[:, idx], axis=0) >= 0)                         # never opens
+    keep = np.setdiff1d(np.arange(102), idx)
+    np.testing.assert_array_equal(out[:, keep], a[:, keep])                 # wrist, thumb, left untouched
+    opening = a.copy()
+    opening[:, idx] = 0.1                                                   # the next chunk tries to open
+    out2 = p(opening, ("right",))
+    np.testing.assert_allclose(out2[:, idx], np.broadcast_to(out[-1, idx], (16, 12)))
+    # Closed for two calls: the grasp is reached, the prior lets the hand open again.
+    closed = a.copy()
+    closed[:, idx] = 1.0
+    p(closed, ("right",)), p(closed, ("right",))
+    assert p.grasped["right"]
+    np.testing.assert_array_equal(p(opening, ("right",)), opening)
+    p.reset()
+    assert not p.grasped["right"] and np.all(np.diff(p(a, ("right",))[:, idx], axis=0) >= 0)
+    # Left hand closes along -z; a closed state holds the floor from the first call; off means off.
+    left = runtime.types.hand_slice("left").start + 6 + 3 * np.arange(12) + 2
+    b = np.zeros((16, 102), np.float32)
+    st = np.zeros(102, np.float32)
+    st[left] = -0.4
+    np.testing.assert_allclose(GraspPrior()(b, ("left",), st)[:, left], -0.4)
+    np.testing.assert_array_equal(GraspPrior(enabled=False)(a, ("right",)), a)
+
+
+def test_inspire_commands_within_limits(pol):
+    from wh0_jax import retarget
+    from wh0_jax.data import geometry
+
+    rng = np.random.default_rng(1)
+    a = np.zeros((16, 102), np.float32)
+    a[:, 57:102] = rng.uniform(-0.3, 1.2, (16, 45))
+    pose = runtime.mano_pose(a, "right")
+    r = geometry.matrix_from_axis_angle(pose[:, 3:].reshape(16, 15, 3))
+    np.testing.assert_allclose(geometry.euler_from_matrix(r).reshape(16, 45), a[:, 57:102], atol=1e-5)
+    q = pol.inspire(a, "right")
+    lo, hi = retarget.limits("dexurdf")
+    assert q.shape == (16, 6) and np.all(q >= lo) and np.all(q <= hi) and np.all(np.isfinite(q))
+    with pytest.raises(InputError, match="per hand"):
+        pol.inspire(a, "both")
+
+
+def test_compute_dtype_params_give_the_same_actions(tmp_path):
+    """bf16-compute model: kernels stored in bf16 (half the bytes) sample exactly what fp32 params sample."""
+    cfg = configs.override(configs.get("tiny"), {"policy.backbone.dtype": "bfloat16", "policy.dit.dtype": "bfloat16"})
+    params = policy.init(cfg.policy, jax.random.key(0))
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    a = ex.export_policy(cfg, params, str(tmp_path / "f32.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    b = ex.export_policy(cfg, params, str(tmp_path / "bf16.wh0"), tokenizer_dir=tok, platforms=("cpu",),
+                         params_dtype="compute")
+    assert os.path.getsize(tmp_path / "bf16.wh0") < 0.7 * os.path.getsize(tmp_path / "f32.wh0")
+    assert a["platforms"] == ["cpu"]
+    pa, pb = load(str(tmp_path / "f32.wh0")), load(str(tmp_path / "bf16.wh0"))
+    obs = pa.preprocess(*_inputs(2))
+    key = np.array([3, 4], np.uint32)
+    np.testing.assert_array_equal(pa.sample_normalized(obs, key), pb.sample_normalized(obs, key))
+
+
+def test_export_cli(run, tmp_path, capsys):
+    from wh0_jax import cli
+
+    out, tok = run
+    path = str(tmp_path / "cli.wh0")
+    assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--platforms", "cpu",
+                     "--no-prior"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    assert load(path).prior.enabled is False
+    assert cli.main(["export", "--run", str(tmp_path / "nope"), "--out", path]) == 2
+    assert cli.main(["export", "--run", out, "--out", path]) == 1        # no tokenizer at hand
+    assert "pass --tokenizer" in capsys.readouterr().err
