@@ -1,0 +1,24 @@
+"""The benchmark scripts keep working (tiny configs on CPU); their numbers are not asserted."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_train_step_bench_runs_and_writes_json(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "wh0_jax.cli", "bench", "train", "--config", "tiny", "--batch", "2",
+                        "--steps", "2", "--warmup", "1", "--no-matmul", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 1 and "error" not in rows[0], rows
+    row = rows[0]
+    assert row["batch"] == 2 and row["step_s_median"] > 0 and row["softcap_applied"]
+    assert abs(row["samples_per_s"] - 2 / row["step_s_median"]) < 1e-6
+    assert row["model_flops"] == sum(row["flop_terms"].values()) > 0
+    assert "samples/s" in r.stdout and "lm_fwd_bwd" in r.stdout  # the table and the FLOP terms are printed

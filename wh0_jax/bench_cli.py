@@ -1,0 +1,33 @@
+"""`wh0 bench {train,loader,infer,retarget} [ARGS...]`: runs the benchmark scripts of a source checkout's bench/."""
+from __future__ import annotations
+
+import os
+import runpy
+import sys
+
+SCRIPTS = {"train": "train_step.py", "loader": "loader.py", "infer": "infer.py", "retarget": "retarget.py"}
+
+
+def bench_dir() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench")
+
+
+def main(argv):
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SCRIPTS:
+        print(f"usage: wh0 bench {{{','.join(SCRIPTS)}}} [ARGS...]   (`wh0 bench NAME --help` for its arguments)",
+              file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    path = os.path.join(bench_dir(), SCRIPTS[argv[0]])
+    if not os.path.exists(path):
+        print(f"wh0 bench {argv[0]}: {path} not found; benchmarks run from a source checkout "
+              "(pip install -e .)", file=sys.stderr)
+        return 2
+    old = sys.argv
+    sys.argv = [path] + list(argv[1:])
+    try:
+        runpy.run_path(path, run_name="__main__")
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        sys.argv = old
+    return 0
