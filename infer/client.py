@@ -15,7 +15,8 @@ class PolicyClient:
     def __init__(self, url: str = "ws://127.0.0.1:8000", timeout: float = 60.0):
         from websockets.sync.client import connect
 
-        self._ws = connect(url, max_size=None, open_timeout=timeout, compression=None)
+        # Entered like a context manager (websockets >= 17 wants that); `close` leaves it.
+        self._ws = connect(url, max_size=None, open_timeout=timeout, compression=None).__enter__()
         self.timeout = timeout
         self.metadata = wire.unpack(self._ws.recv(timeout=timeout))
 

@@ -2,7 +2,8 @@
 
 On connect the server sends its metadata (config, image size, prompt length, platforms, artifact hash). Then each
 request is a dict (see PolicyClient) and each reply {"actions": [16, 102] or [b, 16, 102], "server_timing":
-{"infer_ms", "total_ms"}, "prior": {...}[, "inspire": [16, 6]]} or {"error": message}. Every connection is one
+{"infer_ms", "total_ms"}, "prior": {...}[, "inspire": [16, 6]]} or {"error": message}. "prior": bool in a
+request switches that connection's grasp prior. Every connection is one
 robot: it has its own grasp prior (and Inspire warm start) and "reset": True starts its next episode. Inference
 runs in one worker thread (the device is used by one call at a time), never on the event loop, so connections are
 accepted and served while a call is running. Binds to 127.0.0.1 unless told otherwise.
@@ -55,6 +56,8 @@ class PolicyServer:
     # -- one request (worker thread) ------------------------------------------------------------------------
     def _infer(self, req: dict, session: _Session) -> dict:
         t0 = time.perf_counter()
+        if "prior" in req:  # the robot switches its grasp prior on or off
+            session.prior.enabled = bool(req["prior"])
         if req.get("reset"):
             session.prior.reset()
             session.q_prev = {}
