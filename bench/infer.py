@@ -1,0 +1,188 @@
+"""Inference latency of the exported policy: one call = camera image in -> 16 physical actions out, warm.
+
+    python bench/infer.py [--config paligemma2_3b_224] [--run RUN_DIR] [--batch 1,4] [--iters 30]
+                          [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
+
+Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
+would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
+of a 480x640 frame, tokenisation, state normalisation, the exported sample, un-normalisation; batch 1 with the
+grasp prior) and the exported function alone on preprocessed inputs; p50 / p90 over --iters calls after warm-up.
+With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child process of this run on the same
+device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return f"CPU, {os.cpu_count()} cores ({platform.processor() or platform.machine()})"
+    return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
+
+
+def _pct(ts, q) -> float:
+    ts = sorted(ts)
+    return 1000 * ts[min(len(ts) - 1, int(round(q * (len(ts) - 1))))]
+
+
+def run_peer(path: str, batches: str, iters: int, extra: str, timeout: float) -> dict:
+    """The peer script in a child process -> {"args", "results" [per batch] | "error"}."""
+    fd, out = tempfile.mkstemp(suffix=".json")
+    os.close(fd)
+    cmd = [sys.executable, path, "--batch", batches, "--iters", str(iters), "--json-out", out] + shlex.split(extra)
+    t0 = time.perf_counter()
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        if r.returncode != 0:
+            return {"args": extra, "error": f"exit {r.returncode}: {r.stderr[-1500:]}"}
+        with open(out) as f:
+            res = json.load(f)
+        return {"args": extra, "results": res, "wall_s": time.perf_counter() - t0}
+    except subprocess.TimeoutExpired:
+        return {"args": extra, "error": f"timed out after {timeout:.0f} s"}
+    except (OSError, json.JSONDecodeError) as e:
+        return {"args": extra, "error": f"{type(e).__name__}: {e}"}
+    finally:
+        if os.path.exists(out):
+            os.remove(out)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paligemma2_3b_224", help="config of the random-init export")
+    p.add_argument("--run", help="export this run directory instead of a random init")
+    p.add_argument("--batch", default="1,4")
+    p.add_argument("--iters", type=int, default=30)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--params-dtype", default="compute", choices=["stored", "compute"])
+    p.add_argument("--image-hw", default="480,640", help="camera frame size fed to the call")
+    p.add_argument("--peer", help="path of peer_torch_infer.py: run it first, in a child process of this run")
+    p.add_argument("--peer-args", action="append", default=None,
+                   help="extra peer arguments, one peer run per use (default: one run, no extra arguments)")
+    p.add_argument("--peer-timeout", type=float, default=240.0)
+    p.add_argument("--json-out", default=None)
+    a = p.parse_args(argv)
+    batches = [int(b) for b in a.batch.split(",") if b.strip()]
+    t_start = time.perf_counter()
+
+    peers = []
+    if a.peer:  # before jax initialises the device, so both see the whole card
+        for extra in a.peer_args or [""]:
+            print(f"peer: {a.peer} {extra}".rstrip(), flush=True)
+            peers.append(run_peer(a.peer, a.batch, a.iters, extra, a.peer_timeout))
+            print(json.dumps(peers[-1])[:600], flush=True)
+
+    import jax
+
+    from wh0_jax.infer import export as ex
+    from wh0_jax.infer import load
+
+    tmp = tempfile.mkdtemp(prefix="wh0_bench_infer_")
+    path = os.path.join(tmp, "policy.wh0")
+    t0 = time.perf_counter()
+    if a.run:
+        m = ex.export_run(a.run, path, params_dtype=a.params_dtype)
+    else:
+        m = ex.export_random(a.config, path, params_dtype=a.params_dtype)
+    export_s = time.perf_counter() - t0
+    size_mb = os.path.getsize(path) / 2 ** 20
+    print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB) in {export_s:.1f} s", flush=True)
+
+    t0 = time.perf_counter()
+    pol = load(path)
+    jax.block_until_ready(pol._params)
+    load_s = time.perf_counter() - t0
+    print(f"artifact load (hash check + device put) {load_s:.2f} s", flush=True)
+
+    h, w = (int(x) for x in a.image_hw.split(","))
+    rng = np.random.default_rng(0)
+    rows = []
+    for b in batches:
+        images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
+        instr = ["pick up the red cup and put it in the bowl"] * b
+        fov = np.full((b, 2), 1.1)
+        state = rng.normal(0, 0.3, (b, 51)).astype(np.float32)
+        if b == 1:
+            call = lambda: pol(images[0], instr[0], fov[0], state[0], "right")
+        else:
+            call = lambda: pol.batch(images, instr, fov, state, "right")
+        t0 = time.perf_counter()
+        out = call()
+        first_s = time.perf_counter() - t0
+        for _ in range(a.warmup):
+            call()
+        ts = []
+        for _ in range(a.iters):
+            t0 = time.perf_counter()
+            out = call()
+            ts.append(time.perf_counter() - t0)
+        obs = pol.preprocess(images, instr, fov, state, "right")
+        key = np.array([0, 1], np.uint32)
+        pol.sample_normalized(obs, key)
+        fs = []
+        for _ in range(a.iters):
+            t0 = time.perf_counter()
+            pol.sample_normalized(obs, key)
+            fs.append(time.perf_counter() - t0)
+        rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
+                     "fn_p90_ms": _pct(fs, 0.9), "first_call_s": first_s, "finite": bool(np.isfinite(out).all()),
+                     "out_shape": list(np.shape(out))})
+
+    peer_p50 = {}
+    for pr in peers:
+        for r in pr.get("results", []):
+            peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
+    print()
+    print(f"{'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'first call s':>12} | peer")
+    print("-" * 90)
+    for r in rows:
+        peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
+                         for args, p50, _ in peer_p50.get(r["batch"], []))
+        print(f"{r['batch']:>5} | {r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | "
+              f"{r['first_call_s']:>12.1f} | {peer or '-'}")
+    for pr in peers:
+        if "error" in pr:
+            print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
+    res = {"bench": "infer", "date": datetime.date.today().isoformat(), "commit": _commit(), "device": _device(),
+           "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
+           "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
+           "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
+           "peer": peers, "total_s": time.perf_counter() - t_start,
+           "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
+    print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
+    if a.json_out:
+        tmp_json = a.json_out + ".tmp"
+        with open(tmp_json, "w") as f:
+            json.dump(res, f, indent=1)
+        os.replace(tmp_json, a.json_out)
+    os.remove(path)
+    os.rmdir(tmp)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
