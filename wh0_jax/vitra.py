@@ -35,8 +35,8 @@ How VITRA computes, and how our model matches it (defaults unchanged: each point
 2. Sequence and positions. VITRA builds [256 image placeholders | <bos> prompt \\n | padding] + [FoV, cognition]
    and moves the valid tokens to the left (`move_masked_to_left`), then uses positions 1..n. We keep
    [image | prompt with padding | FoV | cognition] and number positions by the running count of valid tokens, the
-   same numbers on every valid token. `wh0_jax.policy.obs_from_vitra` takes VITRA's ids as they are (its "\\n"
-   included).
+   same numbers on every valid token. `wh0_jax.policy.obs_from_vitra` takes VITRA's ids as they are (the "\\n"
+   that PaliGemma's processor appends included; `wh0_jax.tokenizer.tokenize` writes <bos> prompt without it).
 3. Prefix mask. VITRA calls PaliGemma's `_update_causal_mask(..., is_training=False)`: full attention over the
    prefix, padded keys masked. Ours is the same prefix-LM mask.
 4. Where the cognition feature is read. `extract_cognition_token` gathers the final-norm hidden state
