@@ -1,12 +1,12 @@
 """A websocket policy server for the robot PC (openpi style: msgpack + numpy frames, one request -> one reply).
 
 On connect the server sends its metadata (config, image size, prompt length, platforms, artifact hash). Then each
-request is a dict (see PolicyClient) and each reply {"actions": [16, 102] or [b, 16, 102], "server_timing":
-{"infer_ms", "total_ms"}, "prior": {...}[, "inspire": [16, 6]]} or {"error": message}. "prior": bool in a
-request switches that connection's grasp prior. Every connection is one
-robot: it has its own grasp prior (and Inspire warm start) and "reset": True starts its next episode. Inference
-runs in one worker thread (the device is used by one call at a time), never on the event loop, so connections are
-accepted and served while a call is running. Binds to 127.0.0.1 unless told otherwise.
+request is a dict (see PolicyClient) and each reply is {"actions": [16, 102] or [b, 16, 102], "server_timing":
+{"infer_ms": the policy call, "total_ms": arrival to reply, queueing and Inspire included}, "prior": {...}
+[, "inspire": [16, 6]]}, or {"error": message}. Every connection is one robot: it has its own grasp prior (and
+Inspire warm start); "reset": True starts its next episode and "prior": bool switches its prior. Inference runs
+in one worker thread (the device serves one call at a time), never on the event loop, so connections are accepted
+and served while a call is running. Binds to 127.0.0.1 unless told otherwise.
 """
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ import threading
 import time
 
 import numpy as np
+
+from websockets.exceptions import ConnectionClosed
 
 from wh0_jax.infer import wire
 from wh0_jax.infer.prior import GraspPrior
@@ -90,7 +92,7 @@ class PolicyServer:
         if req.get("inspire") and not batched:
             reply["inspire"] = self.policy.inspire(out, hand if hand != "both" else "right",
                                                    req.get("inspire_variant", "dexurdf"), warm=session.q_prev)
-        reply["server_timing"] = {"infer_ms": infer_ms, "total_ms": 1000 * (time.perf_counter() - t0)}
+        reply["server_timing"] = {"infer_ms": infer_ms}
         return reply
 
     # -- the event loop ---------------------------------------------------------------------------------------
@@ -98,21 +100,26 @@ class PolicyServer:
         session = _Session(self.policy.manifest.get("prior", {}), self.prior_enabled)
         await ws.send(wire.pack(self.metadata))
         loop = asyncio.get_running_loop()
-        async for msg in ws:
-            try:
-                req = wire.unpack(msg)
-                if not isinstance(req, dict):
-                    raise InputError(f"request: expected a dict, got {type(req).__name__}")
-                reply = await loop.run_in_executor(self._pool, self._infer, req, session)
-                self.calls += 1
-                if "server_timing" in reply:
-                    log.info("call %d: %.1f ms", self.calls, reply["server_timing"]["infer_ms"])
-            except (InputError, ValueError, TypeError, KeyError) as e:
-                reply = {"error": f"{type(e).__name__}: {e}"}
-            except Exception as e:  # a failed call must not take the robot's connection down; it is logged
-                log.exception("policy call failed")
-                reply = {"error": f"{type(e).__name__}: {e}"}
-            await ws.send(wire.pack(reply))
+        try:
+            async for msg in ws:
+                t0 = time.perf_counter()
+                try:
+                    req = wire.unpack(msg)
+                    if not isinstance(req, dict):
+                        raise InputError(f"request: expected a dict, got {type(req).__name__}")
+                    reply = await loop.run_in_executor(self._pool, self._infer, req, session)
+                    self.calls += 1
+                    if "server_timing" in reply:  # total: from the message's arrival, queueing included
+                        reply["server_timing"]["total_ms"] = 1000 * (time.perf_counter() - t0)
+                        log.info("call %d: %.1f ms", self.calls, reply["server_timing"]["infer_ms"])
+                except (InputError, ValueError, TypeError, KeyError) as e:
+                    reply = {"error": f"{type(e).__name__}: {e}"}
+                except Exception as e:  # a failed call must not take the robot's connection down; it is logged
+                    log.exception("policy call failed")
+                    reply = {"error": f"{type(e).__name__}: {e}"}
+                await ws.send(wire.pack(reply))
+        except ConnectionClosed:  # the robot went away without a close frame; its session ends here
+            log.info("connection dropped by the client")
 
     async def _main(self):
         from websockets.asyncio.server import serve
