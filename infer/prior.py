@@ -57,7 +57,10 @@ class GraspPrior:
                 "floor": {h: None if f is None else f.tolist() for h, f in self._floor.items()}}
 
     def __call__(self, actions: np.ndarray, hands=("right",), state: np.ndarray | None = None) -> np.ndarray:
-        """Applies the prior to one chunk. actions [chunk, 102] physical; state [102] physical or None -> [chunk, 102]."""
+        """Applies the prior to one chunk of `hands`.
+
+        actions [chunk, 102] physical; state [102] physical (the hand's current pose) or None -> [chunk, 102].
+        """
         a = np.array(actions, np.float32, copy=True)
         if a.ndim != 2 or a.shape[1] < types.ACTIVE_ACTION_DIM:
             raise ValueError(f"GraspPrior: actions must be [chunk, {types.ACTIVE_ACTION_DIM}], got {a.shape}")
