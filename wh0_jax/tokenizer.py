@@ -52,14 +52,20 @@ def words_of(text: str) -> list[str]:
     return re.findall(r"\w+|[^\w\s]", text.lower())
 
 
-def tokenize(tokenizer, texts, length: int) -> tuple[np.ndarray, np.ndarray]:
-    """Right-padded (or truncated) ids [n, length] int32 and mask [n, length] bool; a prompt starts with <bos>."""
+PROMPT_SUFFIX = "\n"  # PaliGemma's processor ends every prompt with a newline (VITRA's prompts too)
+
+
+def tokenize(tokenizer, texts, length: int, suffix: str = PROMPT_SUFFIX) -> tuple[np.ndarray, np.ndarray]:
+    """Right-padded (or truncated) ids [n, length] int32 and mask [n, length] bool of `<bos> text + suffix`.
+
+    The word-level tokenizer drops the newline (whitespace); PaliGemma's SentencePiece keeps it as a token.
+    """
     ids = np.zeros((len(texts), length), np.int32)
     mask = np.zeros((len(texts), length), bool)
     pad = tokenizer.pad_token_id or 0
     ids[:] = pad
     for i, t in enumerate(texts):
-        enc = tokenizer(t, add_special_tokens=True)["input_ids"][:length]
+        enc = tokenizer(t + suffix, add_special_tokens=True)["input_ids"][:length]
         ids[i, :len(enc)] = enc
         mask[i, :len(enc)] = True
     return ids, mask
