@@ -102,6 +102,9 @@ def test_exported_equals_in_process_sample(pol, trained, sample_fn):
                                rtol=1e-5, atol=1e-5)
     other = pol.sample_normalized(obs, np.array([7, 12], np.uint32))
     assert np.abs(other - got).max() > 1e-3  # the key matters
+    n = pol._fn._cache_size()
+    pol.sample_normalized(pol.preprocess(*_inputs(3, seed=9)), key)
+    assert pol._fn._cache_size() == n  # new inputs of a seen batch size: no recompilation
 
 
 def test_pipeline_is_the_training_pipeline(run, pol, trained, sample_fn):
