@@ -211,3 +211,37 @@ def test_eval_is_deterministic_and_batch_independent(tiny_run, tiny_data, tmp_pa
     nm = [e["no_model_cm"] for e in a["per_episode"]]
     c = go(16, "c")
     assert [e["no_model_cm"] for e in c["per_episode"]] == nm
+
+
+def test_eval_of_the_exported_artifact_matches_the_run(tiny_run, tiny_data, tmp_path):
+    from wh0_jax.cli import main
+
+    art = str(tmp_path / "tiny.wh0")
+    assert main(["export", "--run", tiny_run, "--out", art, "--platforms", "cpu"]) == 0
+    for flag, path, name in (("--run", tiny_run, "r"), ("--artifact", art, "a")):
+        assert main(["eval", flag, path, "--data", tiny_data, "--out", str(tmp_path / name), "--batch-size", "4",
+                     "--quiet", "--limit", "3"]) == 0
+    r, a = (json.load(open(tmp_path / n / "eval_report.json")) for n in ("r", "a"))
+    for x, y in zip(r["per_episode"], a["per_episode"]):
+        assert x["episode_id"] == y["episode_id"] and x["no_model_cm"] == y["no_model_cm"]
+        assert abs(x["policy_cm"] - y["policy_cm"]) < 1e-3  # same preprocessing, same noise
+    assert abs(r["action_mse"]["all"] - a["action_mse"]["all"]) < 1e-3 * r["action_mse"]["all"]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Proof of learning (slow: a full demo training on CPU)
+# --------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
+    """`wh0 train --config demo` then `wh0 eval`: the trained policy's hand-object distance on the held-out eval
+    split (unseen colour-shape pairs) is well below the "No model" row."""
+    from wh0_jax.cli import main
+
+    data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")
+    assert main(["train", "--config", "demo", "--data", data, "--out", run, "--quiet"]) == 0
+    assert main(["eval", "--run", run, "--data", data, "--quiet"]) == 0
+    r = json.load(open(os.path.join(run, "eval", "eval_report.json")))
+    d = r["hand_object_distance_cm"]
+    assert r["episodes"] == 32
+    assert d["policy"]["mean"] < 0.6 * d["no_model"]["mean"], d

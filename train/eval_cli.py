@@ -126,8 +126,11 @@ class ArtifactPolicy:
 
         text = ["" if self.blank else t for t in batch["instruction"]]
         # The frames are stored square, so the artifact's crop is the whole frame and the FoV is the stored one.
+        import jax
+
+        key = np.asarray(jax.random.key_data(jax.random.PRNGKey(seed)), np.uint32)  # the run's key: same noise
         phys = self._p.batch(list(batch["image"]), text, np.asarray(batch["fov"], np.float64), batch["state"],
-                             hand=ev.HAND, rng=seed)
+                             hand=ev.HAND, rng=key)
         out = np.zeros(phys.shape[:2] + (types.ACTION_DIM,))
         out[..., : phys.shape[-1]] = phys
         return out
@@ -267,13 +270,16 @@ def run_eval(a) -> dict:
         out = a.out or os.path.splitext(os.path.abspath(a.artifact))[0] + "_eval"
     batch = -(-a.batch_size // pol.devices) * pol.devices  # a multiple of the device count
     try:
-        targets = {e["episode_id"]: np.asarray(e["target_xyz"], np.float64)
-                   for e in read_episodes_meta(a.data, a.split) if "target_xyz" in e}
+        meta = read_episodes_meta(a.data, a.split)
     except (FileNotFoundError, KeyError):
-        targets = None  # not the demo dataset: no known targets to compare the estimates with
+        meta = []  # not the demo dataset: no known targets to compare the estimates with
+    targets = {e["episode_id"]: np.asarray(e["target_xyz"], np.float64) for e in meta if "target_xyz" in e}
+    objects = {e["episode_id"]: np.asarray([o["xyz"] for o in e["objects"]], np.float64)
+               for e in meta if e.get("objects")}
     t0 = time.perf_counter()
     report, draw = ev.evaluate(pol, data_dir=a.data, split=a.split, batch_size=batch, mse_stride=a.mse_stride,
-                               limit=a.limit, seed=a.seed, targets=targets, log=None if a.quiet else print)
+                               limit=a.limit, seed=a.seed, targets=targets, objects=objects,
+                               log=None if a.quiet else print)
     report = {"policy": pol.info, "data": os.path.abspath(a.data), "seconds": round(time.perf_counter() - t0, 2),
               **report}
     os.makedirs(out, exist_ok=True)
@@ -297,6 +303,9 @@ def main(argv=None):
     print(f"  ground-truth actions {fmt(d['gt_actions'])}")
     for src, v in d["per_source"].items():
         print(f"  {src:<8} policy {fmt(v['policy'])}   No model {fmt(v['no_model'])}")
+    if "nearest_object_is_target" in r:
+        g = r["nearest_object_is_target"]
+        print(f"predicted wrist ends nearest the target object (not a distractor): {g['rate']:.0%} of {g['n']}")
     if "target_error_cm" in r:
         print(f"target estimate vs known target: {fmt(r['target_error_cm'])} cm")
     print("action MSE (normalised): " + ", ".join(f"{k} {v:.4f}" for k, v in r["action_mse"].items()))

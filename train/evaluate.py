@@ -116,13 +116,16 @@ def project(k: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32, mse_stride: int = 8,
-             limit: int | None = None, seed: int = 0, targets: dict | None = None, log=print):
+             limit: int | None = None, seed: int = 0, targets: dict | None = None, objects: dict | None = None,
+             log=print):
     """Runs a policy over a split -> (report dict, per-episode drawing data [{image, k, gt, pred, target, row}]).
 
     policy: `policy(batch, seed) -> physical actions [b, chunk, 192]` with `policy.chunk` and `policy.stats`
     (its normalisation stats, read_stats format, for the MSE in normalised units); batch holds the frames as
     stored: image uint8 [b, h, w, 3] RGB, instruction [b] str, fov [b, 2], state / state_mask [b, 212] (physical).
-    targets: {episode_id: xyz} known targets (the demo's) to report the estimation error.
+    targets: {episode_id: xyz} known targets (the demo's) to report the estimation error; objects: {episode_id:
+    [n, 3]} every object of the scene (camera frame), to report how often the predicted wrist ends nearest the
+    target object rather than a distractor.
     """
     chunk = int(policy.chunk)
     eps = read_split_episodes(data_dir, split)
@@ -216,8 +219,13 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
                "policy_cm": float(metrics.distance_cm(pr_pos[n], target)),
                "no_model_cm": float(metrics.distance_cm(p0, target)),
                "gt_actions_cm": float(metrics.distance_cm(gt_pos[n], target))}
+        row["pred_xyz"], row["target_xyz"] = pr_pos[n].tolist(), target.tolist()
         if targets and ep.episode_id in targets:
             row["target_error_cm"] = float(metrics.distance_cm(target, targets[ep.episode_id]))
+        if objects and ep.episode_id in objects:
+            obj = np.asarray(objects[ep.episode_id], np.float64)
+            row["nearest_object_is_target"] = bool(np.argmin(metrics.distance_cm(obj, pr_pos[n])) ==
+                                                   np.argmin(metrics.distance_cm(obj, target)))
         rows.append(row)
         img = images[ep.episode_id]
         draw.append({"image": img, "k": intrinsics_from_fov(fov[k], img.shape[0]),
@@ -228,6 +236,9 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
     report = {"split": split, "episodes": len(rows), "episodes_read": len(eps), "skipped": skipped,
               "evaluated_frames": len(items), "seed": seed,
               "hand_object_distance_cm": _distance_table(rows), "action_mse": mse, "per_episode": rows}
+    if any("nearest_object_is_target" in r for r in rows):
+        hits = [r["nearest_object_is_target"] for r in rows if "nearest_object_is_target" in r]
+        report["nearest_object_is_target"] = {"rate": float(np.mean(hits)), "n": len(hits)}
     if any("target_error_cm" in r for r in rows):
         report["target_error_cm"] = metrics.summarize([r["target_error_cm"] for r in rows if "target_error_cm" in r])
     return report, draw
