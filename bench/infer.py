@@ -16,32 +16,16 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _device() -> str:
-    import jax
-
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return f"CPU, {os.cpu_count()} cores ({platform.processor() or platform.machine()})"
-    return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import commit, device  # noqa: E402
 
 
 def _pct(ts, q) -> float:
@@ -167,7 +151,7 @@ def main(argv=None) -> int:
     for pr in peers:
         if "error" in pr:
             print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
-    res = {"bench": "infer", "date": datetime.date.today().isoformat(), "commit": _commit(), "device": _device(),
+    res = {"bench": "infer", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
            "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,

@@ -16,8 +16,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,24 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import commit, device  # noqa: E402
+
 from wh0_jax import retarget as R
 from wh0_jax.retarget import inspire as ins
 from wh0_jax.retarget import mano, solve
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _device() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return f"CPU, {os.cpu_count()} cores ({platform.processor() or platform.machine()})"
-    return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
 
 
 def _time(fn, x, min_s=0.3, max_reps=20):
@@ -178,7 +164,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
     t0 = time.perf_counter()
-    print(f"retargeting benchmark on {_device()} (jax {jax.__version__}, commit {_commit()})", flush=True)
+    print(f"retargeting benchmark on {device()} (jax {jax.__version__}, commit {commit()})", flush=True)
     rows, acc = bench_ours(batches, args.max_call_s)
     print(f"  accuracy ({acc['frames']} frames): round trip {acc['round_trip_joint_err_rad']:.4f} rad, "
           f"{acc['round_trip_fingertip_err_mm']:.2f} mm; natural grasps -> robot {acc['grasp_fingertip_err_mm']:.1f} mm")
@@ -205,9 +191,9 @@ def main(argv=None) -> int:
         print(f"ours, sequence (warm start, scan): {dex['ours_sequence_frames_per_s']:,.0f} frames/s, "
               f"fingertip error {dex['ours_sequence_fingertip_err_mm']:.2f} mm "
               f"(wrist->tip only objective: {dex['ours_sequence_wrist_tip_only_fingertip_err_mm']:.2f} mm)")
-        where = f"per CPU core ({cores} cores)" if on_cpu else f"on {_device()} vs dex on one CPU core"
+        where = f"per CPU core ({cores} cores)" if on_cpu else f"on {device()} vs dex on one CPU core"
         print(f"ours, batched best: {best:,.0f} frames/s = {dex['ratio_batched_vs_dex_per_core']:.1f}x dex {where}")
-    result = {"device": _device(), "jax": jax.__version__, "commit": _commit(),
+    result = {"device": device(), "jax": jax.__version__, "commit": commit(),
               "date": time.strftime("%Y-%m-%d"), "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
               "config": dataclasses.asdict(R.load_config().retarget), "rows": rows, "accuracy": acc, "dex": dex,
               "wall_s": time.perf_counter() - t0}

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax.paligemma import stack_layers
+from wh0_jax.paligemma import rms_normalize, stack_layers
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
 
@@ -53,9 +53,7 @@ class HeadRMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x):
         w = self.param("scale", nn.initializers.ones_init(), (x.shape[-1],))
-        x32 = x.astype(jnp.float32)
-        y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
-        return (y * w.astype(jnp.float32)).astype(x.dtype)
+        return (rms_normalize(x, self.eps) * w.astype(jnp.float32)).astype(x.dtype)
 
 
 def _dense(cfg: DiTConfig, feats: int, name: str, init=_xavier, use_bias: bool = True) -> nn.Dense:

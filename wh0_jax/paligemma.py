@@ -116,6 +116,12 @@ def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
                    length=length, metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
 
 
+def rms_normalize(x, eps: float):
+    """x / rms(x) over the last axis, in float32 (callers apply their own weight and cast back)."""
+    x32 = x.astype(jnp.float32)
+    return x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + eps)
+
+
 class RMSNorm(nn.Module):
     """Gemma RMSNorm: x / rms(x) * (1 + w), computed in float32."""
     eps: float = 1e-6
@@ -123,9 +129,7 @@ class RMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x):
         scale = self.param("scale", nn.initializers.zeros_init(), (x.shape[-1],))
-        x32 = x.astype(jnp.float32)
-        y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
-        return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+        return (rms_normalize(x, self.eps) * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
 
 
 def make_attn_mask(input_mask: Bool[Array, "b s"], mask_ar: Int[Array, "b s"] | None = None) -> Bool[Array, "b s s"]:
