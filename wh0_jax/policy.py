@@ -160,8 +160,12 @@ def head_eps(params: dict, cfg: PolicyConfig, x_t, t, cog, state, state_mask, ac
 
 
 def _repeat(x: Array, r: int) -> Array:
-    """[b ...] -> [r * b ...], repeat-major (row i * b + j is example j)."""
-    return jnp.broadcast_to(x[None], (r,) + x.shape).reshape((r * x.shape[0],) + x.shape[1:])
+    """[b ...] -> [b * r ...], example-major (row j * r + i is example j).
+
+    Example-major keeps each example's repeats next to it, so a batch sharded over devices stays sharded the same
+    way after the repeat (repeat-major would make XLA replicate the repeated arrays across a data x fsdp mesh).
+    """
+    return jnp.broadcast_to(x[:, None], (x.shape[0], r) + x.shape[1:]).reshape((x.shape[0] * r,) + x.shape[1:])
 
 
 def _source_weights(cfg: PolicyConfig, source) -> tuple[Array, Array]:
@@ -207,17 +211,17 @@ def loss(params: dict, cfg: PolicyConfig, batch: dict, rng: jax.Array) -> tuple[
     eps = head_eps(params, cfg, x_t, t, _repeat(cog, r), _repeat(batch["state"].astype(jnp.float32), r),
                    _repeat(batch["state_mask"].astype(jnp.float32), r), amask, drop)
 
-    sq = ((eps - noise) ** 2 * amask).reshape(r, b, cfg.chunk, cfg.action_dim)
-    m = amask.reshape(r, b, cfg.chunk, cfg.action_dim)
+    sq = ((eps - noise) ** 2 * amask).reshape(b, r, cfg.chunk, cfg.action_dim)
+    m = amask.reshape(b, r, cfg.chunk, cfg.action_dim)
     w_wrist, w_joints = _source_weights(cfg, batch["source"])
     metrics = {}
     tot_num = tot_den = jnp.zeros((), jnp.float32)
     ex_num = ex_den = jnp.zeros((b,), jnp.float32)
     for name, sl in types.components().items():
         w = w_wrist if name.endswith("wrist") else w_joints
-        sq_e = sq[..., sl].sum(axis=(0, 2, 3))                     # [b]
-        m_e = m[..., sl].sum(axis=(0, 2, 3))                       # [b]
-        frames_e = m[..., sl].max(axis=-1).sum(axis=(0, 2))        # [b] active (repeat, frame) pairs
+        sq_e = sq[..., sl].sum(axis=(1, 2, 3))                     # [b]
+        m_e = m[..., sl].sum(axis=(1, 2, 3))                       # [b]
+        frames_e = m[..., sl].max(axis=-1).sum(axis=(1, 2))        # [b] active (repeat, frame) pairs
         metrics[f"loss/{name}"] = _safe_div(sq_e.sum(), m_e.sum())
         comp = _safe_div((w * sq_e).sum(), m_e.sum())
         tot_num = tot_num + comp * frames_e.sum()
