@@ -41,7 +41,10 @@ EXTRA_WORDS = ("left", "hand", "right", "none", "place", "on", "in", "a", ".", "
 FRAMES = 32            # frames per episode
 EA_INTERVAL, EA_OFFSET = 4, 2   # WM-H-EA: every 4th frame from frame 2 is re-drawn with the robot hand
 OBJECT_SIZE = 0.032    # half-extent, metres
-DEFAULT_COUNTS = {"train": {"wmh": 128, "teleop": 48}, "eval": {"wmh": 24, "teleop": 8}}
+DEFAULT_COUNTS = {"train": {"wmh": 256, "teleop": 96}, "eval": {"wmh": 48, "teleop": 16}}
+# Train: consecutive episodes share a scene (camera, objects, background) and reach for different objects of it,
+# so the frame alone does not tell the target and the policy must read the instruction (the grounding test).
+SCENE_VARIANTS = 2
 
 
 def _pairs(split: str) -> list[tuple[str, str]]:
@@ -111,7 +114,8 @@ def _scene(rng, split: str, source: str):
 def _trajectory(rng, source: str, target_xyz: np.ndarray):
     """World wrist translation [T,3], rotation [T,3,3], finger curls [T,15] and joint rotations [T,15,3,3]."""
     t = np.arange(FRAMES)
-    reach = 24 if source != "teleop" else 28
+    # The reach spans about one action chunk, so a chunk predicted from the first frames ends at the object.
+    reach = 17 if source != "teleop" else 19
     p0 = np.array([rng.uniform(-0.04, 0.16), rng.uniform(0.04, 0.11), rng.uniform(0.12, 0.18)])
     tau = np.clip(t / (reach - 1), 0, 1)
     s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5          # minimum jerk
@@ -120,8 +124,8 @@ def _trajectory(rng, source: str, target_xyz: np.ndarray):
     transl[:, 2] += arc * np.sin(np.pi * s)
     jitter = 0.002 if source != "teleop" else 0.0005
     transl[1:reach] += rng.normal(0, jitter, (reach - 1, 3))
-    d = target_xyz - p0
-    yaw = np.arctan2(d[1], d[0])
+    # The wrist faces the middle of the table, not the target: the start pose must not tell which object it is.
+    yaw = np.arctan2(0.3 - p0[1], -p0[0])
     e0 = np.array([rng.uniform(-0.4, 0.4), rng.uniform(0.2, 0.5), yaw + rng.uniform(-0.3, 0.3)])
     e1 = np.array([rng.uniform(-0.2, 0.2), rng.uniform(0.5, 0.8), yaw + rng.uniform(-0.15, 0.15)])
     eul = e0 + (e1 - e0) * s[:, None]
@@ -259,13 +263,19 @@ def make_demo_episode(seed: int, split: str, source: str, index: int, size: int 
     """One procedural episode and its frames: (episode dict, RGB frames uint8 [T, size, size, 3])."""
     sid = {"train": 0, "eval": 1}[split]
     srcid = {"wmh": 0, "teleop": 1}[source]
-    rng = np.random.default_rng([seed, sid, srcid, index])
+    variants = SCENE_VARIANTS if split == "train" else 1
+    rng = np.random.default_rng([seed, sid, srcid, index // variants])
     k, ext = _camera(rng, source, size)
     objects, tgt, instruction = _scene(rng, split, source)
-    target_world = objects[tgt][2]
-    transl, rot, curl, pose = _trajectory(rng, source, target_world)
+    transl, rot, curl, pose = _trajectory(rng, source, objects[tgt][2])
     skin = (rng.integers(170, 245), rng.integers(125, 195), rng.integers(95, 165))
     bg = _background(rng, source, size, k, ext, objects)
+    if index % variants:  # the same scene, another object of it as the target, its own motion
+        own = np.random.default_rng([seed, sid, srcid, index // variants, index % variants])
+        tgt = (tgt + index % variants) % len(objects)
+        instruction = TEMPLATES[own.integers(len(TEMPLATES))].format(*objects[tgt][:2])
+        transl, rot, curl, pose = _trajectory(own, source, objects[tgt][2])
+    target_world = objects[tgt][2]
     eid = f"demo_{split}_{source}_{index:05d}"
     target_cam = ext[:3, :3] @ target_world + ext[:3, 3]
     meta = {"target_xyz": [float(x) for x in target_cam], "target": list(objects[tgt][:2]),
@@ -314,7 +324,8 @@ def build_demo(out_dir: str, seed: int = 0, *, image_size: int = 112, counts: di
     An existing demo with the same parameters is kept unless `overwrite`.
     """
     counts = counts or DEFAULT_COUNTS
-    params = {"seed": int(seed), "image_size": int(image_size), "counts": counts, "frames": FRAMES}
+    params = {"seed": int(seed), "image_size": int(image_size), "counts": counts, "frames": FRAMES,
+              "scene_variants": SCENE_VARIANTS}
     manifest_path = os.path.join(out_dir, records.MANIFEST)
     if os.path.exists(manifest_path) and not overwrite:
         try:
