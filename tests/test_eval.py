@@ -245,5 +245,5 @@ def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     assert main(["eval", "--run", run, "--data", data, "--quiet"]) == 0
     r = json.load(open(os.path.join(run, "eval", "eval_report.json")))
     d = r["hand_object_distance_cm"]
-    assert r["episodes"] == 32
+    assert r["episodes"] == 64  # the demo eval split: 48 WM-H + 16 teleop
     assert d["policy"]["mean"] < 0.9 * d["no_model"]["mean"], d
