@@ -150,8 +150,24 @@ def override(cfg, updates: dict[str, Any]):
             node = node[p]
         if not isinstance(node, dict) or parts[-1] not in node:
             raise ValueError(f"--set {key}: no config field {parts[-1]!r}")
-        node[parts[-1]] = parse_value(value) if isinstance(value, str) else value
+        if isinstance(value, str):
+            value = value if value in _literal_options(type(cfg), parts) else parse_value(value)
+        node[parts[-1]] = value
     return from_dict(type(cfg), d)
+
+
+def _literal_options(cls, parts: list[str]) -> tuple:
+    """The string options of a Literal field (so `--set key=none` keeps the option "none", not None)."""
+    tp = cls
+    for p in parts:
+        if not dataclasses.is_dataclass(tp):
+            return ()
+        tp = typing.get_type_hints(tp)[p]
+    options = []
+    for t in (typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)):
+        if typing.get_origin(t) is typing.Literal:
+            options += [o for o in typing.get_args(t) if isinstance(o, str)]
+    return tuple(options)
 
 
 def parse_value(text: str):
