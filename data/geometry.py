@@ -80,3 +80,23 @@ def axis_angle_from_matrix(r: np.ndarray) -> np.ndarray:
     s = np.sin(theta)
     scale = np.where(s > 1e-9, theta / (2.0 * np.where(s > 1e-9, s, 1.0)), 0.5)
     return w * scale[..., None]
+
+
+def rotations_to_matrices(a, joints: int | None, where: str) -> np.ndarray:
+    """Axis-angle ([T,3] / [T,J*3] / [T,J,3]) or matrices ([T,3,3] / [T,J,3,3]) -> matrices [T,(J,)3,3].
+
+    joints: None for one rotation per frame (a wrist), J for per-joint rotations; `where` names the field in errors.
+    """
+    a = np.asarray(a, np.float64)
+    t = a.shape[0]
+    if joints is None:
+        if a.shape == (t, 3):
+            return matrix_from_axis_angle(a)
+        if a.shape == (t, 3, 3):
+            return a
+    else:
+        if a.shape in ((t, joints * 3), (t, joints, 3)):
+            return matrix_from_axis_angle(a.reshape(t, joints, 3))
+        if a.shape == (t, joints, 3, 3):
+            return a
+    raise ValueError(f"{where}: shape {a.shape} is neither axis-angle nor rotation matrices")

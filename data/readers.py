@@ -13,28 +13,11 @@ import cv2
 import numpy as np
 
 from wh0_jax.data.episode import new_episode
-from wh0_jax.data.geometry import matrix_from_axis_angle
+from wh0_jax.data.geometry import rotations_to_matrices
 from wh0_jax.types import HANDS, NUM_JOINTS
 
 META = "meta.json"
 ANNOTATIONS = "annotations.npz"
-
-
-def _rotations(a, joints: int | None, where: str) -> np.ndarray:
-    """Axis-angle ([T,3] / [T,J*3] / [T,J,3]) or matrices ([T,3,3] / [T,J,3,3]) -> matrices."""
-    a = np.asarray(a, np.float64)
-    t = a.shape[0]
-    if joints is None:
-        if a.shape == (t, 3):
-            return matrix_from_axis_angle(a)
-        if a.shape == (t, 3, 3):
-            return a
-    else:
-        if a.shape in ((t, joints * 3), (t, joints, 3)):
-            return matrix_from_axis_angle(a.reshape(t, joints, 3))
-        if a.shape == (t, joints, 3, 3):
-            return a
-    raise ValueError(f"{where}: shape {a.shape} is neither axis-angle nor rotation matrices")
 
 
 def intrinsics_from(meta: dict, arrays: dict, image_hw, where: str) -> np.ndarray:
@@ -89,10 +72,10 @@ def hands_from_arrays(arrays: dict, meta: dict, where: str) -> tuple[dict, int]:
                                + (f" or {h + '_inspire_q'!r}" if ours.endswith("_pose") else "") + ")")
             keys.append(ours if ours in arrays else alias)
         rot_key, pose_key = keys
-        rot = _rotations(arrays[rot_key], None, f"{where}: {rot_key}")
+        rot = rotations_to_matrices(arrays[rot_key], None, f"{where}: {rot_key}")
         if h in corr:
             rot = rot @ np.asarray(corr[h], np.float64)
-        pose = _rotations(arrays[pose_key], NUM_JOINTS, f"{where}: {pose_key}")
+        pose = rotations_to_matrices(arrays[pose_key], NUM_JOINTS, f"{where}: {pose_key}")
         kept_key = next((k for k in (f"{h}_kept", f"{h}_valid") if k in arrays), None)
         kept = np.asarray(arrays[kept_key], bool) if kept_key else np.ones(t, bool)
         betas = np.asarray(arrays.get(f"{h}_betas", np.zeros(10)), np.float64)

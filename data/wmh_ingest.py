@@ -35,7 +35,7 @@ import numpy as np
 
 from wh0_jax.data import episode as episode_lib
 from wh0_jax.data import wmh_ea, wmh_manifest
-from wh0_jax.data.geometry import matrix_from_axis_angle
+from wh0_jax.data.geometry import rotations_to_matrices
 from wh0_jax.types import HANDS, NUM_JOINTS
 
 ANNOTATIONS = "annotations.npz"
@@ -55,23 +55,6 @@ class QualityConfig:
     depth_range: tuple[float, float] = (0.05, 2.0)  # wrist z in the camera frame, metres
     min_frames: int = 8
     fps: float = 16.0                   # used when neither the video nor meta.json gives one (Wan I2V: 16 fps)
-
-
-def _rotations(a: np.ndarray, n_joints: int | None, where: str) -> np.ndarray:
-    """Axis-angle or matrices -> matrices [T, 3, 3] (n_joints None) or [T, J, 3, 3]."""
-    a = np.asarray(a, np.float64)
-    t = a.shape[0]
-    if n_joints is None:
-        if a.shape == (t, 3):
-            return matrix_from_axis_angle(a)
-        if a.shape == (t, 3, 3):
-            return a
-    else:
-        if a.shape in ((t, n_joints * 3), (t, n_joints, 3)):
-            return matrix_from_axis_angle(a.reshape(t, n_joints, 3))
-        if a.shape == (t, n_joints, 3, 3):
-            return a
-    raise ValueError(f"{where}: shape {a.shape} is neither axis-angle nor rotation matrices")
 
 
 def _rotation_angle(r: np.ndarray) -> np.ndarray:
@@ -98,8 +81,8 @@ def read_reconstruction(path: str | Path) -> tuple[dict, np.ndarray | None]:
         transl = np.asarray(data[f"{h}_transl"], np.float64)
         if transl.shape != (t, 3):
             raise ValueError(f"{path}: {h}_transl has shape {transl.shape}, expected ({t}, 3)")
-        rot = _rotations(data[f"{h}_global_orient"], None, f"{path}: {h}_global_orient")
-        pose = _rotations(data[f"{h}_hand_pose"], NUM_JOINTS, f"{path}: {h}_hand_pose")
+        rot = rotations_to_matrices(data[f"{h}_global_orient"], None, f"{path}: {h}_global_orient")
+        pose = rotations_to_matrices(data[f"{h}_hand_pose"], NUM_JOINTS, f"{path}: {h}_hand_pose")
         if rot.shape[0] != t or pose.shape[0] != t:
             raise ValueError(f"{path}: hand {h!r} arrays disagree on the frame count ({t} valid flags)")
         betas = np.asarray(data.get(f"{h}_betas", np.zeros(10)), np.float64)
