@@ -105,5 +105,8 @@ def load_params(run_dir: str, step: int | None = None) -> tuple[configs.Config, 
     except Exception as e:
         raise RunError(f"{path}: cannot restore params (truncated or another config?): {e}") from e
     stats_path = os.path.join(run_dir, "stats.json")
-    stats = json.load(open(stats_path)) if os.path.exists(stats_path) else None
+    stats = None
+    if os.path.exists(stats_path):
+        with open(stats_path) as f:
+            stats = json.load(f)
     return cfg, params, stats, step

@@ -27,15 +27,9 @@ class NonFiniteLoss(RuntimeError):
 def maybe_initialize_distributed(force: bool = False) -> None:
     """jax.distributed.initialize() on multi-process launches (coordinator in the environment)."""
     launched = any(k in os.environ for k in ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS"))
-    if (force or launched) and not _distributed_ready():
+    # Asking jax.process_count() here would start the backends, after which initialize() is refused.
+    if (force or launched) and not jax.distributed.is_initialized():
         jax.distributed.initialize()
-
-
-def _distributed_ready() -> bool:
-    try:
-        return jax.process_count() > 1
-    except RuntimeError:
-        return False
 
 
 def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
