@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import subprocess
 from pathlib import Path
 
@@ -22,3 +23,114 @@ def device() -> str:
     if d.platform == "cpu":
         return f"CPU, {os.cpu_count()} cores ({platform.processor() or platform.machine()})"
     return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
+
+
+def _kernel_kind(name: str) -> str:
+    n = name.lower()
+    if any(k in n for k in ("gemm", "cublas", "cutlass", "nvjet", "matmul", "dot")):
+        return "matmul"
+    if any(k in n for k in ("flash", "fmha", "attention", "softmax")):
+        return "attention"
+    if any(k in n for k in ("memcpy", "memset", "copy")):
+        return "copy"
+    if any(k in n for k in ("reduce", "all-", "collective")):
+        return "reduce"
+    return "fusion/other"
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name (and its kernel spelling, '.' -> '_') -> the op_name metadata of an optimised HLO module."""
+    out = {}
+    for m in re.finditer(r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?op_name="([^"]+)"', hlo_text, re.M):
+        out[m.group(1)] = m.group(2)
+        out[m.group(1).replace(".", "_").replace("-", "_")] = m.group(2)
+    return out
+
+
+def scope_of(op_name: str) -> str:
+    """'jit(step)/transpose(jvp(..))/llm/layers/DecoderBlock/q/dot_general' -> 'bwd llm q/dot_general'."""
+    bwd = "transpose(" in op_name
+    skip = ("jit(", "jvp(", "transpose(", "vmap(", "checkpoint", "remat", "while", "body", "rematted", "cond",
+            "closed_call")
+    parts = [re.sub(r"\d+", "#", p) for p in op_name.split("/") if p and not p.startswith(skip)]
+    area = "other"
+    for key, label in (("VisionBlock", "vision"), ("img", "vision"), ("DiT", "dit"), ("head", "dit"),
+                       ("blocks", "dit"), ("DecoderBlock", "llm"), ("llm", "llm"), ("adam", "optim"),
+                       ("clip", "optim"), ("optax", "optim")):
+        if key in op_name:
+            area = label
+            break
+    return f"{'bwd' if bwd else 'fwd'} {area} {'/'.join(parts[-3:])}"
+
+
+def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | None = None) -> dict:
+    """Trace `steps` calls of `run_once()` (each blocks) and break the GPU kernel time down.
+
+    Returns per call: device kernel time, the wall time, the busy time (union of kernel intervals: wall - busy is
+    time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
+    fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata.
+    """
+    import collections
+    import glob
+    import tempfile
+    import time
+
+    import jax
+    from jax.profiler import ProfileData
+
+    run_once()
+    d = tempfile.mkdtemp()
+    with jax.profiler.trace(d):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            run_once()
+        wall = time.perf_counter() - t0
+    files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
+    prof = ProfileData.from_file(files[0])
+    names = hlo_op_names(hlo_text) if hlo_text else {}
+    per, scopes = collections.Counter(), collections.Counter()
+    intervals, count = [], 0
+    for plane in prof.planes:
+        if not plane.name.startswith("/device:GPU"):
+            continue
+        for line in plane.lines:
+            if not line.name.lower().startswith("stream"):
+                continue
+            for ev in line.events:
+                per[ev.name] += ev.duration_ns
+                count += 1
+                intervals.append((ev.start_ns, ev.end_ns))
+                if names:
+                    st = dict(ev.stats)
+                    op = str(st.get("hlo_op") or ev.name)
+                    scopes[scope_of(names.get(op, names.get(ev.name, op)))] += ev.duration_ns
+    busy, end = 0, None
+    for a, b in sorted(intervals):
+        if end is None or a > end:
+            busy += b - a
+            end = b
+        elif b > end:
+            busy += b - end
+            end = b
+    kinds = collections.Counter()
+    for n, t in per.items():
+        kinds[_kernel_kind(n)] += t
+    ms = lambda ns: ns / steps / 1e6
+    return {"step_device_ms": ms(sum(per.values())), "wall_ms": wall / steps * 1e3, "busy_ms": ms(busy),
+            "kernels_per_step": count / steps,
+            "by_kind_ms": {k: ms(v) for k, v in kinds.most_common()},
+            "top_kernels_ms": [(n[:120], ms(t)) for n, t in per.most_common(top)],
+            "by_scope_ms": [(n, ms(t)) for n, t in scopes.most_common(40)]}
+
+
+def print_profile(pr: dict, title: str) -> None:
+    print(f"\n{title}: {pr['step_device_ms']:.1f} ms of kernels, busy {pr['busy_ms']:.1f} of "
+          f"{pr['wall_ms']:.1f} ms wall, {pr['kernels_per_step']:.0f} kernels per call")
+    for k, v in pr["by_kind_ms"].items():
+        print(f"  {k:<14} {v:8.2f} ms")
+    for n, v in pr["top_kernels_ms"]:
+        print(f"  {v:8.2f} ms  {n}")
+    if pr["by_scope_ms"]:
+        print("  by model scope:")
+        for n, v in pr["by_scope_ms"]:
+            print(f"  {v:8.2f} ms  {n}")

@@ -17,6 +17,7 @@ import itertools
 import json
 import math
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -173,57 +174,18 @@ def run_one(spec: dict) -> dict:
 
 
 def profile_breakdown(compiled, state, batch, steps: int = 3, top: int = 30) -> dict:
-    """Device time per kernel over `steps` traced steps, grouped by kind (matmul / attention / other)."""
-    import collections
-    import glob
-    import tempfile
-
+    """Device time per kernel over `steps` traced steps, grouped by kind and by model scope (bench/_common.py)."""
     import jax
-    from jax.profiler import ProfileData
 
-    d = tempfile.mkdtemp()
-    jax.block_until_ready(state)
-    with jax.profiler.trace(d):
-        for _ in range(steps):
-            state, m = compiled(state, batch)
-        jax.block_until_ready((state, m))
-    files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
-    prof = ProfileData.from_file(files[0])
-    per, ops, lines = collections.Counter(), collections.Counter(), collections.Counter()
-    for plane in prof.planes:
-        if not plane.name.startswith("/device:GPU"):
-            continue
-        for line in plane.lines:
-            evs = list(line.events)
-            lines[line.name] += len(evs)
-            if line.name.lower().startswith("stream"):
-                for ev in evs:
-                    per[ev.name] += ev.duration_ns
-            elif line.name.lower() == "xla ops":
-                for ev in evs:
-                    ops[ev.name] += ev.duration_ns
-    total = sum(per.values()) or 1
+    from _common import profile_kernels
 
-    def kind(name):
-        n = name.lower()
-        if any(k in n for k in ("gemm", "cublas", "cutlass", "nvjet", "matmul", "dot")):
-            return "matmul"
-        if any(k in n for k in ("flash", "fmha", "attention", "softmax")):
-            return "attention"
-        if any(k in n for k in ("memcpy", "memset", "copy")):
-            return "copy"
-        if any(k in n for k in ("reduce", "all-", "collective")):
-            return "reduce"
-        return "fusion/other"
+    box = {"state": state}
 
-    kinds = collections.Counter()
-    for n, t in per.items():
-        kinds[kind(n)] += t
-    return {"step_device_ms": total / steps / 1e6,
-            "by_kind_ms": {k: v / steps / 1e6 for k, v in kinds.most_common()},
-            "top_kernels_ms": [(n[:120], t / steps / 1e6) for n, t in per.most_common(top)],
-            "top_xla_ops_ms": [(n[:120], t / steps / 1e6) for n, t in ops.most_common(top)],
-            "lines": dict(lines)}
+    def one():
+        box["state"], m = compiled(box["state"], batch)
+        jax.block_until_ready((box["state"], m))
+
+    return profile_kernels(one, steps=steps, top=top, hlo_text=compiled.as_text())
 
 
 def matmul_tflops() -> float | None:
@@ -300,16 +262,9 @@ def main(argv=None):
     print_table(rows, peak)
     for r in rows:
         if isinstance(r.get("profile"), dict):
-            pr = r["profile"]
-            print(f"\nkernel time per step, batch {r['batch']} {r['remat']} {r['attn']}: "
-                  f"{pr['step_device_ms']:.1f} ms on device")
-            for k, v in pr["by_kind_ms"].items():
-                print(f"  {k:<14} {v:8.1f} ms")
-            for n, v in pr["top_kernels_ms"]:
-                print(f"  {v:8.2f} ms  {n}")
-            print("  top XLA ops:")
-            for n, v in pr["top_xla_ops_ms"][:15]:
-                print(f"  {v:8.2f} ms  {n}")
+            from _common import print_profile
+
+            print_profile(r["profile"], f"kernel time per step, batch {r['batch']} {r['remat']} {r['attn']}")
     if a.json_out:
         tmp = a.json_out + ".tmp"
         with open(tmp, "w") as f:

@@ -46,6 +46,7 @@ class OptimConfig:
     llm_freeze_steps: int = 0       # VITRA's llm_freeze_step: train only the head for this many steps
     ema_decay: float | None = None
     master_dtype: str = "float32"   # params and optimiser state
+    cast_weights_once: bool = True  # cast kernels / embeddings to the compute dtype once per step, not per use
 
 
 @dataclasses.dataclass(frozen=True)

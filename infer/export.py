@@ -10,6 +10,7 @@ function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`)
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -28,7 +29,6 @@ from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
 PROBE_TEXTS = ("pick up the red cup", "Put the apple in the bowl.", "Left hand: None. Right hand: grasp the mug.",
                "open the drawer", "", "PLACE   the  sponge, then wipe!")
 DEFAULT_PRIOR = {"enabled": True, "grasp_flexion": 0.7, "hold_calls": 2}
-_CAST_LEAVES = ("kernel", "embedding")
 
 
 class ExportError(RuntimeError):
@@ -61,20 +61,28 @@ def obs_spec(cfg: configs.Config, batch="b") -> dict:
 
 def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
     """Kernels and embeddings in their module's compute dtype (what every matmul casts them to anyway)."""
-    def cast(path, x):
-        name = getattr(path[-1], "key", None)
-        if name not in _CAST_LEAVES:
-            return x
-        top = getattr(path[0], "key", None)
-        dt = cfg.policy.dit.dtype if top == "head" else cfg.policy.backbone.dtype
-        return x.astype(jnp.dtype(dt))
-    return jax.tree_util.tree_map_with_path(cast, params)
+    return policy.cast_compute(params, cfg.policy)
 
 
-def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda")):
-    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms`."""
+def inference_config(cfg: configs.Config) -> configs.Config:
+    """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
+
+    At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
+    each layer's weights out of the stack, the trip-count round trip): unrolled, the full 3B policy went from
+    22.5 to 16.4 ms a call on an H100 (bench/RESULTS.md), for a longer first compile. Same numbers otherwise.
+    """
+    p = cfg.policy
+    bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
+                             remat_policy="none")
+    dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none")
+    diff = dataclasses.replace(p.diffusion, sample_unroll=True)
+    return dataclasses.replace(cfg, policy=dataclasses.replace(p, backbone=bb, dit=dit, diffusion=diff))
+
+
+def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True):
+    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`)."""
     leaves, treedef = jax.tree.flatten(params)
-    fn = jax.jit(sample_function(cfg, treedef))
+    fn = jax.jit(sample_function(inference_config(cfg) if unroll else cfg, treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
     exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves

@@ -161,3 +161,24 @@ def test_loss_falls_on_demo_data(tmp_path):
 
     img = cv2.imread(png)
     assert img is not None and img.shape == (500, 900, 3) and (img < 250).any(axis=2).mean() > 0.01
+
+
+def test_casting_weights_once_gives_the_per_layer_cast_step():
+    """cast_weights_once (one bf16 cast of the weights per step) is the same step as each layer casting its own."""
+    from wh0_jax.train import step as st
+
+    cfg = configs.override(CFG, {"policy.backbone.dtype": "bfloat16", "policy.dit.dtype": "bfloat16"})
+    state = st.init_state(cfg, jax.random.PRNGKey(0))
+    batch = policy.example_batch(cfg.policy, 4, jax.random.PRNGKey(1), prompt_len=cfg.data.prompt_len)
+    outs = {}
+    for once in (True, False):
+        c = configs.override(cfg, {"optim.cast_weights_once": once})
+        new, m = jax.jit(st.make_train_step(c))(jax.tree.map(lambda x: x, state), batch)
+        outs[once] = (new["params"], m)
+    (p1, m1), (p0, m0) = outs[True], outs[False]
+    np.testing.assert_allclose(float(m1["loss"]), float(m0["loss"]), rtol=1e-5)
+    np.testing.assert_allclose(float(m1["grad_norm"]), float(m0["grad_norm"]), rtol=1e-3)
+    assert float(m1["grad_norm"]) > 0
+    for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p0)):
+        assert a.dtype == b.dtype == np.float32
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)

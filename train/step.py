@@ -119,12 +119,15 @@ def make_train_step(cfg: Config) -> Callable[[dict, dict], tuple[dict, dict]]:
     sched = lr_schedule(cfg)
     freeze_steps = int(cfg.optim.llm_freeze_steps)
     ema_decay = cfg.optim.ema_decay
+    cast_once = bool(cfg.optim.cast_weights_once)
 
     def train_step(state: dict, batch: dict) -> tuple[dict, dict]:
         rng = jax.random.fold_in(state["rng"], state["step"])
 
         def loss_fn(trainable):
-            return policy.loss(merge_params(trainable, state["frozen"]), cfg.policy, batch, rng)
+            # One cast of the fp32 master weights to the compute dtype per step (not one per layer use).
+            weights = policy.cast_compute(trainable, cfg.policy) if cast_once else trainable
+            return policy.loss(merge_params(weights, state["frozen"]), cfg.policy, batch, rng)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
         updates, opt_state = opt.update(grads, state["opt_state"], state["params"])

@@ -113,7 +113,7 @@ def ddim_sample(eps_fn: EpsFn, x_T: Float[Array, "n ..."], cfg: DiffusionConfig,
         x, _ = ddim_step(x, eps, abar[i], abar_prev[i])
         return x * m
 
-    return jax.lax.fori_loop(0, len(ts), body, x_T * m)
+    return jax.lax.fori_loop(0, len(ts), body, x_T * m, unroll=bool(cfg.sample_unroll))
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -73,6 +73,7 @@ class PaliGemmaConfig:
     remat_policy: RematPolicy = "nothing_saveable"
     attn_impl: AttnImpl = "einsum"
     scan_layers: bool = True
+    scan_unroll: int = 1  # layers per scan iteration; the depth unrolls fully (inference: no loop round trips)
 
     @property
     def num_patches(self) -> int:
@@ -107,13 +108,14 @@ def remat_policy(name: str):
 def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
     """Returns a module applying `length` copies of `block_cls`, scanned and rematerialised per the config.
 
-    `cfg` needs `remat_policy` and `scan_layers`; the block is `block(x, *inputs) -> (x, None)`.
+    `cfg` needs `remat_policy`, `scan_layers` and `scan_unroll`; the block is `block(x, *inputs) -> (x, None)`.
     """
     cls = block_cls
     if cfg.remat_policy != "none":
         cls = nn.remat(cls, policy=remat_policy(cfg.remat_policy), prevent_cse=not cfg.scan_layers)
     return nn.scan(cls, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=in_axes,
-                   length=length, metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
+                   length=length, unroll=max(1, min(int(getattr(cfg, "scan_unroll", 1)), length)),
+                   metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
 
 
 def rms_normalize(x, eps: float):

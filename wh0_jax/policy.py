@@ -42,7 +42,7 @@ from wh0_jax.paligemma import init_params as _init_backbone
 from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
-           "encode", "cognition", "head_eps", "trainable_mask", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
+           "encode", "cognition", "head_eps", "trainable_mask", "cast_compute", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -98,6 +98,25 @@ def _init(cfg: PolicyConfig, rng: jax.Array) -> dict:
         jnp.zeros((n, cfg.backbone.width)), jnp.zeros((n, cfg.state_dim)), jnp.zeros((n, cfg.state_dim)),
         jnp.zeros((n, cfg.chunk, cfg.action_dim)), jnp.zeros((n,), bool))["params"]
     return {"backbone": backbone, "fov": fov, "cog": cog, "head": head}
+
+
+_COMPUTE_LEAVES = ("kernel", "embedding")
+
+
+def cast_compute(params: dict, cfg: PolicyConfig) -> dict:
+    """Kernels and embeddings in their module's compute dtype: what every matmul casts them to anyway.
+
+    The same numbers as letting each layer cast its own weights, done once over the whole tree: inside the
+    scanned layer stack, a per-layer cast re-reads each fp32 layer in the forward, the rematerialised forward and
+    the backward, and copies it out of the stack first. Under autodiff, the gradient comes back through the cast
+    to the fp32 leaves (bf16 weight gradients, as PyTorch autocast computes them).
+    """
+    def cast(path, x):
+        if getattr(path[-1], "key", None) not in _COMPUTE_LEAVES:
+            return x
+        dt = jnp.dtype(cfg.dit.dtype if getattr(path[0], "key", None) == "head" else cfg.backbone.dtype)
+        return x.astype(dt) if x.dtype != dt else x
+    return jax.tree_util.tree_map_with_path(cast, params)
 
 
 def trainable_mask(params: dict, cfg: PolicyConfig) -> dict:

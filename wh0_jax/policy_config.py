@@ -22,6 +22,7 @@ class DiTConfig:
     param_dtype: str = "float32"
     remat_policy: str = "none"
     scan_layers: bool = True
+    scan_unroll: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +33,7 @@ class DiffusionConfig:
     sample_steps: int = 10        # appendix: DDIM 10 steps
     cfg_scale: float = 5.0        # appendix: classifier-free guidance 5.0
     eta: float = 0.0
+    sample_unroll: bool = False   # unroll the DDIM loop (one straight-line program; inference latency)
 
 
 @dataclasses.dataclass(frozen=True)
