@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _lanes as ln
+
 ASSETS = Path(__file__).parent / "assets"
 HANDS = ("right", "left")
 
@@ -387,3 +389,45 @@ def fk_and_jacobian(q6, hand: str = "right", variant: str = "dexurdf", impl: str
     j12 = jnp.cross(axis[None, :, :], kp[:, None, :] - anchor[None, :, :])          # [K, 12, 3]
     j12 = j12 * jnp.asarray(k.ancestor, kp.dtype)[:, :, None]
     return kp, jnp.einsum("kjx,ja->kxa", j12, jnp.asarray(C, kp.dtype))
+
+
+def fk_lanes(q6, sites, hand: str = "right", variant: str = "dexurdf"):
+    """The lean FK and its geometric Jacobian on batch lanes (see `_lanes`), for the solvers' inner loop.
+
+    q6: 6 values (ACTUATED order, each an array of frames or a float), sites: keypoint indices
+    -> (positions: per site 3 values, jac: per site [3][6] values, structural zeros as 0.0).
+    """
+    k = _kin(hand, variant)
+    C, c0 = load_config(variant).coupling()
+    q12 = [ln.total([ln.snap(c0[j])] + [ln.mul(ln.snap(C[j, a]), q6[a]) for a in range(6) if C[j, a]])
+           for j in range(12)]
+    # materialised once: XLA would otherwise recompute sines inside every fusion that reads them
+    trig = jax.lax.optimization_barrier([(jnp.sin(a), 1.0 - jnp.cos(a)) for a in q12])
+    Rs, ps = [ln.IDENTITY], [(0.0, 0.0, 0.0)]
+    axes, anchors = [None] * 12, [None] * 12
+    for parent, pos, rot, js, jpos, axis in k.chain:
+        R = ln.matmul(Rs[parent], ln.const_mat(rot))
+        p = ln.vadd(ps[parent], ln.matvec(Rs[parent], ln.const_vec(pos)))
+        if js >= 0:
+            jp = ln.const_vec(jpos)
+            anchors[js] = ln.vadd(p, ln.matvec(R, jp))
+            axes[js] = ln.matvec(R, ln.const_vec(axis))
+            R = ln.matmul(R, ln.hinge(axis, *trig[js]))
+            p = ln.vsub(anchors[js], ln.matvec(R, jp))
+        Rs.append(R)
+        ps.append(p)
+    pos_out, jac_out = [], []
+    for s in sites:
+        b = k.site_slot[s]
+        x = ln.vadd(ps[b], ln.matvec(Rs[b], ln.const_vec(k.site_pos[s])))
+        # d x / d q6_a = sum over the hinges j upstream of x driven by a: C[j, a] axis_j x (x - anchor_j)
+        cols = []
+        for a in range(6):
+            col = (0.0, 0.0, 0.0)
+            for j in range(12):
+                if k.ancestor[s, j] and C[j, a]:
+                    col = ln.vadd(col, ln.vscale(ln.snap(C[j, a]), ln.cross(axes[j], ln.vsub(x, anchors[j]))))
+            cols.append(col)
+        pos_out.append(x)
+        jac_out.append([[cols[a][i] for a in range(6)] for i in range(3)])
+    return pos_out, jac_out

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _lanes as ln
+
 # MANO joint order: wrist, index 1-3, middle 1-3, pinky 1-3, ring 1-3, thumb 1-3; then 5 tips
 JOINT_NAMES = ("wrist", "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2",
                "pinky3", "ring1", "ring2", "ring3", "thumb1", "thumb2", "thumb3")
@@ -242,6 +244,48 @@ def _fk_one(pose, rest):
     tips = np.asarray(_TIP_OF_CHAIN)
     out.append(t + jnp.einsum("cij,cj->ci", G, rest[tips] - rest[prev]))
     return jnp.concatenate(out, 0)[_ORDER]
+
+
+def _rodrigues_lanes(aa):
+    """axis-angle (3 values) -> rotation [3][3] of values, with `axis_angle_to_matrix`'s small-angle branch."""
+    if all(ln.const(v) for v in aa):
+        v = np.asarray(aa, float)
+        th = np.linalg.norm(v)
+        K = np.cross(np.eye(3), v / th) if th > 0 else np.zeros((3, 3))
+        return ln.const_mat(np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * K @ K)
+    th2 = ln.dot(aa, aa)
+    small = th2 < 1e-8
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    x, y, z = aa
+    K = ((0.0, ln.mul(-1.0, z), y), (z, 0.0, ln.mul(-1.0, x)), (ln.mul(-1.0, y), x, 0.0))
+    # K @ K = aa aa^T - th2 I
+    return tuple(tuple(ln.add(ln.add(float(i == j), ln.mul(a, K[i][j])),
+                              ln.mul(b, ln.sub(ln.mul(aa[i], aa[j]), th2 if i == j else 0.0)))
+                       for j in range(3)) for i in range(3))
+
+
+def fk_lanes(pose, rest, keypoints=tuple(range(NUM_KEYPOINTS))):
+    """`mano_fk` on batch lanes (see `_lanes`): pose = 48 values (constants fold, e.g. a zero global orient).
+
+    rest: [21, 3] -> per requested keypoint 3 values (wrist-relative).
+    """
+    rest = np.asarray(rest, float)
+    R = [_rodrigues_lanes(pose[3 * j:3 * j + 3]) for j in range(16)]
+    out = {0: (0.0, 0.0, 0.0)}
+    for chain, tip in zip(zip(*_LEVELS), _TIP_OF_CHAIN):
+        if not any(k in keypoints for k in chain + (tip,)):
+            continue
+        G, t, prev = R[0], out[0], 0
+        for j in chain + (tip,):
+            t = ln.vadd(t, ln.matvec(G, ln.const_vec(rest[j] - rest[prev])))
+            out[j] = t
+            if j != tip:
+                G = ln.matmul(G, R[j])
+            prev = j
+    return [out[k] for k in keypoints]
 
 
 @functools.partial(jax.jit, static_argnames=("hand", "skeleton"))

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _lanes as ln
 from . import frames
 from . import inspire as ins
 from . import mano as mn
@@ -26,6 +27,7 @@ from . import mano as mn
 _MANO_TIPS = (16, 17, 18, 19, 20)   # thumb, index, middle, ring, pinky in mano_fk's 21
 _DIP_PER_PIP = 0.7                    # natural DIP/PIP flexion coupling of the human fingers
 _HYPEREXT_WEIGHT = 0.05               # m per rad of MANO finger hyperextension (a soft joint limit)
+_CPU_CHUNK = 256                      # frames per chunk of the lanes solver on the CPU (its state stays in L2)
 
 
 def _safe_norm(x, axis=-1):
@@ -58,6 +60,10 @@ def _lm(residual_and_jac, cost, x0, iters, lower=None, upper=None, extra_grad=No
         H, g = residual_and_jac(x)
         n = x.shape[0]
         A = H + mu * (jnp.diag(jnp.diag(H)) + 1e-9 * jnp.eye(n, dtype=x.dtype))
+        if lower is not None:   # projected Newton: joints held at a limit the gradient pushes against
+            held = (x <= lower) & (g > 0) | (x >= upper) & (g < 0)
+            A = jnp.where(held[:, None] | held[None, :], jnp.eye(n, dtype=x.dtype), A)
+            g = jnp.where(held, 0.0, g)
         x_new = clip(x - jnp.linalg.solve(A, g))
         f_new = cost(x_new)
         ok = f_new < f
@@ -71,9 +77,9 @@ def _lm(residual_and_jac, cost, x0, iters, lower=None, upper=None, extra_grad=No
 
 # --- MANO -> Inspire -----------------------------------------------------------------------------------------------
 def _robot_targets(kp_mano, hand, variant):
-    """Human keypoints (MANO frame, wrist-relative) -> scaled fingertip targets in the Inspire frame [5, 3]."""
+    """Human keypoints [..., 21, 3] (MANO frame, wrist-relative) -> scaled fingertip targets, Inspire frame [..., 5, 3]."""
     s = jnp.asarray(ins.load_config(variant).retarget.scaling, kp_mano.dtype)
-    tips = frames.mano_to_inspire_frame(kp_mano[jnp.array(_MANO_TIPS)], hand)
+    tips = frames.mano_to_inspire_frame(kp_mano[..., jnp.array(_MANO_TIPS), :], hand)
     return tips * s[:, None]
 
 
@@ -122,6 +128,103 @@ def _solve_inspire_one(target_tips, q_init, has_init, hand, variant, iters, impl
     return _lm(system, cost, x0, iters, lo, hi)
 
 
+def _solve_inspire_lanes(target_tips, q_init, hand, variant, iters):
+    """The same LM as `_solve_inspire_one` on batch lanes (see `_lanes`), one FK + Jacobian per iteration.
+
+    target_tips: [5][3] values, q_init: 6 values or None -> q: 6 values. Each iteration evaluates the cost, the
+    Gauss-Newton system and the accept test at the candidate together; a rejected candidate keeps the last
+    accepted point's system, so the iterates are those of `_lm` with one FK instead of two per iteration.
+    """
+    rt = ins.load_config(variant).retarget
+    lo, hi = ins.limits(variant)
+    tips = [ins.KEYPOINTS.index(n) for n in ("wrist",)] + list(ins.TIPS)
+    delta = rt.huber_delta
+    c = 1.0 / (5.0 * delta)
+    lam = rt.smooth_weight if q_init is not None else 0.0
+    # (tip, minus tip, weight): wrist -> tip (5), thumb tip -> finger tip (4) unless weighted out
+    vecs = [(i, None, 1.0) for i in range(5)]
+    if rt.tip_to_tip_weight:
+        vecs += [(i, 0, rt.tip_to_tip_weight) for i in range(1, 5)]
+
+    def system(q, fk):
+        pos, jac = fk
+        wrist, wjac = pos[0], jac[0]
+        H = [[0.0] * 6 for _ in range(6)]
+        g = [0.0] * 6
+        f = 0.0
+        for i, m, wv in vecs:
+            # wrist-relative tips; the minus tip (or the wrist) subtracted with its Jacobian
+            ref, rjac = (wrist, wjac) if m is None else (pos[1 + m], jac[1 + m])
+            r = ln.vsub(ln.vsub(pos[1 + i], ref), target_tips[i] if m is None
+                        else ln.vsub(target_tips[i], target_tips[m]))
+            Jv = [[ln.sub(jac[1 + i][x][a], rjac[x][a]) for a in range(6)] for x in range(3)]
+            d = jnp.sqrt(ln.dot(r, r) + 1e-12)
+            hub = jnp.where(d <= delta, 0.5 * d * d, delta * (d - 0.5 * delta))
+            w = (c * wv) * jnp.where(d <= delta, 1.0, delta / d)      # IRLS weights of the Huber loss
+            f = ln.add(f, ln.mul(c * wv, hub))
+            for a in range(6):
+                g[a] = ln.add(g[a], ln.mul(w, ln.dot([Jv[x][a] for x in range(3)], r)))
+                for b in range(a, 6):
+                    H[a][b] = ln.add(H[a][b], ln.mul(w, ln.dot([Jv[x][a] for x in range(3)],
+                                                             [Jv[x][b] for x in range(3)])))
+        for a in range(6):
+            for b in range(a):
+                H[a][b] = H[b][a]
+        if lam:
+            for a in range(6):
+                e = ln.sub(q[a], q_init[a])
+                f = ln.add(f, ln.mul(lam, ln.mul(e, e)))
+                g[a] = ln.add(g[a], ln.mul(2.0 * lam, e))
+                H[a][a] = ln.add(H[a][a], 2.0 * lam)
+        return f, H, g
+
+    def fk(q):
+        return ln.pack(ins.fk_lanes(q, tips, hand, variant), like)
+
+    def accept(state):
+        """Tests the candidate against the last accepted point; keeps the better one and its system."""
+        x, f, H, g, mu, xc, fkc = state
+        fc, Hc, gc = system(xc, ln.unpack(fkc))
+        ok = fc < f
+        pick = lambda new, old: jnp.where(ok, new, old)
+        return ([pick(n, o) for n, o in zip(xc, x)], pick(fc, f),
+                ln.pack([[pick(n, o) for n, o in zip(rn, ro)] for rn, ro in zip(ln.dense(Hc, like), ln.unpack(H))]),
+                [pick(n, o) for n, o in zip(ln.dense(gc, like), g)], jnp.clip(jnp.where(ok, mu * 0.3, mu * 5.0), 1e-6, 1e6))
+
+    def body(_, state):
+        # the candidate's FK is carried to the next iteration, so it is computed once, not inside every fusion
+        # that reads it
+        x, f, H, g, mu = accept(state)
+        H = [[h if pattern[a][b] else 0.0 for b, h in enumerate(row)] for a, row in enumerate(ln.unpack(H))]
+        A = [[ln.add(ln.mul(1.0 + mu, H[a][b]), 1e-9 * mu) if a == b else H[a][b] for b in range(6)] for a in range(6)]
+        # projected Newton: a joint at a limit that the gradient pushes outwards stays there, out of the system,
+        # so the step of the others is not computed as if it moved (clipping it afterwards stalls the solve)
+        held = [(x[a] <= lo[a]) & (g[a] > 0) | (x[a] >= hi[a]) & (g[a] < 0) for a in range(6)]
+        A = [[jnp.where(held[a], 1.0, A[a][a]) if a == b else
+              (0.0 if ln.const(A[a][b]) and A[a][b] == 0 else jnp.where(held[a] | held[b], 0.0, A[a][b]))
+              for b in range(6)] for a in range(6)]
+        step = ln.solve_spd(A, [jnp.where(held[a], 0.0, g[a]) for a in range(6)])
+        xc = [jnp.clip(ln.sub(x[a], step[a]), lo[a], hi[a]) for a in range(6)]
+        return x, f, ln.pack(H, like, dense=True), g, mu, xc, fk(xc)
+
+    like = next(v for row in target_tips for v in row if not ln.const(v))
+    x0 = [jnp.clip(ln.dense(v, like), lo[a], hi[a]) for a, v in enumerate(q_init if q_init is not None else rt.init)]
+    fk0 = fk(x0)
+    _, H0, _ = system(x0, ln.unpack(fk0))       # traced for its structural zeros only
+    pattern = [[not (ln.const(v) and v == 0) for v in row] for row in H0]
+    zero = jnp.zeros_like(like)
+    state = (x0, zero + jnp.inf, ln.pack(H0, like, dense=True), [zero] * 6, zero + 1e-3 / 0.3, x0, fk0)
+    state = jax.lax.fori_loop(0, iters, body, state)
+    return accept(state)[0]
+
+
+def _lanes_of(x):
+    """[N, *dims] -> nested lists over dims of [N] arrays (one lane per scalar)."""
+    def split(y):
+        return y if y.ndim == 1 else [split(y[i]) for i in range(y.shape[0])]
+    return split(jnp.moveaxis(x, 0, -1))
+
+
 @functools.partial(jax.jit, static_argnames=("hand", "variant", "iters", "impl"))
 def keypoints_to_inspire(keypoints, hand: str = "right", q_init=None, variant: str = "dexurdf",
                          iters: int | None = None, impl: str = "chain"):
@@ -129,18 +232,52 @@ def keypoints_to_inspire(keypoints, hand: str = "right", q_init=None, variant: s
 
     keypoints: [..., 21, 3] (mano_fk order), q_init: [..., 6] or None -> q [..., 6] (ACTUATED order).
     With q_init, the solve starts there and is pulled towards it (smoothness to the previous frame).
-    impl="mjx" iterates on `mjx.kinematics` instead of the lean FK of the same MJCF (same result, slower compile).
+    impl="chain" solves all frames together on batch lanes over the lean FK of the MJCF; impl="mjx" solves each
+    frame (vmapped) on `mjx.kinematics` (the same result, slower; a reference).
     """
     keypoints = jnp.asarray(keypoints, jnp.result_type(float))
     if keypoints.shape[-2:] != (21, 3):
         raise ValueError(f"keypoints must be [..., 21, 3], got shape {keypoints.shape}")
+    if impl not in ("chain", "mjx"):
+        raise ValueError(f"unknown impl {impl!r}; expected 'chain' or 'mjx'")
     iters = ins.load_config(variant).retarget.iters if iters is None else iters
     has = q_init is not None
     qi = jnp.zeros(keypoints.shape[:-2] + (6,), keypoints.dtype) if q_init is None else jnp.asarray(q_init, keypoints.dtype)
     if qi.shape[-1] != 6:
         raise ValueError(f"q_init must be [..., 6], got shape {qi.shape}")
-    fn = lambda kp, q0: _solve_inspire_one(_robot_targets(kp, hand, variant), q0, has, hand, variant, iters, impl)
-    return _batch(fn, keypoints, qi, nd=(2, 1))
+    if impl == "mjx":
+        fn = lambda kp, q0: _solve_inspire_one(_robot_targets(kp, hand, variant), q0, has, hand, variant, iters, impl)
+        return _batch(fn, keypoints, qi, nd=(2, 1))
+    lead = jnp.broadcast_shapes(keypoints.shape[:-2], qi.shape[:-1])
+    tips = jnp.broadcast_to(keypoints[..., jnp.array(_MANO_TIPS), :], lead + (5, 3)).reshape(-1, 5, 3)
+    return _solve_lanes(_lanes_of(tips), qi if has else None, lead, hand, variant, iters)
+
+
+def _solve_lanes(tips_mano, q_init, lead, hand, variant, iters):
+    """Human fingertips (MANO frame, [5][3] lanes) -> q [*lead, 6]: scaled into the Inspire frame, then solved."""
+    s = ins.load_config(variant).retarget.scaling
+    Rm = frames.wrist_correction(hand)      # v_inspire = v_mano @ Rm (`frames.mano_to_inspire_frame`)
+    target = [[ln.mul(s[i], ln.total(ln.mul(ln.snap(Rm[j, x]), tips_mano[i][j]) for j in range(3)))
+               for x in range(3)] for i in range(5)]
+    like = next(v for row in target for v in row if not ln.const(v))
+    x = jnp.stack([ln.dense(v, like) for row in target for v in row])                   # [15, N]
+    if q_init is not None:
+        x = jnp.concatenate([x, jnp.broadcast_to(q_init, lead + (6,)).reshape(-1, 6).T.astype(x.dtype)])
+
+    def solve(x):
+        t = [[x[3 * i + j] for j in range(3)] for i in range(5)]
+        return jnp.stack(_solve_inspire_lanes(t, None if q_init is None else list(x[15:]), hand, variant, iters))
+
+    n = x.shape[1]
+    if jax.default_backend() == "cpu" and n > 2 * _CPU_CHUNK:
+        # on the CPU, chunks that stay in cache: the whole batch's lanes would not (the GPU wants it whole)
+        c = -(-n // _CPU_CHUNK)
+        x = jnp.pad(x, ((0, 0), (0, c * _CPU_CHUNK - n)), mode="edge").reshape(x.shape[0], c, _CPU_CHUNK)
+        q = jax.lax.map(solve, jnp.moveaxis(x, 1, 0))                                  # [c, 6, chunk]
+        q = jnp.moveaxis(q, 0, 1).reshape(6, -1)[:, :n]
+    else:
+        q = solve(x)
+    return q.T.reshape(lead + (6,))
 
 
 @functools.partial(jax.jit, static_argnames=("hand", "variant", "iters", "skeleton", "impl"))
@@ -153,8 +290,18 @@ def mano_to_inspire(pose, hand: str = "right", q_init=None, variant: str = "dexu
     pose = jnp.asarray(pose, jnp.result_type(float))
     if pose.shape[-1] != 48:
         raise ValueError(f"mano pose must be [..., 48], got shape {pose.shape}")
-    kp = mn.mano_fk(pose.at[..., :3].set(0.0), hand, skeleton)
-    return keypoints_to_inspire(kp, hand, q_init, variant, iters, impl)
+    if impl != "chain":
+        kp = mn.mano_fk(pose.at[..., :3].set(0.0), hand, skeleton)
+        return keypoints_to_inspire(kp, hand, q_init, variant, iters, impl)
+    iters = ins.load_config(variant).retarget.iters if iters is None else iters
+    qi = None if q_init is None else jnp.asarray(q_init, pose.dtype)
+    if qi is not None and qi.shape[-1] != 6:
+        raise ValueError(f"q_init must be [..., 6], got shape {qi.shape}")
+    lead = pose.shape[:-1] if qi is None else jnp.broadcast_shapes(pose.shape[:-1], qi.shape[:-1])
+    lanes = _lanes_of(jnp.broadcast_to(pose, lead + (48,)).reshape(-1, 48))
+    # the global orient does not enter: constant zeros fold the wrist rotation away
+    tips = mn.fk_lanes([0.0] * 3 + lanes[3:], mn.skeleton_for(hand, skeleton).rest, _MANO_TIPS)
+    return _solve_lanes(tips, qi, lead, hand, variant, iters)
 
 
 def mano_to_inspire_sequence(pose, hand: str = "right", q0=None, variant: str = "dexurdf",

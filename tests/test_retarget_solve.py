@@ -1,11 +1,13 @@
 """Solvers: round trips, limits, warm starts, batching and gradients against finite differences."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from wh0_jax import retarget as R
-from wh0_jax.retarget import mano, solve
+from wh0_jax.retarget import inspire, mano, solve
 
 N = 64
 
@@ -95,7 +97,8 @@ def test_batching_leading_dims_and_vmap(round_trip):
     q_b = np.asarray(R.mano_to_inspire(pose.reshape(8, 8, 48)))
     np.testing.assert_allclose(q_b.reshape(N, 6), q2, atol=1e-5)
     q_v = np.asarray(jax.vmap(R.mano_to_inspire)(jnp.asarray(pose.reshape(8, 8, 48))))
-    np.testing.assert_allclose(q_v.reshape(N, 6), q2, atol=1e-5)
+    # vmap compiles the lanes as [8, 8], not [64]: float32 rounding differs, within the accept tests of LM
+    np.testing.assert_allclose(q_v.reshape(N, 6), q2, atol=1e-4)
     one = np.asarray(R.mano_to_inspire(pose[5]))
     np.testing.assert_allclose(one, q2[5], atol=1e-4)
     with pytest.raises(ValueError, match="48"):
@@ -130,3 +133,31 @@ def test_gradients_match_finite_differences():
     gq = np.asarray(jax.grad(h)(q))
     fdq = (float(h(q + eps * dq)) - float(h(q - eps * dq))) / (2 * eps)
     assert float(gq @ np.asarray(dq)) == pytest.approx(fdq, rel=0.05, abs=2e-3)
+
+
+def test_lanes_solver_matches_the_per_frame_mjx_reference():
+    # the batch-lanes LM (chunked on the CPU past 512 frames) against the vmapped per-frame LM on mjx.kinematics
+    rng = np.random.default_rng(4)
+    pose = np.asarray(mano.grasp_poses(rng.uniform(0, 0.7, size=(600, 5)), rng.normal(0, 0.05, size=(600, 4))),
+                      np.float32)
+    q = np.asarray(R.mano_to_inspire(pose))
+    q_ref = np.asarray(R.mano_to_inspire(pose, impl="mjx"))
+    assert np.abs(q - q_ref).max() < 2e-3
+    q_init = np.clip(q_ref + 0.05, *R.limits()).astype(np.float32)
+    qw = np.asarray(R.mano_to_inspire(pose[:64], q_init=q_init[:64]))
+    qw_ref = np.asarray(R.mano_to_inspire(pose[:64], q_init=q_init[:64], impl="mjx"))
+    assert np.abs(qw - qw_ref).max() < 2e-3
+
+
+def test_a_joint_held_at_its_limit_does_not_stall_the_others(tmp_path):
+    # dex's objective (wrist -> tip only) on closing grasps drives the thumb yaw to its upper limit; clipping a full
+    # step there used to hold the thumb pitch at 0 for tens of iterations (24.83 mm at 8 iterations, 24.66 at 60)
+    raw = json.loads((inspire.ASSETS / "inspire_dexurdf.json").read_text())
+    raw["retarget"]["tip_to_tip_weight"] = 0.0
+    path = tmp_path / "inspire_wrist_tip.json"
+    path.write_text(json.dumps(raw))
+    t = np.linspace(0, 2 * np.pi, 200)[:, None]
+    pose = mano.grasp_poses(0.35 * (1 - np.cos(t + np.array([[0.0, 0.2, 0.4, 0.6, 0.8]]))))
+    e8 = float(np.asarray(solve.tip_error(pose, R.mano_to_inspire(pose, variant=str(path), iters=8))).mean())
+    e60 = float(np.asarray(solve.tip_error(pose, R.mano_to_inspire(pose, variant=str(path), iters=60))).mean())
+    assert e8 < e60 + 5e-5
