@@ -46,7 +46,9 @@ class OptimConfig:
     llm_freeze_steps: int = 0       # VITRA's llm_freeze_step: train only the head for this many steps
     ema_decay: float | None = None
     master_dtype: str = "float32"   # params and optimiser state
-    cast_weights_once: bool = True  # cast kernels / embeddings to the compute dtype once per step, not per use
+    # Cast kernels / embeddings to the compute dtype once per step, not at every use inside the layer stack.
+    # Same numbers (a test); off until its step time and memory are measured on the GPU (bench/RESULTS.md).
+    cast_weights_once: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

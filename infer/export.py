@@ -68,8 +68,9 @@ def inference_config(cfg: configs.Config) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
-    each layer's weights out of the stack, the trip-count round trip): unrolled, the full 3B policy went from
-    22.5 to 16.4 ms a call on an H100 (bench/RESULTS.md), for a longer first compile. Same numbers otherwise.
+    each layer's weights out of the stack, the trip-count round trip). Unrolled, the full 3B `policy.sample` at
+    batch 1 went from 22.45 to 16.43 ms on an H100 (jitted in-process, bench/RESULTS.md), for a first compile of
+    about a minute instead of 15 s (`load(..., compile_cache=DIR)` keeps it). Same numbers otherwise.
     """
     p = cfg.policy
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),

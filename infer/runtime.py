@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
 import time
 
 import jax
@@ -418,12 +419,20 @@ def _check_platform(path: str, manifest: dict) -> None:
                                 f"jax runs on {plat!r}; re-export with `wh0 export ... --platforms {plat}`")
 
 
-def load(path: str, *, verify: bool = True, seed: int = 0) -> Policy:
+def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
 
     verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
+    compile_cache: a directory for jax's persistent compilation cache. The exported function is unrolled, so its
+    first compile per batch size is long (about a minute for the 3B policy on an H100); with a cache, only the
+    first process on a machine pays it.
     """
     from jax import export
+
+    if compile_cache:
+        os.makedirs(compile_cache, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
     r = art.Reader(path)
     try:

@@ -1,8 +1,9 @@
-"""`wh0 serve policy.wh0 [--host 127.0.0.1] [--port 8000] [--no-prior] [--warmup 1]`."""
+"""`wh0 serve policy.wh0 [--host 127.0.0.1] [--port 8000] [--no-prior] [--warmup 1] [--compile-cache DIR]`."""
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 
@@ -15,6 +16,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--warmup", default="1", help="batch sizes to compile before serving (comma-separated)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed sequence of the server")
     p.add_argument("--no-verify", action="store_true", help="skip the artifact's hash check at load")
+    p.add_argument("--compile-cache", default=os.path.join(os.path.expanduser("~"), ".cache", "wh0_jax_xla"),
+                   help="persistent compilation cache directory ('' to disable)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 
@@ -22,7 +25,7 @@ def main(argv: list[str]) -> int:
     from wh0_jax.infer.serve import PolicyServer
 
     try:
-        policy = load(a.artifact, verify=not a.no_verify, seed=a.seed)
+        policy = load(a.artifact, verify=not a.no_verify, seed=a.seed, compile_cache=a.compile_cache or None)
     except ArtifactError as e:
         print(f"wh0 serve: {e}", file=sys.stderr)
         return 1

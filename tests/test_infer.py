@@ -143,7 +143,10 @@ def test_pipeline_is_the_training_pipeline(run, pol, trained, sample_fn):
 
 
 def test_runtime_needs_only_jax_numpy_tokenizers(artifact, pol, tmp_path):
-    """load + call in a process where flax, optax, orbax, grain, transformers, cv2 and the training code fail."""
+    """load + call in a process where flax, optax, orbax, grain, transformers, cv2 and the training code fail.
+
+    It loads with a persistent compilation cache, which the call fills.
+    """
     path, _ = artifact
     img = np.random.default_rng(5).integers(0, 256, (S, S, 3), dtype=np.uint8)
     np.save(tmp_path / "img.npy", img)
@@ -157,15 +160,18 @@ def test_runtime_needs_only_jax_numpy_tokenizers(artifact, pol, tmp_path):
                     raise ImportError("blocked in this test: " + name)
         sys.meta_path.insert(0, Block())
         from wh0_jax.infer import load
-        pol = load({path!r})
+        import os
+        pol = load({path!r}, compile_cache={str(tmp_path / 'xla')!r})
         a = pol(np.load({str(tmp_path / 'img.npy')!r}), "pick up the red cup", [1.0, 1.0], np.zeros(51), rng=3)
         np.save({str(tmp_path / 'out.npy')!r}, a)
         bad = sorted(m for m in sys.modules if m.split(".")[0] in ("flax", "optax", "orbax", "grain", "cv2"))
         print("LOADED", bad)
+        print("CACHED", len(os.listdir({str(tmp_path / 'xla')!r})) > 0)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "LOADED []" in r.stdout
+    assert "CACHED True" in r.stdout, r.stdout
     pol.prior.enabled = False
     try:
         want = pol(img, "pick up the red cup", [1.0, 1.0], np.zeros(51), rng=3)
