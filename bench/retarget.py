@@ -274,7 +274,8 @@ def main(argv=None) -> int:
         print(f"| dex-retargeting {dex['version']} vector (nlopt SLSQP, warm start), URDF of our MJCF | "
               f"{base:,.0f} | {dex['dex_fingertip_err_mm']:.2f} |")
         if "dexurdf_frames_per_s" in dex:
-            print(f"| dex-retargeting, its own Inspire URDF ({args.dex_urdf}) | {dex['dexurdf_frames_per_s']:,.0f} | "
+            print(f"| dex-retargeting, its own Inspire URDF ({Path(args.dex_urdf).name}/) | "
+                  f"{dex['dexurdf_frames_per_s']:,.0f} | "
                   f"{dex['dexurdf_fingertip_err_mm']:.2f} (other geometry) |")
         for kind in ("batched", "sequence"):
             for name, label in (("wrist_tip", "dex's objective"), ("default", "default objective")):

@@ -77,7 +77,10 @@ def _lm(residual_and_jac, cost, x0, iters, lower=None, upper=None, extra_grad=No
 
 # --- MANO -> Inspire -----------------------------------------------------------------------------------------------
 def _robot_targets(kp_mano, hand, variant):
-    """Human keypoints [..., 21, 3] (MANO frame, wrist-relative) -> scaled fingertip targets, Inspire frame [..., 5, 3]."""
+    """Human keypoints (MANO frame, wrist-relative) -> scaled fingertip targets in the Inspire frame.
+
+    kp_mano: [..., 21, 3] -> [..., 5, 3].
+    """
     s = jnp.asarray(ins.load_config(variant).retarget.scaling, kp_mano.dtype)
     tips = frames.mano_to_inspire_frame(kp_mano[..., jnp.array(_MANO_TIPS), :], hand)
     return tips * s[:, None]
@@ -189,7 +192,8 @@ def _solve_inspire_lanes(target_tips, q_init, hand, variant, iters):
         pick = lambda new, old: jnp.where(ok, new, old)
         return ([pick(n, o) for n, o in zip(xc, x)], pick(fc, f),
                 ln.pack([[pick(n, o) for n, o in zip(rn, ro)] for rn, ro in zip(ln.dense(Hc, like), ln.unpack(H))]),
-                [pick(n, o) for n, o in zip(ln.dense(gc, like), g)], jnp.clip(jnp.where(ok, mu * 0.3, mu * 5.0), 1e-6, 1e6))
+                [pick(n, o) for n, o in zip(ln.dense(gc, like), g)],
+                jnp.clip(jnp.where(ok, mu * 0.3, mu * 5.0), 1e-6, 1e6))
 
     def body(_, state):
         # the candidate's FK is carried to the next iteration, so it is computed once, not inside every fusion
