@@ -399,8 +399,12 @@ class Policy:
             raise InputError(f"actions: expected [chunk, {types.ACTIVE_ACTION_DIM}], got {a.shape}")
         pose = mano_pose(a, hand)
         q = np.asarray(retarget.mano_to_inspire_sequence(pose, hand, warm.get((hand, variant)), variant))
-        lo, hi = retarget.limits(variant)
-        q = np.clip(q, lo, hi).astype(np.float32)
+        lo, hi = (np.asarray(x, np.float64) for x in retarget.limits(variant))
+        # float32 limits inside the float64 ones (float32(1.308) > 1.308), so a command at a limit stays within it.
+        lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+        lo32 = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
+        hi32 = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+        q = np.clip(q.astype(np.float32), lo32, hi32)
         warm[(hand, variant)] = q[-1]
         return q
 
