@@ -73,7 +73,7 @@ class PaliGemmaConfig:
     remat_policy: RematPolicy = "nothing_saveable"
     attn_impl: AttnImpl = "einsum"
     scan_layers: bool = True
-    scan_unroll: int = 1  # layers per scan iteration; the depth unrolls fully (inference: no loop round trips)
+    scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack (the export does, for latency)
 
     @property
     def num_patches(self) -> int:
@@ -114,7 +114,7 @@ def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
     if cfg.remat_policy != "none":
         cls = nn.remat(cls, policy=remat_policy(cfg.remat_policy), prevent_cse=not cfg.scan_layers)
     return nn.scan(cls, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=in_axes,
-                   length=length, unroll=max(1, min(int(getattr(cfg, "scan_unroll", 1)), length)),
+                   length=length, unroll=max(1, min(cfg.scan_unroll, length)),
                    metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
 
 
