@@ -241,3 +241,28 @@ def test_sample_exports_with_symbolic_batch(live, batch, sample_fn):
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-4, atol=1e-4 * float(jnp.abs(ref).max()))
     one = exp.call({k: v[:1] for k, v in obs.items()}, rng)
     assert one.shape == (1, CFG.chunk, CFG.action_dim)
+
+
+@pytest.mark.parametrize("scan", [True, False])
+def test_cognition_only_last_layer_matches_full_layer(params, batch, scan):
+    """The last decoder layer queried at the cognition position only: the same feature and the same gradients
+    as running it over the whole prefix (float32; a sliding window shorter than the prefix on the even layers)."""
+    bb = dataclasses.replace(CFG.backbone, dtype="float32", scan_layers=scan, sliding_window=5)
+    full = dataclasses.replace(CFG, backbone=bb, dit=dataclasses.replace(CFG.dit, dtype="float32"),
+                               cognition_only_last_layer=False)
+    pruned = dataclasses.replace(full, cognition_only_last_layer=True)
+    p = _live(params)
+    if not scan:  # the same weights, one subtree per layer
+        def unstack(tree, name, n):
+            tree = dict(tree)
+            stacked = tree.pop(name)
+            return {**tree, **{f"{name}_{i}": jax.tree.map(lambda a: a[i], stacked) for i in range(n)}}
+        p = dict(p, backbone=dict(p["backbone"], img=unstack(p["backbone"]["img"], "blocks", bb.vision_depth),
+                                  llm=unstack(p["backbone"]["llm"], "layers", bb.depth)))
+    with jax.default_matmul_precision("highest"):
+        np.testing.assert_allclose(policy.encode(p, pruned, batch), policy.encode(p, full, batch), atol=1e-5)
+        grads = [jax.grad(lambda q, c=c: policy.loss(q, c, batch, jax.random.key(2))[0])(p) for c in (full, pruned)]
+    g_full, g_pruned = (jax.tree.leaves(g["backbone"]["llm"]) for g in grads)
+    assert any(np.abs(g).max() > 1e-4 for g in g_full)  # the check sees real decoder gradients
+    for a, b in zip(g_full, g_pruned):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)

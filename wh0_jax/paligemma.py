@@ -72,6 +72,9 @@ class PaliGemmaConfig:
     param_dtype: str = "float32"
     remat_policy: RematPolicy = "nothing_saveable"
     attn_impl: AttnImpl = "einsum"
+    # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
+    # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
+    attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
     scan_layers: bool = True
     scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack (the export does, for latency)
 
@@ -148,11 +151,12 @@ def make_attn_mask(input_mask: Bool[Array, "b s"], mask_ar: Int[Array, "b s"] | 
     return attn & valid
 
 
-def _dot_attention(q, k, v, mask, *, scale, softcap, impl):
+def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32"):
     """Multi-head attention with grouped kv heads.
 
     q: [b t n h], k/v: [b s k h], mask: [b t s] bool (or None) -> [b t n h].
     The einsum path applies the logit soft-cap; the fused path cannot, so it refuses a config that has one.
+    `logits_dtype`: the dtype the einsum path's q.k product is stored in (soft-cap and softmax in float32).
     """
     if impl in ("cudnn", "xla"):
         if softcap is not None:
@@ -163,7 +167,8 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl):
     b, t, n, h = q.shape
     kv = k.shape[2]
     q = q.reshape(b, t, kv, n // kv, h)
-    logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32) * scale
+    logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.dtype(logits_dtype))
+    logits = logits.astype(jnp.float32) * scale
     if softcap is not None:
         logits = jnp.tanh(logits / softcap) * softcap
     if mask is not None:
@@ -246,7 +251,10 @@ class DecoderBlock(nn.Module):
     cfg: PaliGemmaConfig
 
     @nn.compact
-    def __call__(self, x, inputs, is_sliding):
+    def __call__(self, x, inputs, is_sliding, keep_last: int | None = None):
+        """x [b s d] -> (x, None); with `keep_last` = k only the last k positions are queried and returned
+        ([b k d]): keys and values still come from all s positions, so those k rows are what the full layer gives.
+        """
         cfg = self.cfg
         positions, mask, local_mask = inputs
         dt = jnp.dtype(cfg.dtype)
@@ -255,15 +263,19 @@ class DecoderBlock(nn.Module):
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, use_bias=False, dtype=dt,
                                                             param_dtype=pdt, kernel_init=init, name=name)
         y = RMSNorm(cfg.rms_eps, name="pre_attn_norm")(x)
-        q = dense((cfg.heads, cfg.head_dim), "q")(y)
+        q_pos, m = positions, (mask if local_mask is None else jnp.where(is_sliding, local_mask, mask))
+        if keep_last is not None:
+            x, y_q, q_pos, m = x[:, -keep_last:], y[:, -keep_last:], positions[:, -keep_last:], m[:, -keep_last:]
+        else:
+            y_q = y
+        q = dense((cfg.heads, cfg.head_dim), "q")(y_q)
         k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
         v = dense((cfg.kv_heads, cfg.head_dim), "v")(y)
-        q = apply_rope(q, positions, cfg.rope_theta)
+        q = apply_rope(q, q_pos, cfg.rope_theta)
         k = apply_rope(k, positions, cfg.rope_theta)
         q, k, v = (checkpoint_name(t, n) for t, n in ((q, "q"), (k, "k"), (v, "v")))
-        m = mask if local_mask is None else jnp.where(is_sliding, local_mask, mask)
         a = _dot_attention(q, k, v, m, scale=cfg.query_pre_attn_scalar ** -0.5, softcap=cfg.attn_softcap,
-                           impl=cfg.attn_impl)
+                           impl=cfg.attn_impl, logits_dtype=cfg.attn_logits_dtype)
         a = dense(cfg.width, "o", axis=(-2, -1))(a)
         a = checkpoint_name(a, "attn_out")
         x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
@@ -296,7 +308,10 @@ class Decoder(nn.Module):
         scale = jnp.asarray(math.sqrt(self.cfg.width), jnp.dtype(self.cfg.param_dtype))
         return self.embedder(tokens) * scale.astype(jnp.dtype(self.cfg.dtype))
 
-    def __call__(self, x: Float[Array, "b s d"], input_mask: Bool[Array, "b s"]) -> Float[Array, "b s d"]:
+    def __call__(self, x: Float[Array, "b s d"], input_mask: Bool[Array, "b s"],
+                 keep_last: int | None = None) -> Float[Array, "b s d"]:
+        """-> final-norm hidden states [b s d]; with `keep_last` = k, those of the last k positions [b k d] only
+        (the last layer then queries only those k positions: the same numbers for a fraction of its work)."""
         cfg = self.cfg
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1)  # 1-indexed, as transformers' PaliGemma
         mask = make_attn_mask(input_mask)
@@ -305,13 +320,44 @@ class Decoder(nn.Module):
             dist = positions[:, :, None] - positions[:, None, :]
             local_mask = mask & (jnp.abs(dist) < cfg.sliding_window)
         is_sliding = (jnp.arange(cfg.depth) % 2 == 0)
+        inputs = (positions, mask, local_mask)
         x = x.astype(jnp.dtype(cfg.dtype))
+        if keep_last is not None:
+            return self.final_norm(self._layers_keep_last(x, inputs, is_sliding, keep_last))
         if cfg.scan_layers:
-            x, _ = self.layers(x, (positions, mask, local_mask), is_sliding)
+            x, _ = self.layers(x, inputs, is_sliding)
         else:
             for i, layer in enumerate(self.layer_list):
-                x, _ = layer(x, (positions, mask, local_mask), is_sliding[i])
+                x, _ = layer(x, inputs, is_sliding[i])
         return self.final_norm(x)
+
+    def _layers_keep_last(self, x, inputs, is_sliding, keep_last: int):
+        """All layers, the last one on the last `keep_last` queries only -> [b keep_last d] (before final norm)."""
+        cfg = self.cfg
+        if not cfg.scan_layers:
+            for i, layer in enumerate(self.layer_list[:-1]):
+                x, _ = layer(x, inputs, is_sliding[i])
+            return self.layer_list[-1](x, inputs, is_sliding[-1], keep_last)[0]
+        # The scanned stack's parameters, applied as a plain scan over the first depth - 1 layers (the same
+        # remat policy and unrolling as `stack_layers`), then the last layer on its own.
+        stacked = self.variables["params"]["layers"]
+        block = DecoderBlock(cfg, parent=None)  # unbound: applied to each layer's slice of the stack
+
+        def layer(x, p_sliding):
+            p, sliding = p_sliding
+            return block.apply({"params": p}, x, inputs, sliding)
+
+        if cfg.remat_policy != "none":
+            layer = jax.checkpoint(layer, policy=remat_policy(cfg.remat_policy), prevent_cse=False)
+        n = cfg.depth - 1
+        # The slice is a copy: taken in the compute dtype that every use casts the kernels to anyway, it costs
+        # half of an fp32 copy and saves the per-layer casts inside the scan (the norm scales stay float32).
+        dt = jnp.dtype(cfg.dtype)
+        head = jax.tree_util.tree_map_with_path(
+            lambda path, a: a[:n].astype(dt) if getattr(path[-1], "key", None) == "kernel" else a[:n], stacked)
+        x, _ = jax.lax.scan(layer, x, (head, is_sliding[:n]), unroll=max(1, min(cfg.scan_unroll, n)))
+        last = jax.tree.map(lambda a: a[n], stacked)
+        return block.apply({"params": last}, x, inputs, is_sliding[n], keep_last)[0]
 
 
 class PaliGemma(nn.Module):
@@ -335,11 +381,12 @@ class PaliGemma(nn.Module):
             return x * jnp.asarray(math.sqrt(self.cfg.width), x.dtype)
         return x
 
-    def decode(self, x, input_mask):
-        return self.llm(x, input_mask)
+    def decode(self, x, input_mask, keep_last=None):
+        return self.llm(x, input_mask, keep_last)
 
-    def __call__(self, pixels, tokens, mask, extra=None, image_embeds=None):
-        """Prefix [image | prompt | extra] -> final-norm hidden states [b, p + l + k, d]."""
+    def __call__(self, pixels, tokens, mask, extra=None, image_embeds=None, keep_last=None):
+        """Prefix [image | prompt | extra] -> final-norm hidden states [b, p + l + k, d] (the last `keep_last` only
+        when given)."""
         img = self.embed_image(pixels) if image_embeds is None else image_embeds
         parts = [img.astype(jnp.dtype(self.cfg.dtype)), self.embed_tokens(tokens)]
         b = tokens.shape[0]
@@ -347,7 +394,7 @@ class PaliGemma(nn.Module):
         if extra is not None:
             parts.append(self.scale_extra(extra).astype(jnp.dtype(self.cfg.dtype)))
             masks.append(jnp.ones((b, extra.shape[1]), bool))
-        return self.decode(jnp.concatenate(parts, axis=1), jnp.concatenate(masks, axis=1))
+        return self.decode(jnp.concatenate(parts, axis=1), jnp.concatenate(masks, axis=1), keep_last)
 
 
 # --------------------------------------------------------------------------------------------------------------

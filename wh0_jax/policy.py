@@ -164,7 +164,9 @@ def encode(params: dict, cfg: PolicyConfig, obs: dict) -> Float[Array, "b width"
     fov = _fov(cfg).apply({"params": params["fov"]}, obs["fov"].astype(jnp.float32))
     cog = jnp.broadcast_to(params["cog"].astype(fov.dtype)[None], (b, 1, params["cog"].shape[-1]))
     extra = jnp.concatenate([fov[:, None, :], cog], axis=1)
-    hidden = _backbone(cfg).apply({"params": bb}, pixels, obs["tokens"], obs["token_mask"], extra=extra)
+    keep = 1 if cfg.cognition_only_last_layer else None
+    hidden = _backbone(cfg).apply({"params": bb}, pixels, obs["tokens"], obs["token_mask"], extra=extra,
+                                  keep_last=keep)
     return hidden[:, -1].astype(jnp.float32)
 
 

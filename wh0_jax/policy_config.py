@@ -47,6 +47,9 @@ class PolicyConfig:
     repeats: int = 8                # appendix: diffusion training repeated 8 times per example
     cond_dropout: float = 0.1       # CFG: cognition feature replaced by the learned uncond vector (VITRA)
     freeze_vision: bool = True      # section 4: vision encoder frozen
+    # Only the cognition position's last hidden state is used, so the backbone's last layer queries only it
+    # (keys / values still from the whole prefix): the same feature for 1/depth less decoder work.
+    cognition_only_last_layer: bool = True
     # Loss component weights per source (VITRA: 1.0 for human data; robot wrist 1.6 / joints 0.4).
     human_wrist_weight: float = 1.0
     human_joint_weight: float = 1.0
