@@ -153,3 +153,16 @@ def test_ddim_sample_exports_with_symbolic_batch():
     for n in (1, 3):
         x_T = jax.random.normal(jax.random.key(n), (n, 16, 192))
         np.testing.assert_allclose(np.asarray(exp.call(x_T)), np.asarray(jax.jit(sampler)(x_T)), rtol=1e-6)
+
+
+def test_ddim_loop_by_step_index_is_ddim_sample():
+    """ddim_loop hands the model the step index i; ddim_sample the timestep ddim_timesteps(cfg)[i]: same DDIM."""
+    ts = diffusion.ddim_timesteps(CFG)
+    x_T = jax.random.normal(jax.random.key(4), (2, 16, 4))
+    by_t = diffusion.ddim_sample(lambda x, t: 0.1 * x + t[:, None, None] / 100.0, x_T, CFG)
+    by_i = diffusion.ddim_loop(lambda x, i: 0.1 * x + jnp.asarray(ts)[i] / 100.0, x_T, CFG)
+    np.testing.assert_array_equal(np.asarray(by_i), np.asarray(by_t))
+    e = jax.random.normal(jax.random.key(5), (6, 16, 4))
+    np.testing.assert_array_equal(np.asarray(diffusion.guide(e, 1.0)), np.asarray(e[:3]))
+    np.testing.assert_allclose(np.asarray(diffusion.guide(e, 5.0)), np.asarray(e[3:] + 5.0 * (e[:3] - e[3:])),
+                               rtol=1e-5, atol=1e-5)

@@ -134,3 +134,35 @@ def test_dit_b_parameter_count():
     assert count_params(shapes) == expected
     assert 125e6 < expected < 140e6  # DiT-B-sized
     assert shapes["blocks"]["fc1"]["kernel"].shape == (L, d, 4 * d)
+
+
+@pytest.mark.parametrize("scan", [True, False])
+def test_prepare_then_denoise_equals_call(params, apply, scan):
+    """Sampling's split: `prepare` once for the timesteps, `denoise` per step == the one-step model at each t.
+
+    With groups=2 the x_t rows serve a cond and an uncond copy of the batch, as guidance runs them.
+    """
+    p = _perturb(params)
+    cfg, q = CFG, p
+    if not scan:  # the same weights as unscanned blocks
+        cfg = dataclasses.replace(CFG, scan_layers=False)
+        q = {k: v for k, v in p.items() if k != "blocks"}
+        for i in range(CFG.depth):
+            q[f"blocks_{i}"] = jax.tree.map(lambda x: x[i], p["blocks"])
+    inp = _inputs()
+    ts = jnp.array([90, 40, 0])
+    uncond = jnp.array([False] * N + [True] * N)
+    two = lambda x: jnp.concatenate([x, x], axis=0)  # noqa: E731
+    model = _model(cfg)
+    pre = jax.jit(lambda q, i: model.apply({"params": q}, two(i["cog"]), two(i["state"]), two(i["state_mask"]),
+                                           uncond, ts, method=dit.DiT.prepare))(q, inp)
+    assert pre["prefix"].shape == (2 * N, 2, CFG.width)
+    assert pre["mod"].shape == (CFG.depth, len(ts), 2 * N, 6 * CFG.width)
+    assert pre["final_mod"].shape == (len(ts), 2 * N, 2 * CFG.width)
+    denoise = jax.jit(lambda q, x, m, pre, i: model.apply(
+        {"params": q}, x, m, pre["prefix"], pre["mod"][:, i], pre["final_mod"][i], groups=2, method=dit.DiT.denoise))
+    for i, t in enumerate(np.asarray(ts)):
+        got = np.asarray(denoise(q, inp["x_t"], inp["action_mask"], pre, i))
+        want = np.asarray(apply(p, dict({k: two(v) for k, v in inp.items()}, t=jnp.full((2 * N,), t), uncond=uncond)))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+        assert np.abs(want[:N] - want[N:]).max() > 1e-4  # the uncond half does differ

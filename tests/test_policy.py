@@ -12,6 +12,7 @@ from jax import export
 
 from wh0_jax import diffusion, policy, types
 from wh0_jax.configs import get
+from wh0_jax.infer.export import inference_config
 
 CFG = get("tiny").policy
 B = 3
@@ -224,6 +225,35 @@ def test_cfg_scale_one_equals_conditional_sampling(live, batch, sample_fn):
     np.testing.assert_allclose(guided1, ref, atol=1e-4 * np.abs(ref).max())
     guided5 = np.asarray(sample_fn(live, obs, rng, 5.0))
     assert np.abs(guided5 - ref).max() > 1e-3 * np.abs(ref).max()  # guidance does change the result
+
+
+def _per_step_sample(p, cfg, obs, rng, scale):
+    """`sample` written as the plain composition: DDIM over `head_eps` of the doubled (cond | uncond) batch."""
+    cog = policy.encode(p, cfg, obs)
+    two = lambda x: jnp.concatenate([x, x], axis=0)  # noqa: E731
+    amask = obs["action_mask"]
+
+    def eps2(x2, t2, uncond):
+        return policy.head_eps(p, cfg, x2, t2, two(cog), two(obs["state"]), two(obs["state_mask"]), two(amask), uncond)
+
+    x_T = jax.random.normal(rng, (cog.shape[0], cfg.chunk, cfg.action_dim), jnp.float32)
+    return diffusion.ddim_sample(lambda x, t: diffusion.guided_eps(eps2, x, t, scale), x_T, cfg.diffusion, mask=amask)
+
+
+@pytest.mark.parametrize("unroll", [False, True])
+def test_sample_equals_per_step_head_eps(live, batch, unroll):
+    """The sampler's prepare-once / denoise-per-step split computes what per-step head_eps calls do (fp32), looped
+    and unrolled as exported, for guidance 1 and 5, with right, left and both hands in one batch."""
+    cfg = inference_config(get("tiny")).policy if unroll else CFG
+    mask = jnp.stack([jnp.asarray(types.hand_action_mask(h)) for h in (("left", "right"), ("right",), ("left",))])
+    obs = dict(_obs(batch), action_mask=mask)
+    fast = jax.jit(lambda p, o, r, s: policy.sample(p, cfg, o, r, cfg_scale=s))
+    ref = jax.jit(lambda p, o, r, s: _per_step_sample(p, cfg, o, r, s))
+    for s in (1.0, 5.0):
+        want = np.asarray(ref(live, obs, jax.random.key(15), s))
+        got = np.asarray(fast(live, obs, jax.random.key(15), s))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+        assert np.all(got[np.asarray(mask) == 0] == 0.0)
 
 
 def test_sample_exports_with_symbolic_batch(live, batch, sample_fn):

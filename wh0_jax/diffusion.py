@@ -6,8 +6,9 @@ timesteps respaced from the training steps (100 -> 90, 80, ..., 0 for 10 steps),
 "ddim10" spacing. DDIM with eta 0 is deterministic, so the fixed-small variance of the DDPM posterior never
 enters sampling.
 
-The sampler is one `jax.lax.fori_loop` over the respaced steps: it compiles once and exports with a symbolic
-batch dimension (no Python control flow on traced values, no concrete batch size).
+The sampler is one `jax.lax.fori_loop` over the respaced steps (`ddim_loop` by step index, `ddim_sample` by
+timestep): it compiles once and exports with a symbolic batch dimension (no Python control flow on traced
+values, no concrete batch size).
 """
 from __future__ import annotations
 
@@ -92,11 +93,12 @@ def ddim_step(x_t: Float[Array, "n ..."], eps: Float[Array, "n ..."], abar_t: Fl
     return x_prev, x0
 
 
-def ddim_sample(eps_fn: EpsFn, x_T: Float[Array, "n ..."], cfg: DiffusionConfig,
-                mask: Float[Array, "n ..."] | None = None) -> Float[Array, "n ..."]:
-    """DDIM (eta 0) from x_T over `ddim_timesteps(cfg)`; `mask` (if given) is re-applied after every step.
+def ddim_loop(step_eps_fn: Callable[[Array, Array], Array], x_T: Float[Array, "n ..."], cfg: DiffusionConfig,
+              mask: Float[Array, "n ..."] | None = None) -> Float[Array, "n ..."]:
+    """DDIM (eta 0) from x_T over `ddim_timesteps(cfg)`, given eps by step index; `mask` re-applied every step.
 
-    eps_fn(x_t, t) gets t as [n] int32 training timesteps (90, 80, ..., 0) and returns eps like x_t.
+    step_eps_fn(x_t, i) gets i, the int32 scalar index 0 .. S-1 into `ddim_timesteps(cfg)`, and returns eps like
+    x_t: what a model that prepared per-step inputs for the known timesteps indexes them by.
     """
     if cfg.eta != 0.0:
         raise ValueError(f"ddim_sample is deterministic (eta 0); got eta={cfg.eta}")
@@ -104,35 +106,48 @@ def ddim_sample(eps_fn: EpsFn, x_T: Float[Array, "n ..."], cfg: DiffusionConfig,
     ts = ddim_timesteps(cfg)
     abar = jnp.asarray(acp[ts], jnp.float32)
     abar_prev = jnp.asarray(np.append(acp[ts[1:]], 1.0), jnp.float32)  # the step after t = 0 lands on x0
-    ts_j = jnp.asarray(ts)
     m = jnp.ones((), x_T.dtype) if mask is None else mask.astype(x_T.dtype)
 
     def body(i, x):
-        t = jnp.broadcast_to(ts_j[i], x.shape[:1])
-        eps = eps_fn(x, t).astype(x.dtype)
+        eps = step_eps_fn(x, i).astype(x.dtype)
         x, _ = ddim_step(x, eps, abar[i], abar_prev[i])
         return x * m
 
     return jax.lax.fori_loop(0, len(ts), body, x_T * m, unroll=bool(cfg.sample_unroll))
 
 
+def ddim_sample(eps_fn: EpsFn, x_T: Float[Array, "n ..."], cfg: DiffusionConfig,
+                mask: Float[Array, "n ..."] | None = None) -> Float[Array, "n ..."]:
+    """DDIM (eta 0) from x_T over `ddim_timesteps(cfg)`; `mask` (if given) is re-applied after every step.
+
+    eps_fn(x_t, t) gets t as [n] int32 training timesteps (90, 80, ..., 0) and returns eps like x_t.
+    """
+    ts_j = jnp.asarray(ddim_timesteps(cfg))
+    return ddim_loop(lambda x, i: eps_fn(x, jnp.broadcast_to(ts_j[i], x.shape[:1])), x_T, cfg, mask)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Classifier-free guidance
 # --------------------------------------------------------------------------------------------------------------
 
+def guide(e: Float[Array, "2n ..."], scale: float | Float[Array, ""]) -> Float[Array, "n ..."]:
+    """CFG from one doubled batch of eps, cond rows then uncond rows -> eps_u + s (eps_c - eps_u).
+
+    Written as eps_c + (s - 1)(eps_c - eps_u), the same value, so s = 1 gives exactly the conditional eps.
+    """
+    e = e.reshape((2, -1) + e.shape[1:])
+    e_c, e_u = e[0], e[1]
+    return e_c + (jnp.asarray(scale, e.dtype) - 1.0) * (e_c - e_u)
+
+
 def guided_eps(eps_fn2: Callable[[Array, Array, Array], Array], x_t: Float[Array, "n ..."], t: Int[Array, "n"],
                scale: float | Float[Array, ""]) -> Float[Array, "n ..."]:
-    """CFG: cond and uncond in one doubled batch with the same x_t -> eps_u + s (eps_c - eps_u).
+    """CFG: cond and uncond in one doubled batch with the same x_t -> eps_u + s (eps_c - eps_u) (`guide`).
 
     eps_fn2(x [2n ...], t [2n], uncond [2n] bool) runs the model; rows n: are the unconditional half.
-    Written as eps_c + (s - 1)(eps_c - eps_u), the same value, so s = 1 gives exactly the conditional eps.
     """
     n = x_t.shape[0]
     x2 = jnp.concatenate([x_t, x_t], axis=0)
     t2 = jnp.concatenate([t, t], axis=0)
     uncond = jnp.concatenate([jnp.zeros((n,), bool), jnp.ones((n,), bool)], axis=0)
-    e = eps_fn2(x2, t2, uncond)
-    e = e.reshape((2, n) + e.shape[1:])
-    e_c, e_u = e[0], e[1]
-    return e_c + (jnp.asarray(scale, e.dtype) - 1.0) * (e_c - e_u)
-
+    return guide(eps_fn2(x2, t2, uncond), scale)

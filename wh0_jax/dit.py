@@ -12,6 +12,10 @@ The adaLN projections and the final linear start at zero (adaLN-Zero), so an unt
 
 During training the cognition feature of some rows is replaced by the learned `uncond` vector (classifier-free
 guidance); the caller passes which rows as a bool vector, so dropout and guidance share one code path.
+
+A sampler knows its timesteps up front, so it runs the model in two parts: `DiT.prepare` once (the condition and
+state tokens, and the adaLN modulations of every block and the final layer at every step, one batched matmul over
+the stacked blocks) and `DiT.denoise` per step (action tokens, blocks, output). Together they are `DiT.__call__`.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ import math
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from wh0_jax.paligemma import rms_normalize, stack_layers
@@ -46,14 +51,25 @@ def modulate(x: Float[Array, "n s d"], shift: Float[Array, "n d"], scale: Float[
     return x * (1.0 + scale[:, None, :]) + shift[:, None, :]
 
 
-class HeadRMSNorm(nn.Module):
-    """RMSNorm over the last axis with a weight starting at one (timm's RmsNorm, used for QK-norm)."""
-    eps: float = 1e-6
+class NormScale(nn.Module):
+    """The weight of a QK RMSNorm (timm's RmsNorm, used for QK-norm), starting at one -> [dim]."""
+    dim: int
 
     @nn.compact
-    def __call__(self, x):
-        w = self.param("scale", nn.initializers.ones_init(), (x.shape[-1],))
-        return (rms_normalize(x, self.eps) * w.astype(jnp.float32)).astype(x.dtype)
+    def __call__(self):
+        return self.param("scale", nn.initializers.ones_init(), (self.dim,))
+
+
+def qk_norm(qk: Float[Array, "n s 2 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
+            eps: float = 1e-6) -> tuple[Float[Array, "n s H h"], Float[Array, "n s H h"]]:
+    """RMSNorm over head_dim of q = qk[:, :, 0] and k = qk[:, :, 1], weighted by w_q and w_k -> (q, k).
+
+    One reduction for both; every element (and gradient) computed as separate norms of q and k would, in float32,
+    cast back to qk's dtype.
+    """
+    r = rms_normalize(qk, eps)
+    return ((r[:, :, 0] * w_q.astype(jnp.float32)).astype(qk.dtype),
+            (r[:, :, 1] * w_k.astype(jnp.float32)).astype(qk.dtype))
 
 
 def _dense(cfg: DiTConfig, feats: int, name: str, init=_xavier, use_bias: bool = True) -> nn.Dense:
@@ -66,25 +82,29 @@ def _layer_norm(cfg: DiTConfig, name: str) -> nn.LayerNorm:
 
 
 class DiTBlock(nn.Module):
-    """adaLN-Zero transformer block: (x [n s d], c [n d]) -> (x, None), the form `stack_layers` scans."""
+    """adaLN-Zero transformer block: (x [n s d], c [n d]) -> (x, None), the form `stack_layers` scans.
+
+    `mod` [n 6d], when given, is the block's adaLN output for c (shift, scale, gate of attention, then of the MLP),
+    computed beforehand: the sampler computes it for every block and step at once; c is then not read.
+    """
     cfg: DiTConfig
 
     @nn.compact
-    def __call__(self, x, c):
+    def __call__(self, x, c, mod=None):
         cfg = self.cfg
         n_heads, d = cfg.heads, cfg.width
         h = d // n_heads
-        mod = _dense(cfg, 6 * d, "adaLN", init=_zeros)(nn.silu(c))
+        if mod is None:
+            mod = _dense(cfg, 6 * d, "adaLN", init=_zeros)(nn.silu(c))
         sh1, sc1, g1, sh2, sc2, g2 = jnp.split(mod, 6, axis=-1)
 
         y = modulate(_layer_norm(cfg, "norm1")(x), sh1, sc1)
         qkv = _dense(cfg, 3 * d, "qkv")(y)
         qkv = qkv.reshape(qkv.shape[:2] + (3, n_heads, h))  # timm layout: [3, heads, head_dim] on the output
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        q = HeadRMSNorm(name="q_norm")(q)
-        k = HeadRMSNorm(name="k_norm")(k)
+        q, k = qk_norm(qkv[:, :, :2], NormScale(h, name="q_norm")(), NormScale(h, name="k_norm")())
+        v = qkv[:, :, 2]
         s = x.shape[1]
-        causal = jnp.tril(jnp.ones((s, s), bool))
+        causal = np.tril(np.ones((s, s), bool))
         logits = jnp.einsum("bqnh,bknh->bnqk", q, k, preferred_element_type=jnp.float32) * (h ** -0.5)
         logits = jnp.where(causal, logits, jnp.finfo(jnp.float32).min)
         probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
@@ -98,53 +118,156 @@ class DiTBlock(nn.Module):
         return x, None
 
 
+def _stacked_linear(p: dict, x: Float[Array, "m d"], dtype) -> Float[Array, "L m k"]:
+    """x through each of L stacked Dense layers (kernel [L d k], bias [L k]) in one batched matmul -> [L m k].
+
+    The same arithmetic as nn.Dense per layer (inputs and weights in `dtype`, bias added in `dtype`); batched
+    over the layer axis, so the stacked kernel is read in place.
+    """
+    kernel = p["kernel"].astype(dtype)
+    xs = jnp.broadcast_to(x.astype(dtype)[None], (kernel.shape[0],) + x.shape)
+    y = jax.lax.dot_general(xs, kernel, (((2,), (1,)), ((0,), (0,))))
+    return y + p["bias"].astype(dtype)[:, None, :]
+
+
 class DiT(nn.Module):
-    """eps_theta(x_t, t | cog, state): [n 16 192] noisy (normalised) actions -> [n 16 192] predicted noise (f32)."""
+    """eps_theta(x_t, t | cog, state): [n 16 192] noisy (normalised) actions -> [n 16 192] predicted noise (f32).
+
+    `__call__` is the one-step model (training, `policy.head_eps`). A sampler that runs it for fixed timesteps
+    splits it in two: `prepare` (once: the condition, the state token and every adaLN modulation of every step)
+    and `denoise` (per step: the action tokens, the blocks and the output), which together compute `__call__`.
+    """
     cfg: DiTConfig
     cond_dim: int                 # width of the cognition feature (the backbone's hidden size)
     action_dim: int = ACTION_DIM
     state_dim: int = STATE_DIM
     chunk: int = CHUNK
 
-    @nn.compact
-    def __call__(self, x_t: Float[Array, "n t a"], t: Int[Array, "n"], cog: Float[Array, "n c"],
-                 state: Float[Array, "n s"], state_mask: Float[Array, "n s"], action_mask: Float[Array, "n t a"],
-                 uncond: Bool[Array, "n"]) -> Float[Array, "n t a"]:
-        cfg = self.cfg
-        dt = jnp.dtype(cfg.dtype)
+    def setup(self):
+        cfg, d = self.cfg, self.cfg.width
         pdt = jnp.dtype(cfg.param_dtype)
-        d = cfg.width
+        normal = nn.initializers.normal(0.02)
+        # Classifier-free guidance: the learned uncond vector stands in for the cognition feature.
+        self.uncond = self.param("uncond", normal, (self.cond_dim,), pdt)
+        self.z_embed = _dense(cfg, d, "z_embed", init=normal)
+        self.t_embed_1 = _dense(cfg, d, "t_embed_1", init=normal)
+        self.t_embed_2 = _dense(cfg, d, "t_embed_2", init=normal)
+        self.state_1 = _dense(cfg, cfg.state_hidden, "state_1")
+        self.state_2 = _dense(cfg, d, "state_2")
+        self.state_3 = _dense(cfg, d, "state_3")
+        self.x_embed_1 = _dense(cfg, d, "x_embed_1")
+        self.x_embed_2 = _dense(cfg, d, "x_embed_2")
+        self.pos_embed = self.param("pos_embed", nn.initializers.normal(d ** -0.5), (self.chunk + 2, d), pdt)
+        if cfg.scan_layers:  # (c broadcast, mod scanned over the layer axis)
+            self.blocks = stack_layers(DiTBlock, cfg, cfg.depth, "blocks", in_axes=(nn.broadcast, 0))
+        else:
+            self.blocks = [DiTBlock(cfg, name=f"blocks_{i}") for i in range(cfg.depth)]
+        self.final_adaLN = _dense(cfg, 2 * d, "final_adaLN", init=_zeros)
+        self.final_norm = _layer_norm(cfg, "final_norm")
+        self.final = _dense(cfg, self.action_dim, "final", init=_zeros)
+
+    # ---- pieces ------------------------------------------------------------------------------------------------
+
+    def _dtype(self):
+        return jnp.dtype(self.cfg.dtype)
+
+    def cond_embed(self, cog: Float[Array, "n c"], uncond: Bool[Array, "n"]) -> Float[Array, "n d"]:
+        """z = Linear(cog), with the uncond vector in place of cog on the `uncond` rows."""
+        cog = jnp.where(uncond[:, None], self.uncond.astype(jnp.float32)[None], cog.astype(jnp.float32))
+        return self.z_embed(cog.astype(self._dtype()))
+
+    def time_embed(self, t: Int[Array, "n"]) -> Float[Array, "n d"]:
+        """MLP of the sinusoidal embedding of the timesteps t."""
+        te = self.t_embed_1(timestep_embedding(t, 256).astype(self._dtype()))
+        return self.t_embed_2(nn.silu(te))
+
+    def state_token(self, state: Float[Array, "n s"], state_mask: Float[Array, "n s"]) -> Float[Array, "n d"]:
+        """The state token: MLP of concat(state * mask, mask)."""
+        s = jnp.concatenate([state * state_mask, state_mask], axis=-1).astype(self._dtype())
+        s = nn.gelu(self.state_1(s), approximate=False)
+        s = nn.gelu(self.state_2(s), approximate=False)
+        return self.state_3(s)
+
+    def action_tokens(self, x_t: Float[Array, "n t a"], action_mask: Float[Array, "n t a"]) -> Float[Array, "n t d"]:
+        """The action tokens: MLP of concat(x_t * mask, mask)."""
+        xa = jnp.concatenate([x_t * action_mask, action_mask], axis=-1).astype(self._dtype())
+        return self.x_embed_2(nn.gelu(self.x_embed_1(xa), approximate=False))
+
+    def _pos(self, start: int, stop: int | None) -> Float[Array, "1 p d"]:
+        """Positions start:stop of the learned positional embedding (0, 1: condition and state; 2: actions)."""
+        return self.pos_embed.astype(self._dtype())[None, start:stop]
+
+    def _adaln_params(self) -> dict:
+        """Every block's adaLN params, stacked over blocks: {"kernel": [L d 6d], "bias": [L 6d]}.
+
+        Scanned blocks store them stacked (read in place); unscanned ones are stacked here (a copy).
+        """
+        p = self.variables["params"]
+        if self.cfg.scan_layers:
+            return p["blocks"]["adaLN"]
+        return jax.tree.map(lambda *a: jnp.stack(a), *[p[f"blocks_{i}"]["adaLN"] for i in range(self.cfg.depth)])
+
+    def run_blocks(self, h: Float[Array, "n s d"], c: Float[Array, "n d"] | None,
+                   mod: Float[Array, "L n 6d"] | None = None) -> Float[Array, "n s d"]:
+        """The DiT blocks on the tokens h, conditioned on c or on their precomputed adaLN outputs `mod`."""
+        if self.cfg.scan_layers:
+            h, _ = self.blocks(h, c, mod)
+        else:
+            for i, block in enumerate(self.blocks):
+                h, _ = block(h, c, None if mod is None else mod[i])
+        return h
+
+    def output(self, h: Float[Array, "n s d"], final_mod: Float[Array, "n 2d"]) -> Float[Array, "n t a"]:
+        """The last `chunk` tokens through the modulated final layer (final_mod = final_adaLN(silu(c))) -> f32."""
+        shift, scale = jnp.split(final_mod, 2, axis=-1)
+        h = modulate(self.final_norm(h[:, -self.chunk:]), shift, scale)
+        return self.final(h).astype(jnp.float32)
+
+    def _check(self, x_t):
         if x_t.shape[1:] != (self.chunk, self.action_dim):
             raise ValueError(f"DiT x_t: expected [n, {self.chunk}, {self.action_dim}], got {x_t.shape}")
 
-        # Classifier-free guidance: the learned uncond vector stands in for the cognition feature.
-        null = self.param("uncond", nn.initializers.normal(0.02), (self.cond_dim,), pdt)
-        cog = jnp.where(uncond[:, None], null.astype(jnp.float32)[None], cog.astype(jnp.float32))
-        z = _dense(cfg, d, "z_embed", init=nn.initializers.normal(0.02))(cog.astype(dt))
+    # ---- the model -----------------------------------------------------------------------------------------------
 
-        te = timestep_embedding(t, 256)
-        te = _dense(cfg, d, "t_embed_1", init=nn.initializers.normal(0.02))(te.astype(dt))
-        te = _dense(cfg, d, "t_embed_2", init=nn.initializers.normal(0.02))(nn.silu(te))
-        c = z + te
+    def __call__(self, x_t: Float[Array, "n t a"], t: Int[Array, "n"], cog: Float[Array, "n c"],
+                 state: Float[Array, "n s"], state_mask: Float[Array, "n s"], action_mask: Float[Array, "n t a"],
+                 uncond: Bool[Array, "n"]) -> Float[Array, "n t a"]:
+        self._check(x_t)
+        z = self.cond_embed(cog, uncond)
+        c = z + self.time_embed(t)
+        s = self.state_token(state, state_mask)
+        h = jnp.concatenate([z[:, None], s[:, None], self.action_tokens(x_t, action_mask)], axis=1)
+        h = h + self._pos(0, None)
+        h = self.run_blocks(h, c)
+        return self.output(h, self.final_adaLN(nn.silu(c)))
 
-        s = jnp.concatenate([state * state_mask, state_mask], axis=-1).astype(dt)
-        s = nn.gelu(_dense(cfg, cfg.state_hidden, "state_1")(s), approximate=False)
-        s = nn.gelu(_dense(cfg, d, "state_2")(s), approximate=False)
-        s = _dense(cfg, d, "state_3")(s)
+    # ---- sampling: `prepare` once, `denoise` per step ------------------------------------------------------------
 
-        xa = jnp.concatenate([x_t * action_mask, action_mask], axis=-1).astype(dt)
-        xa = _dense(cfg, d, "x_embed_2")(nn.gelu(_dense(cfg, d, "x_embed_1")(xa), approximate=False))
+    def prepare(self, cog: Float[Array, "n c"], state: Float[Array, "n s"], state_mask: Float[Array, "n s"],
+                uncond: Bool[Array, "n"], t: Int[Array, "S"]) -> dict:
+        """Everything that does not depend on x_t, for the S timesteps t (the same for every row) of a sampler.
 
-        pos = self.param("pos_embed", nn.initializers.normal(d ** -0.5), (self.chunk + 2, d), pdt)
-        h = jnp.concatenate([z[:, None], s[:, None], xa], axis=1) + pos.astype(dt)[None]
+        -> {"prefix": [n 2 d] the condition and state tokens, "mod": [L S n 6d] each block's adaLN output at each
+        step (one batched matmul over the stacked blocks), "final_mod": [S n 2d] the final layer's}.
+        Step i of `denoise` with (prefix, mod[:, i], final_mod[i]) is `__call__` at t[i].
+        """
+        z = self.cond_embed(cog, uncond)
+        c = z[None] + self.time_embed(t)[:, None]                     # [S n d]
+        sc = nn.silu(c)
+        mod = _stacked_linear(self._adaln_params(), sc.reshape((-1, sc.shape[-1])), self._dtype())  # [L S*n 6d]
+        mod = mod.reshape(mod.shape[:1] + sc.shape[:2] + mod.shape[-1:])                           # [L S n 6d]
+        prefix = jnp.stack([z, self.state_token(state, state_mask)], axis=1) + self._pos(0, 2)
+        return {"prefix": prefix, "mod": mod, "final_mod": self.final_adaLN(sc)}
 
-        if cfg.scan_layers:
-            h, _ = stack_layers(DiTBlock, cfg, cfg.depth, "blocks")(h, c)
-        else:
-            for i in range(cfg.depth):
-                h, _ = DiTBlock(cfg, name=f"blocks_{i}")(h, c)
+    def denoise(self, x_t: Float[Array, "m t a"], action_mask: Float[Array, "m t a"], prefix: Float[Array, "n 2 d"],
+                mod: Float[Array, "L n 6d"], final_mod: Float[Array, "n 2d"], groups: int = 1) -> Float[Array, "n t a"]:
+        """One step's eps from `prepare`'s prefix, mod[:, i] and final_mod[i] -> [n t a] f32, n = groups * m.
 
-        h = h[:, -self.chunk:]
-        shift, scale = jnp.split(_dense(cfg, 2 * d, "final_adaLN", init=_zeros)(nn.silu(c)), 2, axis=-1)
-        h = modulate(_layer_norm(cfg, "final_norm")(h), shift, scale)
-        return _dense(cfg, self.action_dim, "final", init=_zeros)(h).astype(jnp.float32)
+        The m rows of x_t (and action_mask) serve each of the `groups` consecutive row blocks of the prefix
+        (guidance: cond rows then uncond rows, the same x_t), so the action tokens are embedded once.
+        """
+        self._check(x_t)
+        xa = self.action_tokens(x_t, action_mask) + self._pos(2, None)
+        xa = jnp.broadcast_to(xa[None], (groups,) + xa.shape).reshape((-1,) + xa.shape[1:])
+        h = self.run_blocks(jnp.concatenate([prefix, xa], axis=1), None, mod)
+        return self.output(h, final_mod)

@@ -25,7 +25,7 @@ times with independent noise and timesteps (repeated diffusion).
 
 For checks against VITRA: `load(dir)` reads what `wh0 convert vitra` wrote, `obs_from_vitra(...)` turns VITRA's
 model inputs into `obs`, `cognition` is the feature the DiT is conditioned on, and `sample(..., noise=x_T)` starts
-DDIM from a given noise.
+DDIM from a given noise; `sample_head` is the DiT part of `sample`, from a given cognition feature.
 """
 from __future__ import annotations
 
@@ -42,7 +42,8 @@ from wh0_jax.paligemma import init_params as _init_backbone
 from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
-           "encode", "cognition", "head_eps", "trainable_mask", "cast_compute", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
+           "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "load", "obs_from_vitra",
+           "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -269,22 +270,38 @@ def sample(params: dict, cfg: PolicyConfig, obs: dict, rng: jax.Array,
     scale = cfg.diffusion.cfg_scale if cfg_scale is None else cfg_scale
     cog = encode(params, cfg, obs)
     b = cog.shape[0]
-    amask = obs["action_mask"].astype(jnp.float32)
-    two = lambda x: jnp.concatenate([x, x], axis=0)
-    cog2, state2 = two(cog), two(obs["state"].astype(jnp.float32))
-    smask2, amask2 = two(obs["state_mask"].astype(jnp.float32)), two(amask)
-
-    def eps_fn2(x2, t2, uncond):
-        return head_eps(params, cfg, x2, t2, cog2, state2, smask2, amask2, uncond)
-
-    def eps_fn(x, t):
-        return diffusion.guided_eps(eps_fn2, x, t, scale)
-
     want = (b, cfg.chunk, cfg.action_dim)
     if noise is not None and tuple(noise.shape) != want:
         raise ValueError(f"sample: noise must have shape {want}, got {tuple(noise.shape)}")
     x_T = jax.random.normal(rng, want, jnp.float32) if noise is None else jnp.asarray(noise, jnp.float32)
-    return diffusion.ddim_sample(eps_fn, x_T, cfg.diffusion, mask=amask)
+    return sample_head(params, cfg, cog, obs["state"], obs["state_mask"], obs["action_mask"], x_T, scale)
+
+
+def sample_head(params: dict, cfg: PolicyConfig, cog: Float[Array, "b width"], state: Float[Array, "b 212"],
+                state_mask: Float[Array, "b 212"], action_mask: Float[Array, "b 16 192"],
+                x_T: Float[Array, "b 16 192"], scale: float | Float[Array, ""]) -> Float[Array, "b 16 192"]:
+    """The DiT part of `sample`: guided DDIM from x_T given the cognition feature -> actions [b, 16, 192].
+
+    The same numbers as DDIM over `head_eps` of the doubled (cond | uncond) batch with `diffusion.guided_eps`,
+    with the work that does not depend on x_t done once: the condition and state tokens, and the adaLN
+    modulations of every block at every step in one matmul (`DiT.prepare`); each step then runs `DiT.denoise`.
+    """
+    head, variables = _head(cfg), {"params": params["head"]}
+    b = cog.shape[0]
+    two = lambda x: jnp.concatenate([x, x], axis=0)
+    uncond = jnp.concatenate([jnp.zeros((b,), bool), jnp.ones((b,), bool)], axis=0)
+    amask = action_mask.astype(jnp.float32)
+    ts = jnp.asarray(diffusion.ddim_timesteps(cfg.diffusion))
+    pre = head.apply(variables, two(cog), two(state.astype(jnp.float32)), two(state_mask.astype(jnp.float32)),
+                     uncond, ts, method=DiT.prepare)
+
+    def step_eps(x, i):
+        mod = jax.lax.dynamic_index_in_dim(pre["mod"], i, axis=1, keepdims=False)
+        final_mod = jax.lax.dynamic_index_in_dim(pre["final_mod"], i, axis=0, keepdims=False)
+        e = head.apply(variables, x, amask, pre["prefix"], mod, final_mod, groups=2, method=DiT.denoise)
+        return diffusion.guide(e, scale)
+
+    return diffusion.ddim_loop(step_eps, x_T, cfg.diffusion, mask=amask)
 
 
 def example_batch(cfg: PolicyConfig, batch_size: int, rng: jax.Array, prompt_len: int = 8,
