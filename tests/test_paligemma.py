@@ -185,3 +185,26 @@ def test_tokenizer_roundtrip(tmp_path):
     assert ids.shape == (2, 6) and mask.sum(1).tolist() == [5, 5]
     assert ids[0, 0] == tok.bos_token_id == 2
     assert ids[1, 3] == tok.unk_token_id  # "blue" is not in the vocabulary
+
+
+def test_sincos2d_vision_posemb():
+    """The fixed table: no `pos` parameter, distinct rows per patch, and it is what the tower adds."""
+    cfg = dataclasses.replace(get("tiny").policy.backbone, image_size=56, vision_posemb="sincos2d")  # 4x4 patches
+    params = paligemma.init_params(cfg, jax.random.key(0))
+    assert "pos" not in params["img"]
+    table = np.asarray(paligemma.sincos2d_posemb(4, 4, cfg.vision_width))
+    assert table.shape == (cfg.num_patches, cfg.vision_width)
+    d = np.linalg.norm(table[:, None] - table[None], axis=-1)
+    assert d[~np.eye(len(table), dtype=bool)].min() > 0.1  # every patch position is told apart
+    # Row-major: patch 1 is one column to the right of patch 0, patch 4 one row down; the column code moves first.
+    q = cfg.vision_width // 4
+    np.testing.assert_allclose(table[1, :q], np.sin(1.0 * 10_000.0 ** (-np.arange(q) / q)), atol=1e-6)
+    np.testing.assert_allclose(table[4, 2 * q:3 * q], np.sin(1.0 * 10_000.0 ** (-np.arange(q) / q)), atol=1e-6)
+    learned = dataclasses.replace(cfg, vision_posemb="learn")
+    lp = jax.tree.map(lambda x: x, paligemma.init_params(learned, jax.random.key(0)))
+    lp["img"]["pos"] = table  # the learned path with the fixed table gives the same features
+    pix = np.random.default_rng(0).uniform(-1, 1, (2, 56, 56, 3)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(paligemma.encode_vision(params, cfg, pix)),
+                               np.asarray(paligemma.encode_vision(lp, learned, pix)), atol=1e-5)
+    with pytest.raises(ValueError, match="vision_width divisible by 4"):
+        paligemma.sincos2d_posemb(2, 2, 6)

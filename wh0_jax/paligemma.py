@@ -52,6 +52,10 @@ class PaliGemmaConfig:
     vision_mlp: int = 4304
     vision_heads: int = 16
     vision_eps: float = 1e-6
+    # Patch positions: "learn" is SigLIP's learned table (what checkpoints hold); "sincos2d" is a fixed 2-D sin-cos
+    # table (big_vision ViT's option, no parameter) for towers trained from scratch, where a random learned table
+    # leaves the patch position hard to read out early in training.
+    vision_posemb: Literal["learn", "sincos2d"] = "learn"
     # Gemma2-2B decoder.
     vocab_size: int = 257216
     width: int = 2304
@@ -201,8 +205,23 @@ class VisionBlock(nn.Module):
         return x, None
 
 
+def sincos2d_posemb(rows: int, cols: int, width: int, temperature: float = 10_000.0) -> Float[Array, "p d"]:
+    """Fixed 2-D sin-cos table, row-major over the patch grid: [rows*cols, width], width a multiple of 4.
+
+    A quarter of the channels each hold sin / cos of the column and sin / cos of the row at geometric frequencies.
+    """
+    if width % 4:
+        raise ValueError(f"sincos2d position embedding needs vision_width divisible by 4, got {width}")
+    n = width // 4
+    freq = temperature ** (-jnp.arange(n, dtype=jnp.float32) / n)  # [n], from 1 down towards 1/temperature
+    r, c = jnp.meshgrid(jnp.arange(rows, dtype=jnp.float32), jnp.arange(cols, dtype=jnp.float32), indexing="ij")
+    ac = c.reshape(-1, 1) * freq  # [p n]
+    ar = r.reshape(-1, 1) * freq
+    return jnp.concatenate([jnp.sin(ac), jnp.cos(ac), jnp.sin(ar), jnp.cos(ar)], axis=1)
+
+
 class VisionTower(nn.Module):
-    """SigLIP: patchify -> + learned positions -> blocks -> post LayerNorm. [b 224 224 3] -> [b 256 1152]."""
+    """SigLIP: patchify -> + positions (learned or sincos2d) -> blocks -> post LayerNorm. [b 224 224 3] -> [b 256 1152]."""
     cfg: PaliGemmaConfig
 
     @nn.compact
@@ -213,10 +232,15 @@ class VisionTower(nn.Module):
         p = cfg.patch_size
         x = nn.Conv(cfg.vision_width, (p, p), strides=(p, p), padding="VALID", dtype=dt, param_dtype=pdt,
                     name="patch")(pixels.astype(dt))
-        b = x.shape[0]
+        b, gh, gw = x.shape[:3]
         x = x.reshape(b, -1, cfg.vision_width)
-        pos = self.param("pos", nn.initializers.normal(1.0 / math.sqrt(cfg.vision_width)),
-                         (cfg.num_patches, cfg.vision_width), pdt)
+        if cfg.vision_posemb == "learn":
+            pos = self.param("pos", nn.initializers.normal(1.0 / math.sqrt(cfg.vision_width)),
+                             (cfg.num_patches, cfg.vision_width), pdt)
+        elif cfg.vision_posemb == "sincos2d":
+            pos = sincos2d_posemb(gh, gw, cfg.vision_width)
+        else:
+            raise ValueError(f"unknown vision_posemb {cfg.vision_posemb!r}; choose from ['learn', 'sincos2d']")
         x = x + pos.astype(dt)[None]
         if cfg.scan_layers:
             x, _ = stack_layers(VisionBlock, cfg, cfg.vision_depth, "blocks")(x, None)
