@@ -26,10 +26,11 @@ _TINY_DIT = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float
 # From scratch there is no VITRA checkpoint to match, so the FoV and cognition tokens are not scaled by
 # sqrt(width): scaled, the constant cognition token drowns what the image and the prompt add to it.
 _DEMO_BACKBONE = PaliGemmaConfig(
-    image_size=112, patch_size=14, vision_width=96, vision_depth=3, vision_mlp=192, vision_heads=4,
-    vocab_size=512, width=128, depth=3, heads=4, kv_heads=2, head_dim=32, mlp=256, query_pre_attn_scalar=32.0,
+    image_size=64, patch_size=16, vision_width=64, vision_depth=2, vision_mlp=128, vision_heads=2,
+    vision_posemb="sincos2d",
+    vocab_size=512, width=128, depth=2, heads=4, kv_heads=2, head_dim=32, mlp=256, query_pre_attn_scalar=32.0,
     dtype="float32", remat_policy="none", extra_embed_scale="none")
-_DEMO_DIT = DiTConfig(width=128, depth=3, heads=4, state_hidden=256, dtype="float32")
+_DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32")
 
 _REGISTRY: dict[str, Config] = {
     # Tests: runs on CPU in seconds.
@@ -44,10 +45,11 @@ _REGISTRY: dict[str, Config] = {
     # The vision tower trains here (there is no pretrained one to keep frozen), unlike the paper's recipe.
     "demo": Config(
         name="demo",
-        policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=4, freeze_vision=False),
+        policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=2, freeze_vision=False,
+                            human_joint_weight=0.25, robot_joint_weight=0.25),
         data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
-        optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=50, schedule="cosine"),
-        train=TrainConfig(steps=600, log_every=20, ckpt_every=200, keep=2),
+        optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=100, schedule="cosine"),
+        train=TrainConfig(steps=2500, log_every=50, ckpt_every=500, keep=2),
     ),
     # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.
     "paligemma2_3b_224": Config(name="paligemma2_3b_224"),

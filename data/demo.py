@@ -38,13 +38,19 @@ EVAL_PAIRS = (("red", "cube"), ("green", "cone"), ("blue", "bar"), ("yellow", "b
 TEMPLATES = ("pick the {} {}", "pick up the {} {}", "grasp the {} {}", "reach for the {} {}")
 EXTRA_WORDS = ("left", "hand", "right", "none", "place", "on", "in", "a", ".", ":")
 
-FRAMES = 32            # frames per episode
+FRAMES = 24            # frames per episode: the reach (17-19 frames), the grasp closing, a short rest
 EA_INTERVAL, EA_OFFSET = 4, 2   # WM-H-EA: every 4th frame from frame 2 is re-drawn with the robot hand
-OBJECT_SIZE = 0.032    # half-extent, metres
-DEFAULT_COUNTS = {"train": {"wmh": 256, "teleop": 96}, "eval": {"wmh": 48, "teleop": 16}}
-# Train: consecutive episodes share a scene (camera, objects, background) and reach for different objects of it,
-# so the frame alone does not tell the target and the policy must read the instruction (the grounding test).
-SCENE_VARIANTS = 2
+OBJECT_SIZE = 0.032    # half-extent, metres: about one 16-pixel patch at 112 pixels
+NUM_OBJECTS = 3        # per scene, each of its own colour
+# Objects lie in this part of the table (world x, y; metres), beyond the fingers of the start pose.
+TABLE_X, TABLE_Y = (-0.17, 0.17), (0.25, 0.47)
+MIN_SEPARATION = 0.09  # metres between object centres
+# The wrist's start (world, metres): low at the near edge of the view, so the hand hides no object at first.
+START_X, START_Y, START_Z = (-0.04, 0.16), (0.0, 0.06), (0.09, 0.13)
+DEFAULT_COUNTS = {"train": {"wmh": 1536, "teleop": 384}, "eval": {"wmh": 96, "teleop": 32}}
+# Train: consecutive episodes share a scene (camera, objects, background) and each reaches for another object of
+# it, so the frame alone does not tell the target and the policy must read the instruction (the grounding test).
+SCENE_VARIANTS = NUM_OBJECTS
 
 
 def _pairs(split: str) -> list[tuple[str, str]]:
@@ -84,27 +90,25 @@ def _project(k, ext, p):
 
 
 def _scene(rng, split: str, source: str):
-    """Objects [(colour, shape, world xyz)], the target index and the instruction."""
+    """Objects [(colour, shape, world xyz)], the target index and the instruction.
+
+    The objects of a scene have distinct colours; the target is a pair of the split, the others any pair allowed
+    there (in train, never an eval pair).
+    """
     pairs = _pairs(split)
     allowed = _pairs("train") if split == "train" else [(c, s) for c in COLOURS for s in SHAPES]
     target = pairs[rng.integers(len(pairs))]
-    n = int(rng.integers(3, 5))
     objs = [target]
-    while len(objs) < n:
-        # Half the distractors share the target's colour or shape, so one word alone does not suffice.
-        if rng.random() < 0.5:
-            cand = [p for p in allowed if (p[0] == target[0]) != (p[1] == target[1])]
-        else:
-            cand = allowed
-        p = cand[rng.integers(len(cand))]
-        if p not in objs:
+    while len(objs) < NUM_OBJECTS:
+        p = allowed[rng.integers(len(allowed))]
+        if all(p[0] != o[0] for o in objs):
             objs.append(p)
     pos = []
-    while len(pos) < n:
-        q = np.array([rng.uniform(-0.17, 0.17), rng.uniform(0.17, 0.42), OBJECT_SIZE])
-        if all(np.linalg.norm(q[:2] - o[:2]) > 0.085 for o in pos):
+    while len(pos) < NUM_OBJECTS:
+        q = np.array([rng.uniform(*TABLE_X), rng.uniform(*TABLE_Y), OBJECT_SIZE])
+        if all(np.linalg.norm(q[:2] - o[:2]) > MIN_SEPARATION for o in pos):
             pos.append(q)
-    order = rng.permutation(n)
+    order = rng.permutation(NUM_OBJECTS)
     objects = [(objs[i][0], objs[i][1], pos[j]) for j, i in enumerate(order)]
     tgt = int(np.where(order == 0)[0][0])
     instruction = TEMPLATES[rng.integers(len(TEMPLATES))].format(*target)
@@ -116,7 +120,7 @@ def _trajectory(rng, source: str, target_xyz: np.ndarray):
     t = np.arange(FRAMES)
     # The reach spans about one action chunk, so a chunk predicted from the first frames ends at the object.
     reach = 17 if source != "teleop" else 19
-    p0 = np.array([rng.uniform(-0.04, 0.16), rng.uniform(0.04, 0.11), rng.uniform(0.12, 0.18)])
+    p0 = np.array([rng.uniform(*START_X), rng.uniform(*START_Y), rng.uniform(*START_Z)])
     tau = np.clip(t / (reach - 1), 0, 1)
     s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5          # minimum jerk
     arc = rng.uniform(0.02, 0.07) if source != "teleop" else rng.uniform(0.01, 0.03)
@@ -125,9 +129,10 @@ def _trajectory(rng, source: str, target_xyz: np.ndarray):
     jitter = 0.002 if source != "teleop" else 0.0005
     transl[1:reach] += rng.normal(0, jitter, (reach - 1, 3))
     # The wrist faces the middle of the table, not the target: the start pose must not tell which object it is.
-    yaw = np.arctan2(0.3 - p0[1], -p0[0])
+    yaw = np.arctan2(np.mean(TABLE_Y) - p0[1], -p0[0])
     e0 = np.array([rng.uniform(-0.4, 0.4), rng.uniform(0.2, 0.5), yaw + rng.uniform(-0.3, 0.3)])
-    e1 = np.array([rng.uniform(-0.2, 0.2), rng.uniform(0.5, 0.8), yaw + rng.uniform(-0.15, 0.15)])
+    # A small turn of the wrist, so the reach itself is most of the motion of the chunk.
+    e1 = e0 + np.array([rng.uniform(-0.1, 0.1), rng.uniform(0.15, 0.3), rng.uniform(-0.1, 0.1)])
     eul = e0 + (e1 - e0) * s[:, None]
     rot = matrix_from_euler(eul)
     close_from = reach - 6
@@ -147,8 +152,11 @@ def _background(rng, source: str, size: int, k, ext, objects):
     if source == "teleop":
         wall, table = np.array([70, 75, 85]), np.array([120, 122, 128]) + rng.integers(-6, 6, 3)
     else:
-        wall = rng.integers(90, 230, 3)
-        table = np.array([rng.integers(120, 200), rng.integers(80, 150), rng.integers(40, 100)])
+        # Grey-ish, a little different every scene. Widely varied colours (an earlier version) let a model trained
+        # from scratch identify each training scene by its background and memorise the target instead of finding
+        # it: the object's position was not learned in CPU minutes, even with one object per scene.
+        wall = rng.integers(150, 190) + rng.integers(-10, 10, 3)
+        table = rng.integers(115, 140) + rng.integers(-6, 6, 3)
     img = np.empty((size, size, 3), np.float32)
     img[:] = wall
     corners = np.array([[-1.5, 0.05, 0], [1.5, 0.05, 0], [1.5, 0.9, 0], [-1.5, 0.9, 0]])

@@ -25,7 +25,7 @@ def _cfg(data_dir, **data):
 def test_demo_round_trips_through_shards(tmp_path):
     out = build_demo(str(tmp_path / "demo"), seed=3, image_size=64, counts=COUNTS)
     m = read_manifest(out)
-    assert m["counts"]["train"] == {"wmh": 96, "wmh_ea": 24, "teleop": 64}
+    assert m["counts"]["train"] == {"wmh": 72, "wmh_ea": 18, "teleop": 48}   # 24 frames an episode
     by_id = {}
     for sh in m["splits"]["train"] + m["splits"]["eval"]:
         path = os.path.join(out, sh["path"])
@@ -42,7 +42,7 @@ def test_demo_round_trips_through_shards(tmp_path):
         assert np.abs(img.astype(int) - render(s["header"]["t"]).astype(int)).mean() < 6   # JPEG only
     # EA samples: same actions as their WM-H frames, other pixels (robot hand)
     ea = by_id[ep["episode_id"] + "_ea"]
-    assert [s["header"]["t"] for s in ea] == list(range(2, 32, 4))
+    assert [s["header"]["t"] for s in ea] == list(range(2, 24, 4))
     wmh = {s["header"]["t"]: s for s in by_id[ep["episode_id"]]}
     for s in ea:
         np.testing.assert_array_equal(s["actions"], wmh[s["header"]["t"]]["actions"])
@@ -103,9 +103,9 @@ def test_convert_folders_then_load(tmp_path):
     root = str(tmp_path / "in")
     eps = [_write_folder(root, i)[0] for i in range(3)]
     out = str(tmp_path / "ds")
-    convert([root], out, source="wmh", image_size=32, shard_size=40)
+    convert([root], out, source="wmh", image_size=32, shard_size=30)
     m = read_manifest(out)
-    assert m["counts"]["train"] == {"wmh": 96} and len(m["splits"]["train"]) == 3   # 40 + 40 + 16
+    assert m["counts"]["train"] == {"wmh": 72} and len(m["splits"]["train"]) == 3   # 30 + 30 + 12
     got = {(s["header"]["episode_id"], s["header"]["t"]): s for _, s in iter_samples(out)}
     s = got[("ep1", 5)]
     ref = make_sample(eps[1], 5)
@@ -120,7 +120,7 @@ def test_convert_folders_then_load(tmp_path):
         _write_folder(root2, i, source="teleop", axis_angle=False)
     convert([root2], out, source="teleop", image_size=32)
     m = read_manifest(out)
-    assert m["counts"]["train"] == {"wmh": 96, "teleop": 64}
+    assert m["counts"]["train"] == {"wmh": 72, "teleop": 48}
     cfg = _cfg(out, mixture=registry.MIXTURES["robot_only"])
     b = next(make_loader(cfg))
     assert b["image"].shape == (4, 28, 28, 3) and b["tokens"].shape == (4, 8)
@@ -189,7 +189,7 @@ def test_stats_command_reads_no_images(tmp_path, monkeypatch):
     before = read_stats(os.path.join(out, "stats.json"))
     monkeypatch.setattr(cv2, "imdecode", lambda *a, **k: (_ for _ in ()).throw(AssertionError("decoded")))
     stats, counts = compute_dataset_stats(out, out=str(tmp_path / "s.json"))
-    assert counts["action"]["right"] == 2 * 31                      # one valid step per frame but the last
+    assert counts["action"]["right"] == 2 * 23                      # one valid step per frame but the last
     for k in stats:
         np.testing.assert_allclose(stats[k], before[k], rtol=1e-6, atol=1e-9)
 
@@ -206,7 +206,7 @@ def test_cli_demo_stats_inspect(tmp_path):
     assert read_stats(str(tmp_path / "s.json"))["action_std"][51] > 0
     assert cli.main(["inspect", out, "--out", str(tmp_path / "insp"), "--num", "4"]) == 0
     report = json.load(open(tmp_path / "insp" / "report.json"))
-    assert report["samples"] == 64 and report["counts"] == {"wmh": 64}
+    assert report["samples"] == 48 and report["counts"] == {"wmh": 48}   # 2 episodes of 24 frames
     sheet = cv2.imread(str(tmp_path / "insp" / "contact_sheet.png"))
     assert sheet is not None and sheet.shape[0] >= 192
     assert cv2.imread(str(tmp_path / "insp" / "histograms.png")) is not None

@@ -189,11 +189,11 @@ def test_eval_cli_on_a_tiny_run(tiny_run, tiny_data, tmp_path):
     assert 5 < d["no_model"]["mean"] < 40 and np.isfinite(d["policy"]["mean"])
     assert set(d["per_source"]) == {"wmh", "teleop"}
     assert {"all", "wmh", "teleop", "right_wrist", "right_joints"} <= set(r["action_mse"])
-    # Frames: every 8th of 32 per episode plus the distance frame t0 = key - 16, so the chunk ends at the key frame.
+    # Frames: every 8th of 24 per episode plus the distance frame t0 = key - 16, so the chunk ends at the key frame.
     t0s = [e["t0"] for e in r["per_episode"]]
     assert all(e["t0"] == max(0, e["key_frame"] - CHUNK) and e["steps"] == e["key_frame"] - e["t0"]
                for e in r["per_episode"])
-    assert r["evaluated_frames"] == sum(4 + (t % 8 != 0) for t in t0s)
+    assert r["evaluated_frames"] == sum(3 + (t % 8 != 0) for t in t0s)
     img = cv2.imread(os.path.join(out, "eval.png"))
     assert img is not None and img.shape[1] == 4 * 240 and img.shape[0] == 2 * 240 + 260
 
@@ -209,7 +209,7 @@ def test_eval_is_deterministic_and_batch_independent(tiny_run, tiny_data, tmp_pa
 
     a, b = go(4, "a"), go(4, "b")
     assert a["hand_object_distance_cm"] == b["hand_object_distance_cm"]
-    assert a["episodes"] == 2 and a["evaluated_frames"] == sum(4 + (e["t0"] % 8 != 0) for e in a["per_episode"])
+    assert a["episodes"] == 2 and a["evaluated_frames"] == sum(3 + (e["t0"] % 8 != 0) for e in a["per_episode"])
     nm = [e["no_model_cm"] for e in a["per_episode"]]
     c = go(16, "c")
     assert [e["no_model_cm"] for e in c["per_episode"]] == nm
