@@ -1,8 +1,9 @@
 """The built-in procedural demo dataset: table-top scenes, an instruction naming one object, a hand reaching it.
 
-Each scene has a few objects (colour x shape) on a table seen by a pinhole camera pitched down at it; the
-instruction names one ("pick the red cube"), and the right wrist moves from a start pose near the camera to that
-object's 3-D centre while the fingers close, so predicting the action chunk needs both the image and the words.
+Each scene has three objects (colour x shape, one colour each) on a table seen by a pinhole camera pitched down at
+it; the instruction names one ("pick the red cube"), and the right wrist moves from a start pose near the camera
+(below the objects in the image) to that object's 3-D centre while the fingers close, so predicting the action
+chunk needs both the image and the words.
 Sources, as in the paper: `wmh` (a human hand), `wmh_ea` (frames of the same wmh episodes at a fixed interval and
 offset, re-drawn with a robot hand: same actions, other pixels) and `teleop` (a robot hand in a fixed robot
 workspace: grey table, fixed camera, steadier motion). The `eval` split uses colour-shape pairs that never occur

@@ -237,7 +237,10 @@ def test_eval_of_the_exported_artifact_matches_the_run(tiny_run, tiny_data, tmp_
 @pytest.mark.slow
 def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     """`wh0 train --config demo` then `wh0 eval`: the trained policy's hand-object distance on the held-out eval
-    split (unseen colour-shape pairs) is well below the "No model" row."""
+    split (unseen colour-shape pairs) is well below the "No model" row (measured: 19.2 against 36.3 cm).
+
+    Not asserted: beating the policy trained with blanked instructions (grounding), which the demo does not reach
+    yet (README, "Proof of learning on the demo task")."""
     from wh0_jax.cli import main
 
     data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")
@@ -245,5 +248,6 @@ def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     assert main(["eval", "--run", run, "--data", data, "--quiet"]) == 0
     r = json.load(open(os.path.join(run, "eval", "eval_report.json")))
     d = r["hand_object_distance_cm"]
-    assert r["episodes"] == 64  # the demo eval split: 48 WM-H + 16 teleop
-    assert d["policy"]["mean"] < 0.9 * d["no_model"]["mean"], d
+    assert r["episodes"] == 128  # the demo eval split: 96 WM-H + 32 teleop
+    assert d["policy"]["mean"] < 0.7 * d["no_model"]["mean"], d
+    assert d["gt_actions"]["mean"] < 0.01
