@@ -25,6 +25,7 @@ _TINY_DIT = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float
 
 # From scratch there is no VITRA checkpoint to match, so the FoV and cognition tokens are not scaled by
 # sqrt(width): scaled, the constant cognition token drowns what the image and the prompt add to it.
+# Sized for thousands of steps in CPU minutes: 64-pixel frames in 4 x 4 patches with fixed sin-cos positions.
 _DEMO_BACKBONE = PaliGemmaConfig(
     image_size=64, patch_size=16, vision_width=64, vision_depth=2, vision_mlp=128, vision_heads=2,
     vision_posemb="sincos2d",

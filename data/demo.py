@@ -41,7 +41,7 @@ EXTRA_WORDS = ("left", "hand", "right", "none", "place", "on", "in", "a", ".", "
 
 FRAMES = 24            # frames per episode: the reach (17-19 frames), the grasp closing, a short rest
 EA_INTERVAL, EA_OFFSET = 4, 2   # WM-H-EA: every 4th frame from frame 2 is re-drawn with the robot hand
-OBJECT_SIZE = 0.032    # half-extent, metres: about one 16-pixel patch at 112 pixels
+OBJECT_SIZE = 0.032    # half-extent, metres: about 12 pixels across at 112 pixels
 NUM_OBJECTS = 3        # per scene, each of its own colour
 # Objects lie in this part of the table (world x, y; metres), beyond the fingers of the start pose.
 TABLE_X, TABLE_Y = (-0.17, 0.17), (0.25, 0.47)
@@ -153,9 +153,9 @@ def _background(rng, source: str, size: int, k, ext, objects):
     if source == "teleop":
         wall, table = np.array([70, 75, 85]), np.array([120, 122, 128]) + rng.integers(-6, 6, 3)
     else:
-        # Grey-ish, a little different every scene. Widely varied colours (an earlier version) let a model trained
-        # from scratch identify each training scene by its background and memorise the target instead of finding
-        # it: the object's position was not learned in CPU minutes, even with one object per scene.
+        # Grey-ish, a little different every scene. With widely varied colours (an earlier version) a model trained
+        # from scratch fitted the training scenes instead of finding the object: its position was not learned in
+        # CPU minutes, even with one object per scene (README, "Proof of learning on the demo task").
         wall = rng.integers(150, 190) + rng.integers(-10, 10, 3)
         table = rng.integers(115, 140) + rng.integers(-6, 6, 3)
     img = np.empty((size, size, 3), np.float32)
