@@ -189,11 +189,11 @@ def test_eval_cli_on_a_tiny_run(tiny_run, tiny_data, tmp_path):
     assert 5 < d["no_model"]["mean"] < 40 and np.isfinite(d["policy"]["mean"])
     assert set(d["per_source"]) == {"wmh", "teleop"}
     assert {"all", "wmh", "teleop", "right_wrist", "right_joints"} <= set(r["action_mse"])
-    # Frames: every 8th of 32 per episode plus the distance frame t0 = key - 16, so the chunk ends at the key frame.
+    # Frames: every 8th of 24 per episode plus the distance frame t0 = key - 16, so the chunk ends at the key frame.
     t0s = [e["t0"] for e in r["per_episode"]]
     assert all(e["t0"] == max(0, e["key_frame"] - CHUNK) and e["steps"] == e["key_frame"] - e["t0"]
                for e in r["per_episode"])
-    assert r["evaluated_frames"] == sum(4 + (t % 8 != 0) for t in t0s)
+    assert r["evaluated_frames"] == sum(3 + (t % 8 != 0) for t in t0s)
     img = cv2.imread(os.path.join(out, "eval.png"))
     assert img is not None and img.shape[1] == 4 * 240 and img.shape[0] == 2 * 240 + 260
 
@@ -209,7 +209,7 @@ def test_eval_is_deterministic_and_batch_independent(tiny_run, tiny_data, tmp_pa
 
     a, b = go(4, "a"), go(4, "b")
     assert a["hand_object_distance_cm"] == b["hand_object_distance_cm"]
-    assert a["episodes"] == 2 and a["evaluated_frames"] == sum(4 + (e["t0"] % 8 != 0) for e in a["per_episode"])
+    assert a["episodes"] == 2 and a["evaluated_frames"] == sum(3 + (e["t0"] % 8 != 0) for e in a["per_episode"])
     nm = [e["no_model_cm"] for e in a["per_episode"]]
     c = go(16, "c")
     assert [e["no_model_cm"] for e in c["per_episode"]] == nm
@@ -237,7 +237,11 @@ def test_eval_of_the_exported_artifact_matches_the_run(tiny_run, tiny_data, tmp_
 @pytest.mark.slow
 def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     """`wh0 train --config demo` then `wh0 eval`: the trained policy's hand-object distance on the held-out eval
-    split (unseen colour-shape pairs) is well below the "No model" row."""
+    split (unseen colour-shape pairs) is well below the "No model" row (measured: 19.2 against 36.3 cm; the test
+    takes about 8 minutes on 2 CPU cores).
+
+    Not asserted: beating the policy trained with blanked instructions (grounding), which the demo does not reach
+    yet (README, "Proof of learning on the demo task")."""
     from wh0_jax.cli import main
 
     data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")
@@ -245,5 +249,6 @@ def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     assert main(["eval", "--run", run, "--data", data, "--quiet"]) == 0
     r = json.load(open(os.path.join(run, "eval", "eval_report.json")))
     d = r["hand_object_distance_cm"]
-    assert r["episodes"] == 64  # the demo eval split: 48 WM-H + 16 teleop
-    assert d["policy"]["mean"] < 0.9 * d["no_model"]["mean"], d
+    assert r["episodes"] == 128  # the demo eval split: 96 WM-H + 32 teleop
+    assert d["policy"]["mean"] < 0.7 * d["no_model"]["mean"], d
+    assert d["gt_actions"]["mean"] < 0.01
