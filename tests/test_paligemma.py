@@ -6,6 +6,7 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -208,3 +209,27 @@ def test_sincos2d_vision_posemb():
                                np.asarray(paligemma.encode_vision(lp, learned, pix)), atol=1e-5)
     with pytest.raises(ValueError, match="vision_width divisible by 4"):
         paligemma.sincos2d_posemb(2, 2, 6)
+
+
+def test_bf16_attention_logits_stay_close_to_float32():
+    """attn_logits_dtype=bfloat16 stores q.k in bf16 (soft-cap, mask and softmax in float32): a bf16-rounding-sized
+    change of the attention output, and the option is what the decoder uses."""
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.normal(0, 1, s), jnp.bfloat16) for s in ((2, 7, 4, 16), (2, 7, 2, 16), (2, 7, 2, 16)))
+    mask = jnp.asarray(np.tril(np.ones((7, 7), bool))[None].repeat(2, 0))
+    kw = dict(scale=0.25, softcap=50.0, impl="einsum")
+    ref = paligemma._dot_attention(q, k, v, mask, **kw).astype(jnp.float32)
+    low = paligemma._dot_attention(q, k, v, mask, logits_dtype="bfloat16", **kw).astype(jnp.float32)
+    err = float(jnp.abs(low - ref).max())
+    assert 0 < err < 0.05, err
+    cfg = dataclasses.replace(get("tiny").policy.backbone, dtype="bfloat16")
+    params = paligemma.init_params(cfg, jax.random.key(0))
+    layers = dict(params["llm"]["layers"])  # sharper attention than at init, so the logits' rounding shows
+    layers.update({n: {"kernel": layers[n]["kernel"] * 30.0} for n in ("q", "k")})
+    params = {**params, "llm": {**params["llm"], "layers": layers}}
+    pix = jnp.asarray(rng.uniform(-1, 1, (1, cfg.image_size, cfg.image_size, 3)), jnp.float32)
+    tok, m = jnp.array([[2, 5, 9]]), jnp.ones((1, 3), bool)
+    h32 = paligemma.encode(params, cfg, pix, tok, m)
+    h16 = paligemma.encode(params, dataclasses.replace(cfg, attn_logits_dtype="bfloat16"), pix, tok, m)
+    assert not np.array_equal(np.asarray(h32), np.asarray(h16))
+    np.testing.assert_allclose(np.asarray(h16, np.float32), np.asarray(h32, np.float32), atol=0.1)
