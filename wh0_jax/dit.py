@@ -124,9 +124,7 @@ def _stacked_linear(p: dict, x: Float[Array, "m d"], dtype) -> Float[Array, "L m
     The same arithmetic as nn.Dense per layer (inputs and weights in `dtype`, bias added in `dtype`); batched
     over the layer axis, so the stacked kernel is read in place.
     """
-    kernel = p["kernel"].astype(dtype)
-    xs = jnp.broadcast_to(x.astype(dtype)[None], (kernel.shape[0],) + x.shape)
-    y = jax.lax.dot_general(xs, kernel, (((2,), (1,)), ((0,), (0,))))
+    y = jnp.einsum("md,ldk->lmk", x.astype(dtype), p["kernel"].astype(dtype))
     return y + p["bias"].astype(dtype)[:, None, :]
 
 
