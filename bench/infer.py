@@ -6,7 +6,8 @@
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
 of a 480x640 frame, tokenisation, state normalisation, the exported sample, un-normalisation; batch 1 with the
-grasp prior) and the exported function alone on preprocessed inputs; p50 / p90 over --iters calls after warm-up.
+grasp prior), the exported function alone on preprocessed inputs ("fn") and the preprocessing alone ("pre");
+p50 / p90 over --iters calls after warm-up.
 With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child process of this run on the same
 device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
 """
@@ -125,6 +126,11 @@ def main(argv=None) -> int:
             out = call()
             ts.append(time.perf_counter() - t0)
         obs = pol.preprocess(images, instr, fov, state, "right")
+        ps = []
+        for _ in range(a.iters):
+            t0 = time.perf_counter()
+            pol.preprocess(images, instr, fov, state, "right")
+            ps.append(time.perf_counter() - t0)
         key = np.array([0, 1], np.uint32)
         pol.sample_normalized(obs, key)
         fs = []
@@ -133,7 +139,8 @@ def main(argv=None) -> int:
             pol.sample_normalized(obs, key)
             fs.append(time.perf_counter() - t0)
         rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
-                     "fn_p90_ms": _pct(fs, 0.9), "first_call_s": first_s, "finite": bool(np.isfinite(out).all()),
+                     "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
+                     "finite": bool(np.isfinite(out).all()),
                      "out_shape": list(np.shape(out))})
 
     peer_p50 = {}
@@ -141,13 +148,14 @@ def main(argv=None) -> int:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'first call s':>12} | peer")
+    print(f"{'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'pre p50 ms':>10} | "
+          f"{'first call s':>12} | peer")
     print("-" * 90)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
         print(f"{r['batch']:>5} | {r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | "
-              f"{r['first_call_s']:>12.1f} | {peer or '-'}")
+              f"{r['pre_p50_ms']:>10.2f} | {r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:
         if "error" in pr:
             print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
