@@ -330,9 +330,8 @@ class Policy:
     # -- calls ----------------------------------------------------------------------------------------------
     def sample_normalized(self, obs: dict, key) -> np.ndarray:
         """The exported sample on a preprocessed obs dict -> normalised actions [b, 16, 192] (float32)."""
-        actions, nonfinite = self._fn(self._params, {k: obs[k] for k in OBS_ORDER}, np.asarray(key, np.uint32))
-        actions = np.asarray(actions)
-        bad = np.asarray(nonfinite)
+        out = self._fn(self._params, {k: obs[k] for k in OBS_ORDER}, np.asarray(key, np.uint32))
+        actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
                         np.nonzero(bad)[0].tolist())
