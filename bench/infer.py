@@ -142,6 +142,9 @@ def main(argv=None) -> int:
                      "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
                      "finite": bool(np.isfinite(out).all()),
                      "out_shape": list(np.shape(out))})
+        r = rows[-1]
+        print(f"batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 {r['fn_p50_ms']:.2f}; "
+              f"pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
 
     peer_p50 = {}
     for pr in peers:
