@@ -188,6 +188,21 @@ def test_eval_cli_on_a_tiny_run(tiny_run, tiny_data, tmp_path):
     assert r["target_error_cm"]["mean"] < 0.01      # the estimated target is the demo's object position
     assert 5 < d["no_model"]["mean"] < 40 and np.isfinite(d["policy"]["mean"])
     assert set(d["per_source"]) == {"wmh", "teleop"}
+    # The constant mean-chunk baseline: the stats' action_mean integrated from the wrist at t0.
+    from wh0_jax import types
+    from wh0_jax.data import read_stats
+    from wh0_jax.train import evaluate as ev
+
+    mean = np.asarray(read_stats(os.path.join(tiny_run, "stats.json"))["action_mean"], np.float64)
+    m = mean[types.hand_slice("right")]
+    eps = {e.episode_id: e for e in ev.read_split_episodes(tiny_data, "eval")}
+    for row in r["per_episode"]:
+        ep = eps[row["episode_id"]]
+        p0, r0 = ep.state[row["t0"], :3], ep.state[row["t0"], 3:6]
+        pos, _ = metrics.integrate_wrist(p0, r0, np.tile(m[:3], (CHUNK, 1)), np.tile(m[3:6], (CHUNK, 1)))
+        assert abs(metrics.distance_cm(pos[row["steps"]], np.asarray(row["target_xyz"])) - row["mean_chunk_cm"]) < 1e-6
+    assert np.isfinite(d["mean_chunk"]["mean"]) and "mean_chunk" in d["per_source"]["wmh"]
+    assert 0 <= r["nearest_object_is_target"]["mean_chunk_rate"] <= 1
     assert {"all", "wmh", "teleop", "right_wrist", "right_joints"} <= set(r["action_mse"])
     # Frames: every 8th of 24 per episode plus the distance frame t0 = key - 16, so the chunk ends at the key frame.
     t0s = [e["t0"] for e in r["per_episode"]]

@@ -300,12 +300,14 @@ def main(argv=None):
     print(f"\nhand-object distance (cm), {r['episodes']} episodes of {r['split']!r}:")
     print(f"  policy               {fmt(d['policy'])}")
     print(f"  No model (initial)   {fmt(d['no_model'])}")
+    print(f"  mean action chunk    {fmt(d['mean_chunk'])}   (a constant: the training-set mean action)")
     print(f"  ground-truth actions {fmt(d['gt_actions'])}")
     for src, v in d["per_source"].items():
         print(f"  {src:<8} policy {fmt(v['policy'])}   No model {fmt(v['no_model'])}")
     if "nearest_object_is_target" in r:
         g = r["nearest_object_is_target"]
-        print(f"predicted wrist ends nearest the target object (not a distractor): {g['rate']:.0%} of {g['n']}")
+        print(f"predicted wrist ends nearest the target object (not a distractor): {g['rate']:.0%} of {g['n']} "
+              f"(mean action chunk: {g['mean_chunk_rate']:.0%})")
     if "target_error_cm" in r:
         print(f"target estimate vs known target: {fmt(r['target_error_cm'])} cm")
     print("action MSE (normalised): " + ", ".join(f"{k} {v:.4f}" for k, v in r["action_mse"].items()))

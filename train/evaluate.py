@@ -8,7 +8,9 @@ Per episode of the split (right hand, the paper's acting hand):
   - the target is the wrist at the key frame expressed in the camera frame of t0 (the ground-truth chunk of t0,
     integrated from the state of t0);
   - policy: the distance after integrating the predicted (un-normalised) wrist actions of t0 up to the key frame;
-    "No model": the distance from the wrist at t0; "Ground-truth actions": the ground-truth chunk (a check, ~0).
+    "No model": the distance from the wrist at t0; "Ground-truth actions": the ground-truth chunk (a check, ~0);
+    "mean chunk": the policy's training-set mean action (its stats' action_mean) at every step, a constant that
+    sees neither image nor instruction: what a policy that ignores its inputs and predicts the mean would reach.
 Action MSE (normalised space, the training loss's units) is averaged over every `mse_stride`-th frame of every
 episode plus t0, per source.
 
@@ -188,6 +190,7 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
     fov = np.concatenate(fovs).astype(np.float64)
     std = np.asarray(policy.stats["action_std"], np.float64) + NORM_EPS
     mean = np.asarray(policy.stats["action_mean"], np.float64)
+    mean_h = np.broadcast_to(mean[s], (chunk, s.stop - s.start))  # the constant "mean chunk" baseline
     pred_n = (pred_raw - mean) / std         # data.normalize
     gt_n = (gt_raw - mean) / std * gt_mask
 
@@ -213,19 +216,22 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
         p0, r0 = hand_state[:3], hand_state[3:6]
         gt_pos, _ = metrics.integrate_wrist(p0, r0, gt_h[:, :3], gt_h[:, 3:6], gt_mask[k, :, s.start])
         pr_pos, _ = metrics.integrate_wrist(p0, r0, pr_h[:, :3], pr_h[:, 3:6])
+        mc_pos, _ = metrics.integrate_wrist(p0, r0, mean_h[:, :3], mean_h[:, 3:6])
         target = gt_pos[n]
         row = {"episode_id": ep.episode_id, "source": ep.source, "instruction": ep.instruction,
                "key_frame": plans[ep.episode_id]["key"], "t0": t, "steps": n,
                "policy_cm": float(metrics.distance_cm(pr_pos[n], target)),
                "no_model_cm": float(metrics.distance_cm(p0, target)),
+               "mean_chunk_cm": float(metrics.distance_cm(mc_pos[n], target)),
                "gt_actions_cm": float(metrics.distance_cm(gt_pos[n], target))}
         row["pred_xyz"], row["target_xyz"] = pr_pos[n].tolist(), target.tolist()
         if targets and ep.episode_id in targets:
             row["target_error_cm"] = float(metrics.distance_cm(target, targets[ep.episode_id]))
         if objects and ep.episode_id in objects:
             obj = np.asarray(objects[ep.episode_id], np.float64)
-            row["nearest_object_is_target"] = bool(np.argmin(metrics.distance_cm(obj, pr_pos[n])) ==
-                                                   np.argmin(metrics.distance_cm(obj, target)))
+            nearest = np.argmin(metrics.distance_cm(obj, target))
+            row["nearest_object_is_target"] = bool(np.argmin(metrics.distance_cm(obj, pr_pos[n])) == nearest)
+            row["mean_chunk_nearest_is_target"] = bool(np.argmin(metrics.distance_cm(obj, mc_pos[n])) == nearest)
         rows.append(row)
         img = images[ep.episode_id]
         draw.append({"image": img, "k": intrinsics_from_fov(fov[k], img.shape[0]),
@@ -238,7 +244,9 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
               "hand_object_distance_cm": _distance_table(rows), "action_mse": mse, "per_episode": rows}
     if any("nearest_object_is_target" in r for r in rows):
         hits = [r["nearest_object_is_target"] for r in rows if "nearest_object_is_target" in r]
-        report["nearest_object_is_target"] = {"rate": float(np.mean(hits)), "n": len(hits)}
+        base = [r["mean_chunk_nearest_is_target"] for r in rows if "nearest_object_is_target" in r]
+        report["nearest_object_is_target"] = {"rate": float(np.mean(hits)), "n": len(hits),
+                                              "mean_chunk_rate": float(np.mean(base))}
     if any("target_error_cm" in r for r in rows):
         report["target_error_cm"] = metrics.summarize([r["target_error_cm"] for r in rows if "target_error_cm" in r])
     return report, draw
@@ -246,12 +254,14 @@ def evaluate(policy, *, data_dir: str, split: str = "eval", batch_size: int = 32
 
 def _distance_table(rows: list[dict]) -> dict:
     out = {}
-    for key, name in (("policy_cm", "policy"), ("no_model_cm", "no_model"), ("gt_actions_cm", "gt_actions")):
+    for key, name in (("policy_cm", "policy"), ("no_model_cm", "no_model"), ("mean_chunk_cm", "mean_chunk"),
+                      ("gt_actions_cm", "gt_actions")):
         out[name] = metrics.summarize([r[key] for r in rows])
     per = {}
     for src in sorted({r["source"] for r in rows}):
         sel = [r for r in rows if r["source"] == src]
         per[src] = {name: metrics.summarize([r[key] for r in sel])
-                    for key, name in (("policy_cm", "policy"), ("no_model_cm", "no_model"))}
+                    for key, name in (("policy_cm", "policy"), ("no_model_cm", "no_model"),
+                                      ("mean_chunk_cm", "mean_chunk"))}
     out["per_source"] = per
     return out
