@@ -34,6 +34,16 @@ def _pct(ts, q) -> float:
     return 1000 * ts[min(len(ts) - 1, int(round(q * (len(ts) - 1))))]
 
 
+def _times(f, n: int) -> list[float]:
+    """Wall seconds of n calls of f, one after another."""
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
 def run_peer(path: str, batches: str, iters: int, extra: str, timeout: float) -> dict:
     """The peer script in a child process -> {"args", "results" [per batch] | "error"}."""
     fd, out = tempfile.mkstemp(suffix=".json")
@@ -120,24 +130,12 @@ def main(argv=None) -> int:
         first_s = time.perf_counter() - t0
         for _ in range(a.warmup):
             call()
-        ts = []
-        for _ in range(a.iters):
-            t0 = time.perf_counter()
-            out = call()
-            ts.append(time.perf_counter() - t0)
+        ts = _times(call, a.iters)
         obs = pol.preprocess(images, instr, fov, state, "right")
-        ps = []
-        for _ in range(a.iters):
-            t0 = time.perf_counter()
-            pol.preprocess(images, instr, fov, state, "right")
-            ps.append(time.perf_counter() - t0)
+        ps = _times(lambda: pol.preprocess(images, instr, fov, state, "right"), a.iters)
         key = np.array([0, 1], np.uint32)
         pol.sample_normalized(obs, key)
-        fs = []
-        for _ in range(a.iters):
-            t0 = time.perf_counter()
-            pol.sample_normalized(obs, key)
-            fs.append(time.perf_counter() - t0)
+        fs = _times(lambda: pol.sample_normalized(obs, key), a.iters)
         rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
                      "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
                      "finite": bool(np.isfinite(out).all()),
