@@ -233,3 +233,26 @@ def test_bf16_attention_logits_stay_close_to_float32():
     h16 = paligemma.encode(params, dataclasses.replace(cfg, attn_logits_dtype="bfloat16"), pix, tok, m)
     assert not np.array_equal(np.asarray(h32), np.asarray(h16))
     np.testing.assert_allclose(np.asarray(h16, np.float32), np.asarray(h32, np.float32), atol=0.1)
+
+
+@pytest.mark.parametrize("policy", ["nothing_saveable", "dots_with_no_batch_dims_saveable",
+                                    "dots_with_no_batch_dims_and_attn_logits", "save_dots_except_mlp"])
+def test_remat_policies_give_the_same_gradient(policy):
+    """Every remat policy is a memory/recompute trade only: the decoder's gradient is the one without remat."""
+    cfg = dataclasses.replace(TINY, scan_layers=True)
+    params = paligemma.init_params(cfg, jax.random.key(1))
+    pix, tok, mask = _inputs(cfg, b=2, l=5)
+
+    def grads(c):
+        def loss(llm):
+            h = paligemma.encode({**params, "llm": llm}, c, pix, tok, mask)
+            return jnp.sum(jnp.sin(h))
+        return jax.jit(jax.grad(loss))(params["llm"])
+
+    ref = grads(cfg)
+    got = grads(dataclasses.replace(cfg, remat_policy=policy))
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ref), jax.tree.leaves(got)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6, err_msg=str(path))
+    assert float(jnp.abs(ref["layers"]["q"]["kernel"]).max()) > 0
+    with pytest.raises(ValueError, match="unknown remat_policy"):
+        paligemma.remat_policy("dots_and_everything")

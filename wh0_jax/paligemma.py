@@ -37,7 +37,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
-    "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp",
+    "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp", "dots_with_no_batch_dims_and_attn_logits",
 ]
 AttnImpl = Literal["einsum", "cudnn", "xla"]
 
@@ -106,6 +106,10 @@ def remat_policy(name: str):
         "save_attn_out": cp.save_only_these_names("attn_out"),
         "save_qkv_attn_out": cp.save_only_these_names("q", "k", "v", "attn_out"),
         "save_dots_except_mlp": cp.save_only_these_names("q", "k", "v", "attn_out", "mlp_out"),
+        # The weight matmuls' outputs and the attention logits (q.k, in `attn_logits_dtype`): the backward then
+        # re-runs no matmul at all, only elementwise work (RoPE, soft-cap, softmax, norms).
+        "dots_with_no_batch_dims_and_attn_logits": cp.save_from_both_policies(
+            cp.dots_with_no_batch_dims_saveable, cp.save_only_these_names("attn_logits")),
     }
     if name not in policies:
         raise ValueError(f"unknown remat_policy {name!r}; choose from {sorted(policies) + ['none']}")
@@ -172,6 +176,7 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
     kv = k.shape[2]
     q = q.reshape(b, t, kv, n // kv, h)
     logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.dtype(logits_dtype))
+    logits = checkpoint_name(logits, "attn_logits")
     logits = logits.astype(jnp.float32) * scale
     if softcap is not None:
         logits = jnp.tanh(logits / softcap) * softcap
