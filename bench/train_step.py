@@ -28,7 +28,7 @@ def parse(argv=None):
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", default="64", help="comma list of per-step batch sizes")
     p.add_argument("--remat", default=None, help="comma list of backbone remat policies (default: the config's)")
-    p.add_argument("--attn", default=None, help="comma list of attention implementations: einsum,cudnn,xla")
+    p.add_argument("--attn", default=None, help="comma list of attention implementations: einsum,einsum_head_major,cudnn,xla")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.add_argument("--prompt-len", type=int, default=32)
     p.add_argument("--steps", type=int, default=10, help="timed steps")
@@ -117,7 +117,7 @@ def run_one(spec: dict) -> dict:
         upd["policy.backbone.remat_policy"] = spec["remat"]
     if spec.get("attn"):
         upd["policy.backbone.attn_impl"] = spec["attn"]
-        if spec["attn"] != "einsum":  # the fused kernels cannot apply Gemma2's soft-cap: flagged in the row
+        if spec["attn"] in ("cudnn", "xla"):  # the fused kernels cannot apply Gemma2's soft-cap: flagged in the row
             upd["policy.backbone.attn_softcap"] = None
     upd.update(spec.get("set", {}))
     cfg = configs.override(cfg, upd)

@@ -256,3 +256,28 @@ def test_remat_policies_give_the_same_gradient(policy):
     assert float(jnp.abs(ref["layers"]["q"]["kernel"]).max()) > 0
     with pytest.raises(ValueError, match="unknown remat_policy"):
         paligemma.remat_policy("dots_and_everything")
+
+
+def test_head_major_attention_is_the_einsum_attention():
+    """attn_impl='einsum_head_major' (q, k, v moved to head-major layout before the products) gives the einsum
+    path's output and gradients: grouped heads, soft-cap and the prefix-LM mask included."""
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.normal(0, 1, s), jnp.float32) for s in ((2, 7, 4, 16), (2, 7, 2, 16), (2, 7, 2, 16)))
+    mask = jnp.asarray(np.tril(np.ones((7, 7), bool))[None].repeat(2, 0)).at[1, :, 5:].set(False)
+    kw = dict(scale=0.25, softcap=5.0)
+
+    def f(impl):
+        return lambda q, k, v: jnp.sum(jnp.sin(paligemma._dot_attention(q, k, v, mask, impl=impl, **kw)))
+
+    np.testing.assert_allclose(np.asarray(paligemma._dot_attention(q, k, v, mask, impl="einsum_head_major", **kw)),
+                               np.asarray(paligemma._dot_attention(q, k, v, mask, impl="einsum", **kw)),
+                               rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.grad(f("einsum_head_major"), (0, 1, 2))(q, k, v), jax.grad(f("einsum"), (0, 1, 2))(q, k, v)):
+        assert float(jnp.abs(b).max()) > 0
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    cfg = dataclasses.replace(TINY, scan_layers=True)
+    params = paligemma.init_params(cfg, jax.random.key(2))
+    pix, tok, m = _inputs(cfg, b=2, l=5)
+    np.testing.assert_allclose(
+        np.asarray(paligemma.encode(params, dataclasses.replace(cfg, attn_impl="einsum_head_major"), pix, tok, m)),
+        np.asarray(paligemma.encode(params, cfg, pix, tok, m)), rtol=1e-5, atol=1e-5)

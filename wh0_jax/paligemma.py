@@ -39,7 +39,7 @@ RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
     "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp", "dots_with_no_batch_dims_and_attn_logits",
 ]
-AttnImpl = Literal["einsum", "cudnn", "xla"]
+AttnImpl = Literal["einsum", "einsum_head_major", "cudnn", "xla"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,6 +175,8 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
     b, t, n, h = q.shape
     kv = k.shape[2]
     q = q.reshape(b, t, kv, n // kv, h)
+    if impl == "einsum_head_major":
+        return _head_major_attention(q, k, v, mask, scale=scale, softcap=softcap, logits_dtype=logits_dtype)
     logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.dtype(logits_dtype))
     logits = checkpoint_name(logits, "attn_logits")
     logits = logits.astype(jnp.float32) * scale
@@ -185,6 +187,28 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
     return out.reshape(b, t, n, h)
+
+
+def _head_major_attention(q, k, v, mask, *, scale, softcap, logits_dtype):
+    """The einsum attention with q, k, v moved to head-major layout first ([b k g t h], [b k s h]).
+
+    Every product (forward, and the backward autodiff derives from it) is then a plain batched matmul over (b, k)
+    with its free and contracted dims in order, so XLA needs no transposes around the matmuls; the transposes are
+    of q, k, v and the output only. Same arithmetic as the "einsum" path.
+    """
+    b, t, kv, g, h = q.shape
+    qh = jnp.transpose(q, (0, 2, 3, 1, 4))              # [b k g t h]
+    kh, vh = (jnp.transpose(x, (0, 2, 1, 3)) for x in (k, v))  # [b k s h]
+    logits = jnp.einsum("bkgth,bksh->bkgts", qh, kh, preferred_element_type=jnp.dtype(logits_dtype))
+    logits = checkpoint_name(logits, "attn_logits")
+    logits = logits.astype(jnp.float32) * scale
+    if softcap is not None:
+        logits = jnp.tanh(logits / softcap) * softcap
+    if mask is not None:
+        logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bkgts,bksh->bkgth", probs, vh)
+    return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, t, kv * g, h)
 
 
 # --------------------------------------------------------------------------------------------------------------
