@@ -86,6 +86,26 @@ def _resize_cached(n_in: int, n_out: int) -> np.ndarray:
     return _resize_matrix(n_in, n_out)
 
 
+def resize_square_device(crops: jax.Array, size: int) -> jax.Array:
+    """`resize_square` on the device: uint8 [b, s, s, 3] -> uint8 [b, size, size, 3].
+
+    The NumPy path's weights ([size, s], `_resize_matrix`) applied to rows, then columns, as two float32 matmuls
+    at full float32 precision (no TF32 / bf16 passes: the grey levels must round as on the host). Equal to the
+    NumPy path but for rare ties after float32 rounding (one grey level; `tests/test_infer.py`). About 0.5 GFLOP
+    for a 480-pixel crop to 224: microseconds on a GPU, milliseconds on a CPU (where OpenCV is the better choice).
+    """
+    m = _resize_cached(int(crops.shape[1]), int(size)).astype(np.float32)
+    return _resize_jit(crops, m)
+
+
+@jax.jit
+def _resize_jit(crops, m):
+    hi = jax.lax.Precision.HIGHEST
+    x = jnp.einsum("ij,bjkc->bikc", m, crops.astype(jnp.float32), precision=hi)
+    x = jnp.einsum("lk,bikc->bilc", m, x, precision=hi)
+    return jnp.clip(jnp.rint(x), 0, 255).astype(jnp.uint8)
+
+
 def crop_fov(fov, hw) -> np.ndarray:
     """FoV [2] (rad) of a full h x w image (principal point at the centre) -> FoV [2] of its centre square crop."""
     h, w = int(hw[0]), int(hw[1])
@@ -245,6 +265,9 @@ class Policy:
         self._tok = tokenizer
         self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
         self._fn = jax.jit(exported.call)
+        # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
+        # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
+        self.resize_on_device = platform_name() != "cpu"
         self.seed = int(seed)
         self.calls = 0
         self.prior = GraspPrior(**manifest.get("prior", {}))
@@ -256,13 +279,18 @@ class Policy:
         ids, mask = tokenize(self._tok, [text], self.prompt_len)
         return ids[0], mask[0]
 
-    def preprocess(self, images, instructions, fov=None, state=None, hand="right", intrinsics=None) -> dict:
-        """Raw batched inputs -> the exported function's obs dict (numpy), as the training loader builds it.
+    def preprocess(self, images, instructions, fov=None, state=None, hand="right", intrinsics=None, *,
+                   resize_on_device: bool | None = None) -> dict:
+        """Raw batched inputs -> the exported function's obs dict, as the training loader builds it (numpy arrays;
+        "image" a jax array when resized on the device).
 
         images: [b] uint8 [h, w, 3] RGB (a list, or an array [b, h, w, 3]); instructions: [b] str;
         fov: [b, 2] rad of the full images, or intrinsics [b, 3, 3]; state: None or [b, 51 | 102 | 212] physical;
         hand: 'left' | 'right' | 'both', or one per example.
+        resize_on_device (default: the policy's `resize_on_device`, on unless jax runs on the CPU): when the crops
+        of the batch are of one size, "image" is resized on the device (`resize_square_device`; a jax array).
         """
+        on_dev = self.resize_on_device if resize_on_device is None else bool(resize_on_device)
         b = len(images)
         if b == 0:
             raise InputError("images: empty batch")
@@ -281,11 +309,21 @@ class Policy:
                "state": np.empty((b, types.STATE_DIM), np.float32),
                "state_mask": np.empty((b, types.STATE_DIM), np.float32),
                "action_mask": np.empty((b, self.chunk, self.action_dim), np.float32)}
+        imgs = [check_image(images[i], i if b > 1 else None) for i in range(b)]
+        sides = {crop_box(im.shape[:2])[2] for im in imgs}
+        on_dev = on_dev and len(sides) == 1 and sides != {s}  # one crop size, and not already the model's
+        crops = None
+        if on_dev:
+            side = sides.pop()
+            crops = np.empty((b, side, side, 3), np.uint8)
         for i in range(b):
-            img = check_image(images[i], i if b > 1 else None)
+            img = imgs[i]
             hw = img.shape[:2]
             y0, x0, side = crop_box(hw)
-            out["image"][i] = resize_square(np.ascontiguousarray(img[y0:y0 + side, x0:x0 + side]), s)
+            if on_dev:
+                crops[i] = img[y0:y0 + side, x0:x0 + side]
+            else:
+                out["image"][i] = resize_square(np.ascontiguousarray(img[y0:y0 + side, x0:x0 + side]), s)
             text = instructions[i]
             if not isinstance(text, str):
                 raise InputError(f"instructions[{i}]: expected str, got {type(text).__name__}")
@@ -310,6 +348,8 @@ class Policy:
             st = None if state is None else (state[i] if np.ndim(state) == 2 else state)
             out["state"][i], out["state_mask"][i] = place_state(st, hs)
             out["action_mask"][i] = types.hand_action_mask(hs, self.chunk)[:, : self.action_dim]
+        if on_dev:
+            out["image"] = resize_square_device(crops, s)
         # The loader's normalisation: float32 stats, (x - mean) / (std + eps) * mask.
         out["state"] = ((out["state"] - self._stats32["state_mean"]) / (self._stats32["state_std"] + NORM_EPS)
                         * out["state_mask"]).astype(np.float32)

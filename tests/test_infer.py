@@ -10,6 +10,7 @@ import textwrap
 import zipfile
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -195,6 +196,29 @@ def test_numpy_resize_matches_opencv():
         b = runtime.resize_square(img, size, use_cv2=False).astype(int)
         assert a.shape == b.shape == (size, size, 3)
         assert np.abs(a - b).max() <= 1, (side, size)
+
+
+def test_device_resize_matches_the_numpy_resize(pol):
+    """The accelerator's resize (float32 matmuls) is the NumPy path's up to float32 ties, shrinking and growing; the
+    policy uses it when asked and gives the host path's obs otherwise."""
+    rng = np.random.default_rng(1)
+    for side, size in ((100, 28), (97, 28), (28, 28), (20, 28), (480, 224)):
+        img = rng.integers(0, 256, (2, side, side, 3), dtype=np.uint8)
+        got = np.asarray(runtime.resize_square_device(jnp.asarray(img), size)).astype(int)
+        want = np.stack([runtime.resize_square(im, size, use_cv2=False) for im in img]).astype(int)
+        assert got.shape == want.shape == (2, size, size, 3)
+        assert np.abs(got - want).max() <= 1 and np.mean(got == want) > 0.999, (side, size)
+    images, instr, fov, state = _inputs(2, seed=4, h=60, w=80)
+    host = pol.preprocess(images, instr, fov, state, resize_on_device=False)
+    dev = pol.preprocess(images, instr, fov, state, resize_on_device=True)
+    assert isinstance(host["image"], np.ndarray) and not isinstance(dev["image"], np.ndarray)
+    assert np.abs(np.asarray(dev["image"]).astype(int) - host["image"].astype(int)).max() <= 1
+    for k in runtime.OBS_ORDER[1:]:
+        np.testing.assert_array_equal(dev[k], host[k], err_msg=k)
+    key = np.array([5, 6], np.uint32)
+    np.testing.assert_allclose(pol.sample_normalized(dev, key), pol.sample_normalized(host, key), atol=0.05)
+    mixed = pol.preprocess([images[0], images[1][:50]], instr, fov, state, resize_on_device=True)
+    assert isinstance(mixed["image"], np.ndarray)  # crops of two sizes: resized on the host
 
 
 def test_bad_inputs_are_clear_errors(pol):
