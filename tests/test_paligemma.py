@@ -281,3 +281,30 @@ def test_head_major_attention_is_the_einsum_attention():
     np.testing.assert_allclose(
         np.asarray(paligemma.encode(params, dataclasses.replace(cfg, attn_impl="einsum_head_major"), pix, tok, m)),
         np.asarray(paligemma.encode(params, cfg, pix, tok, m)), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("scan", [True, False])
+def test_fused_projections_are_the_same_function(scan):
+    """fuse_projections: the same params (names, shapes, init), the same features and gradients, whole stack and
+    the last layer on the kept rows alone."""
+    cfg = dataclasses.replace(TINY, scan_layers=scan, remat_policy="dots_with_no_batch_dims_saveable")
+    fused = dataclasses.replace(cfg, fuse_projections=True)
+    params = paligemma.init_params(cfg, jax.random.key(3))
+    p_fused = paligemma.init_params(fused, jax.random.key(3))
+    assert jax.tree.structure(p_fused) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(p_fused)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pix, tok, mask = _inputs(cfg, b=2, l=5)
+    for keep in (None, 2):
+        def loss(llm, c):
+            h = paligemma.PaliGemma(c).apply({"params": {**params, "llm": llm}}, pix, tok, mask, keep_last=keep)
+            return jnp.sum(jnp.sin(h)), h
+        (_, h0), g0 = jax.value_and_grad(loss, has_aux=True)(params["llm"], cfg)
+        (_, h1), g1 = jax.value_and_grad(loss, has_aux=True)(params["llm"], fused)
+        np.testing.assert_allclose(np.asarray(h1), np.asarray(h0), rtol=1e-5, atol=1e-5)
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g0), jax.tree.leaves(g1)):
+            scale = float(np.abs(np.asarray(a)).max())  # float32 sums in another order: relative to the leaf
+            assert scale > 0, path
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6 * scale, err_msg=str(path))
+    np.testing.assert_allclose(np.asarray(paligemma.encode_vision(params, fused, pix)),
+                               np.asarray(paligemma.encode_vision(params, cfg, pix)), rtol=1e-5, atol=1e-5)

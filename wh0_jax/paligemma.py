@@ -32,6 +32,7 @@ from typing import Literal
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
@@ -81,6 +82,10 @@ class PaliGemmaConfig:
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
     scan_layers: bool = True
     scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack (the export does, for latency)
+    # One matmul for q, k, v (and one for the MLP's gate and up) on kernels concatenated per use; the params stay
+    # as checkpoints hold them (separate q, k, v, gate, up). Fewer, wider matmuls, and no sum of three input
+    # gradients in the backward. The same function (`test_fused_projections_are_the_same_function`).
+    fuse_projections: bool = False
 
     @property
     def num_patches(self) -> int:
@@ -127,6 +132,45 @@ def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
     return nn.scan(cls, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=in_axes,
                    length=length, unroll=max(1, min(cfg.scan_unroll, length)),
                    metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
+
+
+class DenseParams(nn.Module):
+    """The parameters of an `nn.DenseGeneral` of `features` (output dims) on the last input axis, unapplied.
+
+    Same names ("kernel" [d, *features], "bias" [*features]), init and dtype as DenseGeneral's, so a block can
+    concatenate several of them into one matmul (`fuse_projections`) and keep the checkpoint layout.
+    """
+    in_features: int
+    features: tuple[int, ...]
+    use_bias: bool = True
+    param_dtype: str = "float32"
+    kernel_init: callable = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self):
+        pdt = jnp.dtype(self.param_dtype)
+        n = int(np.prod(self.features))
+
+        def init(rng, shape, dtype):  # DenseGeneral's: the initializer sees the flat [d, n] matrix
+            return self.kernel_init(rng, (self.in_features, n), dtype).reshape(shape)
+
+        kernel = self.param("kernel", init, (self.in_features,) + tuple(self.features), pdt)
+        bias = (self.param("bias", lambda rng, shape, dtype: nn.initializers.zeros(rng, (n,), dtype).reshape(shape),
+                           tuple(self.features), pdt) if self.use_bias else None)
+        return kernel, bias
+
+
+def fused_projection(x, params: list, dtype, axis: int):
+    """x [..., d] through the DenseParams `params` as one matmul on their kernels concatenated along output
+    axis `axis` (counted in the features) -> the outputs split back, one per param, in the compute dtype."""
+    kernels = [k.astype(dtype) for k, _ in params]
+    sizes = [k.shape[1 + axis] for k in kernels]
+    w = jnp.concatenate(kernels, axis=1 + axis)
+    y = jax.lax.dot_general(x.astype(dtype), w, (((x.ndim - 1,), (0,)), ((), ())))
+    if params[0][1] is not None:
+        y = y + jnp.concatenate([b.astype(dtype) for _, b in params], axis=axis)
+    cuts = np.cumsum(sizes)[:-1].tolist()
+    return jnp.split(y, cuts, axis=x.ndim - 1 + axis)
 
 
 def rms_normalize(x, eps: float):
@@ -226,9 +270,13 @@ class VisionBlock(nn.Module):
         n, h = cfg.vision_heads, cfg.vision_head_dim
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, dtype=dt, param_dtype=pdt, name=name)
         y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln1")(x)
-        q = dense((n, h), "q")(y)
-        k = dense((n, h), "k")(y)
-        v = dense((n, h), "v")(y)
+        if cfg.fuse_projections:
+            w = [DenseParams(cfg.vision_width, (n, h), param_dtype=pdt, name=nm)() for nm in ("q", "k", "v")]
+            q, k, v = fused_projection(y, w, dt, axis=0)
+        else:
+            q = dense((n, h), "q")(y)
+            k = dense((n, h), "k")(y)
+            v = dense((n, h), "v")(y)
         a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None,
                            impl="einsum" if cfg.attn_impl == "einsum" else cfg.attn_impl)
         x = x + dense(cfg.vision_width, "o", axis=(-2, -1))(a)
@@ -321,9 +369,19 @@ class DecoderBlock(nn.Module):
             x, y_q, q_pos, m = x[:, -keep_last:], y[:, -keep_last:], positions[:, -keep_last:], m[:, -keep_last:]
         else:
             y_q = y
-        q = dense((cfg.heads, cfg.head_dim), "q")(y_q)
-        k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
-        v = dense((cfg.kv_heads, cfg.head_dim), "v")(y)
+        if cfg.fuse_projections:
+            pw = lambda heads, name: DenseParams(cfg.width, (heads, cfg.head_dim), use_bias=False, param_dtype=pdt,
+                                                 kernel_init=init, name=name)()
+            wq, wk, wv = pw(cfg.heads, "q"), pw(cfg.kv_heads, "k"), pw(cfg.kv_heads, "v")
+            if keep_last is None:
+                q, k, v = fused_projection(y, [wq, wk, wv], dt, axis=0)
+            else:  # q on the kept rows only
+                (q,) = fused_projection(y_q, [wq], dt, axis=0)
+                k, v = fused_projection(y, [wk, wv], dt, axis=0)
+        else:
+            q = dense((cfg.heads, cfg.head_dim), "q")(y_q)
+            k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
+            v = dense((cfg.kv_heads, cfg.head_dim), "v")(y)
         q = apply_rope(q, q_pos, cfg.rope_theta)
         k = apply_rope(k, positions, cfg.rope_theta)
         q, k, v = (checkpoint_name(t, n) for t, n in ((q, "q"), (k, "k"), (v, "v")))
@@ -333,8 +391,13 @@ class DecoderBlock(nn.Module):
         a = checkpoint_name(a, "attn_out")
         x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
         y = RMSNorm(cfg.rms_eps, name="pre_mlp_norm")(x)
-        gate = dense(cfg.mlp, "gate")(y)
-        up = dense(cfg.mlp, "up")(y)
+        if cfg.fuse_projections:
+            pw = lambda name: DenseParams(cfg.width, (cfg.mlp,), use_bias=False, param_dtype=pdt, kernel_init=init,
+                                          name=name)()
+            gate, up = fused_projection(y, [pw("gate"), pw("up")], dt, axis=0)
+        else:
+            gate = dense(cfg.mlp, "gate")(y)
+            up = dense(cfg.mlp, "up")(y)
         y = dense(cfg.width, "down")(nn.gelu(gate, approximate=True) * up)
         y = checkpoint_name(y, "mlp_out")
         x = x + RMSNorm(cfg.rms_eps, name="post_mlp_norm")(y)
