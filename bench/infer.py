@@ -79,6 +79,10 @@ def main(argv=None) -> int:
     p.add_argument("--peer-args", action="append", default=None,
                    help="extra peer arguments, one peer run per use (default: one run, no extra arguments)")
     p.add_argument("--peer-timeout", type=float, default=240.0)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override of the random-init export (e.g. policy.backbone.fuse_projections=true)")
+    p.add_argument("--host-resize", action="store_true",
+                   help="resize the crop on the host (OpenCV) even when jax has an accelerator")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
@@ -102,7 +106,10 @@ def main(argv=None) -> int:
     if a.run:
         m = ex.export_run(a.run, path, params_dtype=a.params_dtype)
     else:
-        m = ex.export_random(a.config, path, params_dtype=a.params_dtype)
+        from wh0_jax import configs
+
+        cfg = configs.override(configs.get(a.config), dict(kv.split("=", 1) for kv in a.set))
+        m = ex.export_random(cfg, path, params_dtype=a.params_dtype)
     export_s = time.perf_counter() - t0
     size_mb = os.path.getsize(path) / 2 ** 20
     print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB) in {export_s:.1f} s", flush=True)
@@ -111,6 +118,8 @@ def main(argv=None) -> int:
     pol = load(path)
     jax.block_until_ready(pol._params)
     load_s = time.perf_counter() - t0
+    if a.host_resize:
+        pol.resize_on_device = False
     print(f"artifact load (hash check + device put) {load_s:.2f} s", flush=True)
 
     h, w = (int(x) for x in a.image_hw.split(","))
@@ -164,6 +173,7 @@ def main(argv=None) -> int:
            "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
+           "overrides": a.set, "resize_on_device": bool(pol.resize_on_device),
            "peer": peers, "total_s": time.perf_counter() - t_start,
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")

@@ -22,3 +22,19 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
     assert abs(row["samples_per_s"] - 2 / row["step_s_median"]) < 1e-6
     assert row["model_flops"] == sum(row["flop_terms"].values()) > 0
     assert "samples/s" in r.stdout and "lm_fwd_bwd" in r.stdout  # the table and the FLOP terms are printed
+
+
+def test_infer_bench_runs_and_writes_json(tmp_path):
+    """bench/infer.py end to end on a tiny random export (CPU), with a config override and the host resize."""
+    out = tmp_path / "infer.json"
+    r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1,2", "--iters", "3",
+                        "--warmup", "1", "--set", "policy.backbone.fuse_projections=true", "--host-resize",
+                        "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [row["batch"] for row in res["results"]] == [1, 2]
+    assert all(row["finite"] and row["p50_ms"] > 0 and row["fn_p50_ms"] > 0 and row["pre_p50_ms"] > 0
+               for row in res["results"])
+    assert res["results"][1]["out_shape"] == [2, 16, 102]
+    assert res["overrides"] == ["policy.backbone.fuse_projections=true"] and res["resize_on_device"] is False
+    assert "call p50 ms" in r.stdout
