@@ -75,7 +75,9 @@ class PaliGemmaConfig:
     # Numerics and memory.
     dtype: str = "bfloat16"
     param_dtype: str = "float32"
-    remat_policy: RematPolicy = "nothing_saveable"
+    # The weight matmuls' outputs are kept, everything else recomputed: the fastest exact policy measured on an
+    # H100 (105.7 samples/s at batch 64 in 71 GiB; nothing_saveable 89.1 in 45 GiB: bench/RESULTS.md).
+    remat_policy: RematPolicy = "dots_with_no_batch_dims_saveable"
     attn_impl: AttnImpl = "einsum"
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
