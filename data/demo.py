@@ -1,9 +1,10 @@
 """The built-in procedural demo dataset: table-top scenes, an instruction naming one object, a hand reaching it.
 
-Each scene has three objects (colour x shape, one colour each) on a table seen by a pinhole camera pitched down at
-it; the instruction names one ("pick the red cube"), and the right wrist moves from a start pose near the camera
-(below the objects in the image) to that object's 3-D centre while the fingers close, so predicting the action
-chunk needs both the image and the words.
+Each scene has three objects (colour x shape, one colour each) at fixed slots across a table (left, middle, right;
+which object stands where random per scene) seen by a pinhole camera pitched down at it; the instruction names one
+("pick the red cube"), and the right wrist moves from a start pose near the camera (below the objects in the image)
+to that object's 3-D centre while the fingers close, so predicting the action chunk needs both the image and the
+words.
 Sources, as in the paper: `wmh` (a human hand), `wmh_ea` (frames of the same wmh episodes at a fixed interval and
 offset, re-drawn with a robot hand: same actions, other pixels) and `teleop` (a robot hand in a fixed robot
 workspace: grey table, fixed camera, steadier motion). The `eval` split uses colour-shape pairs that never occur
@@ -41,11 +42,15 @@ EXTRA_WORDS = ("left", "hand", "right", "none", "place", "on", "in", "a", ".", "
 
 FRAMES = 24            # frames per episode: the reach (17-19 frames), the grasp closing, a short rest
 EA_INTERVAL, EA_OFFSET = 4, 2   # WM-H-EA: every 4th frame from frame 2 is re-drawn with the robot hand
-OBJECT_SIZE = 0.032    # half-extent, metres: about 12 pixels across at 112 pixels
+OBJECT_SIZE = 0.045    # half-extent, metres: about 9 pixels across at 64 pixels
 NUM_OBJECTS = 3        # per scene, each of its own colour
-# Objects lie in this part of the table (world x, y; metres), beyond the fingers of the start pose.
-TABLE_X, TABLE_Y = (-0.17, 0.17), (0.25, 0.47)
-MIN_SEPARATION = 0.09  # metres between object centres
+# Objects stand at fixed slots across the table (world x, y; metres), left to right at one depth beyond the
+# fingers of the start pose, each moved by a small jitter; which colour-shape stands where is random per scene.
+# The named object's position is then one of a few discrete choices read from the image and the instruction, the
+# simplest form of the grounding test (a model from scratch still does not learn it in CPU minutes: README,
+# "Proof of learning on the demo task").
+SLOT_X, SLOT_Y = (-0.15, 0.0, 0.15), 0.36
+SLOT_JITTER = 0.01
 # The wrist's start (world, metres): low at the near edge of the view, so the hand hides no object at first.
 START_X, START_Y, START_Z = (-0.04, 0.16), (0.0, 0.06), (0.09, 0.13)
 DEFAULT_COUNTS = {"train": {"wmh": 1536, "teleop": 384}, "eval": {"wmh": 96, "teleop": 32}}
@@ -104,11 +109,8 @@ def _scene(rng, split: str, source: str):
         p = allowed[rng.integers(len(allowed))]
         if all(p[0] != o[0] for o in objs):
             objs.append(p)
-    pos = []
-    while len(pos) < NUM_OBJECTS:
-        q = np.array([rng.uniform(*TABLE_X), rng.uniform(*TABLE_Y), OBJECT_SIZE])
-        if all(np.linalg.norm(q[:2] - o[:2]) > MIN_SEPARATION for o in pos):
-            pos.append(q)
+    pos = [np.array([x + rng.uniform(-SLOT_JITTER, SLOT_JITTER), SLOT_Y + rng.uniform(-SLOT_JITTER, SLOT_JITTER),
+                     OBJECT_SIZE]) for x in SLOT_X[:NUM_OBJECTS]]
     order = rng.permutation(NUM_OBJECTS)
     objects = [(objs[i][0], objs[i][1], pos[j]) for j, i in enumerate(order)]
     tgt = int(np.where(order == 0)[0][0])
@@ -130,7 +132,7 @@ def _trajectory(rng, source: str, target_xyz: np.ndarray):
     jitter = 0.002 if source != "teleop" else 0.0005
     transl[1:reach] += rng.normal(0, jitter, (reach - 1, 3))
     # The wrist faces the middle of the table, not the target: the start pose must not tell which object it is.
-    yaw = np.arctan2(np.mean(TABLE_Y) - p0[1], -p0[0])
+    yaw = np.arctan2(SLOT_Y - p0[1], -p0[0])
     e0 = np.array([rng.uniform(-0.4, 0.4), rng.uniform(0.2, 0.5), yaw + rng.uniform(-0.3, 0.3)])
     # A small turn of the wrist, so the reach itself is most of the motion of the chunk.
     e1 = e0 + np.array([rng.uniform(-0.1, 0.1), rng.uniform(0.15, 0.3), rng.uniform(-0.1, 0.1)])
@@ -334,7 +336,9 @@ def build_demo(out_dir: str, seed: int = 0, *, image_size: int = 112, counts: di
     """
     counts = counts or DEFAULT_COUNTS
     params = {"seed": int(seed), "image_size": int(image_size), "counts": counts, "frames": FRAMES,
-              "scene_variants": SCENE_VARIANTS}
+              "scene_variants": SCENE_VARIANTS,
+              "layout": {"slots_x": list(SLOT_X[:NUM_OBJECTS]), "slot_y": SLOT_Y, "jitter": SLOT_JITTER,
+                         "object_size": OBJECT_SIZE}}
     manifest_path = os.path.join(out_dir, records.MANIFEST)
     if os.path.exists(manifest_path) and not overwrite:
         try:
