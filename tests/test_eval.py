@@ -252,11 +252,12 @@ def test_eval_of_the_exported_artifact_matches_the_run(tiny_run, tiny_data, tmp_
 @pytest.mark.slow
 def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     """`wh0 train --config demo` then `wh0 eval`: the trained policy's hand-object distance on the held-out eval
-    split (unseen colour-shape pairs) is well below the "No model" row (measured: 19.3 against 36.3 cm; the test
-    takes about 7 minutes on 2 CPU cores).
+    split (unseen colour-shape pairs) is well below the "No model" row (measured: 16.0 against 36.6 cm at the demo's
+    guidance 1; the test takes about 8 minutes on 2 CPU cores).
 
-    Not asserted: beating the policy trained with blanked instructions (grounding), nor the constant mean action
-    chunk (16.4 cm), which the demo does not reach yet (README, "Proof of learning on the demo task")."""
+    Not asserted: grounding (beating the policy trained with blanked instructions, 15.3 cm, or ending nearest the
+    named object above chance), which the demo does not reach, nor the constant mean action chunk (16.8 cm), which
+    it beats by less than a margin 128 episodes resolve (README, "Proof of learning on the demo task")."""
     from wh0_jax.cli import main
 
     data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")
