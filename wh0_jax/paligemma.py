@@ -224,15 +224,21 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
     if impl == "einsum_head_major":
         return _head_major_attention(q, k, v, mask, scale=scale, softcap=softcap, logits_dtype=logits_dtype)
     logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.dtype(logits_dtype))
+    probs = _attention_probs(logits, mask, scale, softcap, v.dtype)
+    out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
+    return out.reshape(b, t, n, h)
+
+
+def _attention_probs(logits, mask, scale, softcap, dtype):
+    """q.k logits [b k g t s] (tagged "attn_logits" for remat) -> scaled, soft-capped, masked softmax in float32,
+    returned in `dtype`."""
     logits = checkpoint_name(logits, "attn_logits")
     logits = logits.astype(jnp.float32) * scale
     if softcap is not None:
         logits = jnp.tanh(logits / softcap) * softcap
     if mask is not None:
         logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
-    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
-    return out.reshape(b, t, n, h)
+    return jax.nn.softmax(logits, axis=-1).astype(dtype)
 
 
 def _head_major_attention(q, k, v, mask, *, scale, softcap, logits_dtype):
@@ -246,13 +252,7 @@ def _head_major_attention(q, k, v, mask, *, scale, softcap, logits_dtype):
     qh = jnp.transpose(q, (0, 2, 3, 1, 4))              # [b k g t h]
     kh, vh = (jnp.transpose(x, (0, 2, 1, 3)) for x in (k, v))  # [b k s h]
     logits = jnp.einsum("bkgth,bksh->bkgts", qh, kh, preferred_element_type=jnp.dtype(logits_dtype))
-    logits = checkpoint_name(logits, "attn_logits")
-    logits = logits.astype(jnp.float32) * scale
-    if softcap is not None:
-        logits = jnp.tanh(logits / softcap) * softcap
-    if mask is not None:
-        logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
-    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    probs = _attention_probs(logits, mask, scale, softcap, v.dtype)
     out = jnp.einsum("bkgts,bksh->bkgth", probs, vh)
     return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, t, kv * g, h)
 
