@@ -162,17 +162,16 @@ class DenseParams(nn.Module):
         return kernel, bias
 
 
-def fused_projection(x, params: list, dtype, axis: int):
-    """x [..., d] through the DenseParams `params` as one matmul on their kernels concatenated along output
-    axis `axis` (counted in the features) -> the outputs split back, one per param, in the compute dtype."""
+def fused_projection(x, params: list, dtype):
+    """x [..., d] through the DenseParams `params` as one matmul on their kernels concatenated along the first
+    feature axis (heads, or the MLP width) -> the outputs split back, one per param, in the compute dtype."""
     kernels = [k.astype(dtype) for k, _ in params]
-    sizes = [k.shape[1 + axis] for k in kernels]
-    w = jnp.concatenate(kernels, axis=1 + axis)
+    w = jnp.concatenate(kernels, axis=1)
     y = jax.lax.dot_general(x.astype(dtype), w, (((x.ndim - 1,), (0,)), ((), ())))
     if params[0][1] is not None:
-        y = y + jnp.concatenate([b.astype(dtype) for _, b in params], axis=axis)
-    cuts = np.cumsum(sizes)[:-1].tolist()
-    return jnp.split(y, cuts, axis=x.ndim - 1 + axis)
+        y = y + jnp.concatenate([b.astype(dtype) for _, b in params], axis=0)
+    cuts = np.cumsum([k.shape[1] for k in kernels])[:-1].tolist()
+    return jnp.split(y, cuts, axis=x.ndim - 1)
 
 
 def rms_normalize(x, eps: float):
@@ -274,7 +273,7 @@ class VisionBlock(nn.Module):
         y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln1")(x)
         if cfg.fuse_projections:
             w = [DenseParams(cfg.vision_width, (n, h), param_dtype=pdt, name=nm)() for nm in ("q", "k", "v")]
-            q, k, v = fused_projection(y, w, dt, axis=0)
+            q, k, v = fused_projection(y, w, dt)
         else:
             q = dense((n, h), "q")(y)
             k = dense((n, h), "k")(y)
@@ -372,14 +371,14 @@ class DecoderBlock(nn.Module):
         else:
             y_q = y
         if cfg.fuse_projections:
-            pw = lambda heads, name: DenseParams(cfg.width, (heads, cfg.head_dim), use_bias=False, param_dtype=pdt,
-                                                 kernel_init=init, name=name)()
-            wq, wk, wv = pw(cfg.heads, "q"), pw(cfg.kv_heads, "k"), pw(cfg.kv_heads, "v")
+            heads_w = lambda heads, name: DenseParams(cfg.width, (heads, cfg.head_dim), use_bias=False,
+                                                      param_dtype=pdt, kernel_init=init, name=name)()
+            wq, wk, wv = heads_w(cfg.heads, "q"), heads_w(cfg.kv_heads, "k"), heads_w(cfg.kv_heads, "v")
             if keep_last is None:
-                q, k, v = fused_projection(y, [wq, wk, wv], dt, axis=0)
+                q, k, v = fused_projection(y, [wq, wk, wv], dt)
             else:  # q on the kept rows only
-                (q,) = fused_projection(y_q, [wq], dt, axis=0)
-                k, v = fused_projection(y, [wk, wv], dt, axis=0)
+                (q,) = fused_projection(y_q, [wq], dt)
+                k, v = fused_projection(y, [wk, wv], dt)
         else:
             q = dense((cfg.heads, cfg.head_dim), "q")(y_q)
             k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
@@ -394,9 +393,9 @@ class DecoderBlock(nn.Module):
         x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
         y = RMSNorm(cfg.rms_eps, name="pre_mlp_norm")(x)
         if cfg.fuse_projections:
-            pw = lambda name: DenseParams(cfg.width, (cfg.mlp,), use_bias=False, param_dtype=pdt, kernel_init=init,
-                                          name=name)()
-            gate, up = fused_projection(y, [pw("gate"), pw("up")], dt, axis=0)
+            mlp_w = lambda name: DenseParams(cfg.width, (cfg.mlp,), use_bias=False, param_dtype=pdt,
+                                             kernel_init=init, name=name)()
+            gate, up = fused_projection(y, [mlp_w("gate"), mlp_w("up")], dt)
         else:
             gate = dense(cfg.mlp, "gate")(y)
             up = dense(cfg.mlp, "up")(y)
