@@ -94,8 +94,13 @@ def resize_square_device(crops: jax.Array, size: int) -> jax.Array:
     NumPy path but for rare ties after float32 rounding (one grey level; `tests/test_infer.py`). About 0.5 GFLOP
     for a 480-pixel crop to 224: microseconds on a GPU, milliseconds on a CPU (where OpenCV is the better choice).
     """
-    m = _resize_cached(int(crops.shape[1]), int(size)).astype(np.float32)
-    return _resize_jit(crops, m)
+    return _resize_jit(crops, _resize_on_device(int(crops.shape[1]), int(size)))
+
+
+@functools.lru_cache(maxsize=16)
+def _resize_on_device(n_in: int, n_out: int) -> jax.Array:
+    """The float32 weights of `_resize_matrix`, put on the device once per size (not with every call)."""
+    return jax.device_put(_resize_cached(n_in, n_out).astype(np.float32))
 
 
 @jax.jit
