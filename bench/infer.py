@@ -2,6 +2,7 @@
 
     python bench/infer.py [--config paligemma2_3b_224] [--run RUN_DIR] [--batch 1,4] [--iters 30]
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
+                          [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -10,6 +11,8 @@ grasp prior), the exported function alone on preprocessed inputs ("fn") and the 
 p50 / p90 over --iters calls after warm-up.
 With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child process of this run on the same
 device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
+Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
+(`load(..., compiler_options=...)`) and times it again: one row per variant and batch size.
 """
 from __future__ import annotations
 
@@ -66,6 +69,40 @@ def run_peer(path: str, batches: str, iters: int, extra: str, timeout: float) ->
             os.remove(out)
 
 
+def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant: str) -> list[dict]:
+    """Rows of call / fn / pre latencies per batch size for one loaded policy."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for b in batches:
+        images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
+        instr = ["pick up the red cup and put it in the bowl"] * b
+        fov = np.full((b, 2), 1.1)
+        state = rng.normal(0, 0.3, (b, 51)).astype(np.float32)
+        if b == 1:
+            call = lambda: pol(images[0], instr[0], fov[0], state[0], "right")
+        else:
+            call = lambda: pol.batch(images, instr, fov, state, "right")
+        t0 = time.perf_counter()
+        out = call()
+        first_s = time.perf_counter() - t0
+        for _ in range(warmup):
+            call()
+        ts = _times(call, iters)
+        obs = pol.preprocess(images, instr, fov, state, "right")
+        ps = _times(lambda: pol.preprocess(images, instr, fov, state, "right"), iters)
+        key = np.array([0, 1], np.uint32)
+        pol.sample_normalized(obs, key)
+        fs = _times(lambda: pol.sample_normalized(obs, key), iters)
+        rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
+                     "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
+                     "finite": bool(np.isfinite(out).all()), "xla_opts": variant,
+                     "out_shape": list(np.shape(out))})
+        r = rows[-1]
+        print(f"{variant or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 {r['fn_p50_ms']:.2f}; "
+              f"pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paligemma2_3b_224", help="config of the random-init export")
@@ -83,8 +120,14 @@ def main(argv=None) -> int:
                    help="config override of the random-init export (e.g. policy.backbone.fuse_projections=true)")
     p.add_argument("--host-resize", action="store_true",
                    help="resize the crop on the host (OpenCV) even when jax has an accelerator")
+    p.add_argument("--xla-opts", action="append", default=None, metavar="'K=V [K=V ...]'",
+                   help="XLA compiler options of the loaded policy, e.g. xla_gpu_graph_min_graph_size=1; repeat "
+                        "for variants, each timed in turn (\"\" for the defaults)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
+    from wh0_jax.infer.runtime import parse_compiler_options
+
+    variants = [(v, parse_compiler_options(v.split())) for v in (a.xla_opts or [""])]
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     t_start = time.perf_counter()
 
@@ -114,57 +157,34 @@ def main(argv=None) -> int:
     size_mb = os.path.getsize(path) / 2 ** 20
     print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB) in {export_s:.1f} s", flush=True)
 
-    t0 = time.perf_counter()
-    pol = load(path)
-    jax.block_until_ready(pol._params)
-    load_s = time.perf_counter() - t0
-    if a.host_resize:
-        pol.resize_on_device = False
-    print(f"artifact load (hash check + device put) {load_s:.2f} s", flush=True)
-
     h, w = (int(x) for x in a.image_hw.split(","))
-    rng = np.random.default_rng(0)
     rows = []
-    for b in batches:
-        images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
-        instr = ["pick up the red cup and put it in the bowl"] * b
-        fov = np.full((b, 2), 1.1)
-        state = rng.normal(0, 0.3, (b, 51)).astype(np.float32)
-        if b == 1:
-            call = lambda: pol(images[0], instr[0], fov[0], state[0], "right")
-        else:
-            call = lambda: pol.batch(images, instr, fov, state, "right")
+    load_s = None
+    for vname, opts in variants:
         t0 = time.perf_counter()
-        out = call()
-        first_s = time.perf_counter() - t0
-        for _ in range(a.warmup):
-            call()
-        ts = _times(call, a.iters)
-        obs = pol.preprocess(images, instr, fov, state, "right")
-        ps = _times(lambda: pol.preprocess(images, instr, fov, state, "right"), a.iters)
-        key = np.array([0, 1], np.uint32)
-        pol.sample_normalized(obs, key)
-        fs = _times(lambda: pol.sample_normalized(obs, key), a.iters)
-        rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
-                     "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
-                     "finite": bool(np.isfinite(out).all()),
-                     "out_shape": list(np.shape(out))})
-        r = rows[-1]
-        print(f"batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 {r['fn_p50_ms']:.2f}; "
-              f"pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
+        pol = load(path, compiler_options=opts)
+        jax.block_until_ready(pol._params)
+        if load_s is None:
+            load_s = time.perf_counter() - t0
+            print(f"artifact load (hash check + device put) {load_s:.2f} s", flush=True)
+        if a.host_resize:
+            pol.resize_on_device = False
+        resize_on_device = bool(pol.resize_on_device)
+        rows += _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
+        del pol  # its device buffers go before the next variant's
 
     peer_p50 = {}
     for pr in peers:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'pre p50 ms':>10} | "
+    print(f"{'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'pre p50 ms':>10} | "
           f"{'first call s':>12} | peer")
-    print("-" * 90)
+    print("-" * 117)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
-        print(f"{r['batch']:>5} | {r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | "
+        print(f"{(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | "
               f"{r['pre_p50_ms']:>10.2f} | {r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:
         if "error" in pr:
@@ -173,7 +193,7 @@ def main(argv=None) -> int:
            "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
-           "overrides": a.set, "resize_on_device": bool(pol.resize_on_device),
+           "overrides": a.set, "resize_on_device": resize_on_device,
            "peer": peers, "total_s": time.perf_counter() - t_start,
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")

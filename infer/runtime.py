@@ -15,6 +15,7 @@ import functools
 import json
 import logging
 import os
+import re
 import time
 
 import jax
@@ -256,7 +257,7 @@ class Policy:
     """
 
     def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
-                 seed: int = 0):
+                 seed: int = 0, compiler_options: dict | None = None):
         self.manifest = manifest
         self.source = source
         self.image_size = int(manifest["image_size"])
@@ -269,7 +270,8 @@ class Policy:
         self._stats64 = {k: np.asarray(v, np.float64) for k, v in stats.items()}
         self._tok = tokenizer
         self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
-        self._fn = jax.jit(exported.call)
+        self.compiler_options = dict(compiler_options or {})
+        self._fn = jax.jit(exported.call, compiler_options=self.compiler_options or None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -467,13 +469,17 @@ def _check_platform(path: str, manifest: dict) -> None:
                                 f"jax runs on {plat!r}; re-export with `wh0 export ... --platforms {plat}`")
 
 
-def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None) -> Policy:
+def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None,
+         compiler_options: dict | None = None) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
 
     verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
     compile_cache: a directory for jax's persistent compilation cache. The exported function is unrolled, so its
     first compile per batch size is long (about a minute for the 3B policy on an H100); with a cache, only the
     first process on a machine pays it.
+    compiler_options: XLA options for compiling the function on this machine, e.g.
+    `{"xla_gpu_graph_min_graph_size": 1}` (`parse_compiler_options` reads them from "KEY=VALUE" strings);
+    an unknown option raises at the first call.
     """
     from jax import export
 
@@ -505,9 +511,26 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
                                         f"expects {a.dtype}{list(a.shape)}")
         stats = _read_stats(path, r.read(art.STATS))
         tok = FastTokenizer(r.read(art.TOKENIZER + m["tokenizer"]["runtime"]).decode(), m["tokenizer"]["pad_id"])
-        return Policy(exported, params, m, stats, tok, source=path, seed=seed)
+        return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options)
     finally:
         r.close()
+
+
+def parse_compiler_options(items) -> dict:
+    """["KEY=VALUE", ...] -> {KEY: VALUE} with true/false as bools and integers as ints (as XLA's options want)."""
+    out = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"compiler option {item!r}: expected KEY=VALUE")
+        v = value.strip()
+        if v.lower() in ("true", "false"):
+            out[key.strip()] = v.lower() == "true"
+        elif re.fullmatch(r"-?\d+", v):
+            out[key.strip()] = int(v)
+        else:
+            out[key.strip()] = v
+    return out
 
 
 def _read_stats(path: str, raw: bytes) -> dict:

@@ -29,10 +29,12 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     out = tmp_path / "infer.json"
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1,2", "--iters", "3",
                         "--warmup", "1", "--set", "policy.backbone.fuse_projections=true", "--host-resize",
+                        "--xla-opts", "", "--xla-opts", "xla_gpu_graph_min_graph_size=1",
                         "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
-    assert [row["batch"] for row in res["results"]] == [1, 2]
+    assert [(row["xla_opts"], row["batch"]) for row in res["results"]] == [
+        ("", 1), ("", 2), ("xla_gpu_graph_min_graph_size=1", 1), ("xla_gpu_graph_min_graph_size=1", 2)]
     assert all(row["finite"] and row["p50_ms"] > 0 and row["fn_p50_ms"] > 0 and row["pre_p50_ms"] > 0
                for row in res["results"])
     assert res["results"][1]["out_shape"] == [2, 16, 102]

@@ -143,6 +143,21 @@ def test_pipeline_is_the_training_pipeline(run, pol, trained, sample_fn):
     np.testing.assert_allclose(runtime.crop_fov(full_fov, hw), episode.fov_of(k_c, hw), rtol=1e-6)
 
 
+def test_compiler_options_reach_the_compile(artifact, pol):
+    """XLA options given to load() compile the same function (same actions); a bad one is a clear error."""
+    assert runtime.parse_compiler_options(["xla_gpu_graph_min_graph_size=1", "a=true", "b=FUSION,CUBLAS"]) == {
+        "xla_gpu_graph_min_graph_size": 1, "a": True, "b": "FUSION,CUBLAS"}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        runtime.parse_compiler_options(["no_value"])
+    obs = pol.preprocess(*_inputs(2))
+    key = np.array([3, 4], np.uint32)
+    other = load(artifact[0], verify=False, compiler_options={"xla_gpu_graph_min_graph_size": 1})
+    np.testing.assert_array_equal(other.sample_normalized(obs, key), pol.sample_normalized(obs, key))
+    bad = load(artifact[0], verify=False, compiler_options={"xla_no_such_option": 1})
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        bad.sample_normalized(obs, key)
+
+
 def test_runtime_needs_only_jax_numpy_tokenizers(artifact, pol, tmp_path):
     """load + call in a process where flax, optax, orbax, grain, transformers, cv2 and the training code fail.
 
