@@ -34,6 +34,7 @@ COLOURS = {  # RGB
     "yellow": (235, 205, 30), "purple": (140, 55, 185), "orange": (245, 130, 25),
 }
 SHAPES = ("cube", "ball", "cone", "ring", "bar")
+SCENE_COLOURS = tuple(COLOURS)   # the colours the scenes use
 # Held out of train entirely (eval targets only): every colour and every shape still occurs in train.
 EVAL_PAIRS = (("red", "cube"), ("green", "cone"), ("blue", "bar"), ("yellow", "ball"), ("purple", "ring"),
               ("orange", "ball"))
@@ -57,15 +58,19 @@ DEFAULT_COUNTS = {"train": {"wmh": 1536, "teleop": 384}, "eval": {"wmh": 96, "te
 # Train: consecutive episodes share a scene (camera, objects, background) and each reaches for another object of
 # it, so the frame alone does not tell the target and the policy must read the instruction (the grounding test).
 SCENE_VARIANTS = NUM_OBJECTS
+# A share of the training scenes may show the named object alone (at its slot), where the image alone tells the
+# target: in backbone probes it sped up learning to bind the colour word to its object (README, "Proof of learning
+# on the demo task"); off by default.
+SINGLE_SHARE = 0.0
 
 
 def _pairs(split: str) -> list[tuple[str, str]]:
-    allp = [(c, s) for c in COLOURS for s in SHAPES]
+    allp = [(c, s) for c in SCENE_COLOURS for s in SHAPES]
     return [p for p in allp if (p in EVAL_PAIRS) == (split == "eval")]
 
 
 def vocabulary() -> list[str]:
-    words = set(EXTRA_WORDS) | set(COLOURS) | set(SHAPES)
+    words = set(EXTRA_WORDS) | set(SCENE_COLOURS) | set(SHAPES)
     for t in TEMPLATES:
         words |= set(t.replace("{}", " ").split())
     return sorted(words)
@@ -102,7 +107,7 @@ def _scene(rng, split: str, source: str):
     there (in train, never an eval pair).
     """
     pairs = _pairs(split)
-    allowed = _pairs("train") if split == "train" else [(c, s) for c in COLOURS for s in SHAPES]
+    allowed = _pairs("train") if split == "train" else [(c, s) for c in SCENE_COLOURS for s in SHAPES]
     target = pairs[rng.integers(len(pairs))]
     objs = [target]
     while len(objs) < NUM_OBJECTS:
@@ -115,6 +120,8 @@ def _scene(rng, split: str, source: str):
     objects = [(objs[i][0], objs[i][1], pos[j]) for j, i in enumerate(order)]
     tgt = int(np.where(order == 0)[0][0])
     instruction = TEMPLATES[rng.integers(len(TEMPLATES))].format(*target)
+    if SINGLE_SHARE and split == "train" and rng.uniform() < SINGLE_SHARE:
+        return [objects[tgt]], 0, instruction  # the named object alone at its slot
     return objects, tgt, instruction
 
 
@@ -338,7 +345,8 @@ def build_demo(out_dir: str, seed: int = 0, *, image_size: int = 112, counts: di
     params = {"seed": int(seed), "image_size": int(image_size), "counts": counts, "frames": FRAMES,
               "scene_variants": SCENE_VARIANTS,
               "layout": {"slots_x": list(SLOT_X[:NUM_OBJECTS]), "slot_y": SLOT_Y, "jitter": SLOT_JITTER,
-                         "object_size": OBJECT_SIZE}}
+                         "object_size": OBJECT_SIZE, "colours": list(SCENE_COLOURS),
+                         "single_share": SINGLE_SHARE}}
     manifest_path = os.path.join(out_dir, records.MANIFEST)
     if os.path.exists(manifest_path) and not overwrite:
         try:

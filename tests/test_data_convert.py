@@ -76,6 +76,30 @@ def test_demo_round_trips_through_shards(tmp_path):
         assert open(os.path.join(out, sh["path"]), "rb").read() == open(os.path.join(again, sh["path"]), "rb").read()
 
 
+def test_demo_layout_knobs(monkeypatch):
+    """The demo's scene knobs: fewer colours and objects, and training scenes with the named object alone."""
+    from wh0_jax.data import demo
+
+    monkeypatch.setattr(demo, "SCENE_COLOURS", ("red", "blue"))
+    monkeypatch.setattr(demo, "EVAL_PAIRS", (("red", "cube"), ("blue", "ball")))
+    monkeypatch.setattr(demo, "NUM_OBJECTS", 2)
+    monkeypatch.setattr(demo, "SCENE_VARIANTS", 2)
+    monkeypatch.setattr(demo, "SLOT_X", (-0.08, 0.08))
+    monkeypatch.setattr(demo, "SINGLE_SHARE", 0.5)
+    counts = {"train": [], "eval": []}
+    for split in counts:
+        for i in range(40):
+            ep, _ = demo.make_demo_episode(0, split, "wmh", i, 64)
+            objs = ep["meta"]["objects"]
+            assert {o["colour"] for o in objs} <= {"red", "blue"}
+            assert ep["meta"]["target"][0] in ep["instruction"]
+            assert any(np.allclose(o["xyz"], ep["meta"]["target_xyz"]) for o in objs)
+            counts[split].append(len(objs))
+    assert set(counts["eval"]) == {2}                          # eval scenes always have the distractor
+    assert 5 <= counts["train"].count(1) <= 35 and 2 in counts["train"]   # about half the train scenes alone
+    assert {"red", "blue", "cube", "ball"} <= set(demo.vocabulary()) and "green" not in demo.vocabulary()
+
+
 def _write_folder(root, index, size=(96, 128), source="wmh", axis_angle=True):
     """A plain episode folder from a demo episode: JPEG frames (non-square), meta.json, annotations.npz."""
     ep, render = make_demo_episode(0, "train", "wmh", index, 128)
