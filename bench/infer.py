@@ -98,8 +98,8 @@ def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant
                      "finite": bool(np.isfinite(out).all()), "xla_opts": variant,
                      "out_shape": list(np.shape(out))})
         r = rows[-1]
-        print(f"{variant or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 {r['fn_p50_ms']:.2f}; "
-              f"pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
+        print(f"{variant or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; "
+              f"fn p50 {r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
     return rows
 
 
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
     load_s = None
     for vname, opts in variants:
         t0 = time.perf_counter()
-        pol = load(path, compiler_options=opts)
+        pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
         jax.block_until_ready(pol._params)
         if load_s is None:
             load_s = time.perf_counter() - t0
@@ -178,14 +178,15 @@ def main(argv=None) -> int:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | {'pre p50 ms':>10} | "
-          f"{'first call s':>12} | peer")
+    print(f"{'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
+          f"{'pre p50 ms':>10} | {'first call s':>12} | peer")
     print("-" * 117)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
-        print(f"{(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | "
-              f"{r['pre_p50_ms']:>10.2f} | {r['first_call_s']:>12.1f} | {peer or '-'}")
+        print(f"{(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
+              f"{r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | {r['pre_p50_ms']:>10.2f} | "
+              f"{r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:
         if "error" in pr:
             print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
