@@ -68,6 +68,17 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Backbone pretraining on the demo's referring task before the policy (train/referring.py); 0 steps: none."""
+    steps: int = 0
+    lr: float = 2e-3
+    warmup_steps: int = 100         # then cosine to 0
+    weight_decay: float = 0.01
+    batch_size: int = 32
+    log_every: int = 250            # loss and held-out accuracy
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str
     policy: PolicyConfig = PolicyConfig()
@@ -75,6 +86,7 @@ class Config:
     optim: OptimConfig = OptimConfig()
     mesh: MeshConfig = MeshConfig()
     train: TrainConfig = TrainConfig()
+    pretrain: PretrainConfig = PretrainConfig()
 
     def to_dict(self) -> dict:
         return to_dict(self)

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from wh0_jax.configs.base import WH0_MIXTURE, Config, DataConfig, MeshConfig, OptimConfig, TrainConfig
+from wh0_jax.configs.base import (WH0_MIXTURE, Config, DataConfig, MeshConfig, OptimConfig, PretrainConfig,
+                                  TrainConfig)
 from wh0_jax.paligemma import PaliGemmaConfig
 from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
@@ -26,11 +27,14 @@ _TINY_DIT = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float
 # From scratch there is no VITRA checkpoint to match, so the FoV and cognition tokens are not scaled by
 # sqrt(width): scaled, the constant cognition token drowns what the image and the prompt add to it.
 # Sized for thousands of steps in CPU minutes: 64-pixel frames in 4 x 4 patches with fixed sin-cos positions.
+# The decoder is initialised at 1/sqrt(fan_in) (LeCun), not Gemma's 0.02 (4.4 times too small at width 128), with
+# eight heads of 16 dims: in backbone probes only this decoder learned to bind the colour word to its object
+# (README, "Proof of learning on the demo task").
 _DEMO_BACKBONE = PaliGemmaConfig(
     image_size=64, patch_size=16, vision_width=64, vision_depth=2, vision_mlp=128, vision_heads=2,
     vision_posemb="sincos2d",
-    vocab_size=512, width=128, depth=2, heads=4, kv_heads=2, head_dim=32, mlp=256, query_pre_attn_scalar=32.0,
-    dtype="float32", remat_policy="none", extra_embed_scale="none")
+    vocab_size=512, width=128, depth=2, heads=8, kv_heads=8, head_dim=16, mlp=256, query_pre_attn_scalar=16.0,
+    dtype="float32", remat_policy="none", extra_embed_scale="none", init_std=None)
 _DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32")
 
 _REGISTRY: dict[str, Config] = {
@@ -55,6 +59,9 @@ _REGISTRY: dict[str, Config] = {
         data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
         optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=100, schedule="cosine"),
         train=TrainConfig(steps=2500, log_every=50, ckpt_every=500, keep=2),
+        # The backbone first learns the referring task (which slot holds the named object), as PaliGemma's
+        # pretraining teaches the paper's: from scratch the policy does not ground the instruction (README).
+        pretrain=PretrainConfig(steps=1500, lr=2e-3, warmup_steps=100),
     ),
     # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.
     "paligemma2_3b_224": Config(name="paligemma2_3b_224"),

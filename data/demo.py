@@ -1,7 +1,8 @@
 """The built-in procedural demo dataset: table-top scenes, an instruction naming one object, a hand reaching it.
 
-Each scene has three objects (colour x shape, one colour each) at fixed slots across a table (left, middle, right;
-which object stands where random per scene) seen by a pinhole camera pitched down at it; the instruction names one
+Each scene has two objects (colour x shape, one colour each: red and blue) at fixed slots across a table (left and
+right; which object stands where random per scene; 30% of the training scenes show only the named one) seen by a
+pinhole camera pitched down at it; the instruction names one
 ("pick the red cube"), and the right wrist moves from a start pose near the camera (below the objects in the image)
 to that object's 3-D centre while the fingers close, so predicting the action chunk needs both the image and the
 words.
@@ -34,23 +35,25 @@ COLOURS = {  # RGB
     "yellow": (235, 205, 30), "purple": (140, 55, 185), "orange": (245, 130, 25),
 }
 SHAPES = ("cube", "ball", "cone", "ring", "bar")
-SCENE_COLOURS = tuple(COLOURS)   # the colours the scenes use
+# The colours the scenes use: two. With more, the backbone probes took far longer to bind the colour word to its
+# object (three: 86% after 2500 steps; all six: chance after 1500; README, "Proof of learning on the demo task").
+SCENE_COLOURS = ("red", "blue")
 # Held out of train entirely (eval targets only): every colour and every shape still occurs in train.
-EVAL_PAIRS = (("red", "cube"), ("green", "cone"), ("blue", "bar"), ("yellow", "ball"), ("purple", "ring"),
-              ("orange", "ball"))
+EVAL_PAIRS = (("red", "cube"), ("blue", "ball"), ("red", "ring"))
 TEMPLATES = ("pick the {} {}", "pick up the {} {}", "grasp the {} {}", "reach for the {} {}")
 EXTRA_WORDS = ("left", "hand", "right", "none", "place", "on", "in", "a", ".", ":")
 
 FRAMES = 24            # frames per episode: the reach (17-19 frames), the grasp closing, a short rest
 EA_INTERVAL, EA_OFFSET = 4, 2   # WM-H-EA: every 4th frame from frame 2 is re-drawn with the robot hand
 OBJECT_SIZE = 0.045    # half-extent, metres: about 9 pixels across at 64 pixels
-NUM_OBJECTS = 3        # per scene, each of its own colour
+NUM_OBJECTS = 2        # per scene, each of its own colour
 # Objects stand at fixed slots across the table (world x, y; metres), left to right at one depth beyond the
 # fingers of the start pose, each moved by a small jitter; which colour-shape stands where is random per scene.
 # The named object's position is then one of a few discrete choices read from the image and the instruction, the
 # simplest form of the grounding test (a model from scratch still does not learn it in CPU minutes: README,
 # "Proof of learning on the demo task").
-SLOT_X, SLOT_Y = (-0.15, 0.0, 0.15), 0.36
+# Two slots 48 cm apart (the outer patch columns of the 64-pixel frame), so the two end points are far apart.
+SLOT_X, SLOT_Y = (-0.24, 0.24), 0.36
 SLOT_JITTER = 0.01
 # The wrist's start (world, metres): low at the near edge of the view, so the hand hides no object at first.
 START_X, START_Y, START_Z = (-0.04, 0.16), (0.0, 0.06), (0.09, 0.13)
@@ -60,8 +63,8 @@ DEFAULT_COUNTS = {"train": {"wmh": 1536, "teleop": 384}, "eval": {"wmh": 96, "te
 SCENE_VARIANTS = NUM_OBJECTS
 # A share of the training scenes may show the named object alone (at its slot), where the image alone tells the
 # target: in backbone probes it sped up learning to bind the colour word to its object (README, "Proof of learning
-# on the demo task"); off by default.
-SINGLE_SHARE = 0.0
+# on the demo task").
+SINGLE_SHARE = 0.3
 
 
 def _pairs(split: str) -> list[tuple[str, str]]:

@@ -76,28 +76,42 @@ def test_demo_round_trips_through_shards(tmp_path):
         assert open(os.path.join(out, sh["path"]), "rb").read() == open(os.path.join(again, sh["path"]), "rb").read()
 
 
-def test_demo_layout_knobs(monkeypatch):
-    """The demo's scene knobs: fewer colours and objects, and training scenes with the named object alone."""
+def test_demo_layout_default_and_knobs(monkeypatch):
+    """The default layout (two colours at two slots 48 cm apart, 30% of training scenes with the named object
+    alone) and the knobs that change it (here back to three objects of six colours at three slots)."""
     from wh0_jax.data import demo
 
-    monkeypatch.setattr(demo, "SCENE_COLOURS", ("red", "blue"))
-    monkeypatch.setattr(demo, "EVAL_PAIRS", (("red", "cube"), ("blue", "ball")))
-    monkeypatch.setattr(demo, "NUM_OBJECTS", 2)
-    monkeypatch.setattr(demo, "SCENE_VARIANTS", 2)
-    monkeypatch.setattr(demo, "SLOT_X", (-0.08, 0.08))
-    monkeypatch.setattr(demo, "SINGLE_SHARE", 0.5)
-    counts = {"train": [], "eval": []}
-    for split in counts:
-        for i in range(40):
-            ep, _ = demo.make_demo_episode(0, split, "wmh", i, 64)
-            objs = ep["meta"]["objects"]
-            assert {o["colour"] for o in objs} <= {"red", "blue"}
-            assert ep["meta"]["target"][0] in ep["instruction"]
-            assert any(np.allclose(o["xyz"], ep["meta"]["target_xyz"]) for o in objs)
-            counts[split].append(len(objs))
-    assert set(counts["eval"]) == {2}                          # eval scenes always have the distractor
-    assert 5 <= counts["train"].count(1) <= 35 and 2 in counts["train"]   # about half the train scenes alone
+    def scenes(n=60):
+        out = {"train": [], "eval": []}
+        for split in out:
+            for i in range(n):
+                ep, _ = demo.make_demo_episode(0, split, "wmh", i, 64)
+                objs = ep["meta"]["objects"]
+                assert ep["meta"]["target"][0] in ep["instruction"]
+                assert any(np.allclose(o["xyz"], ep["meta"]["target_xyz"]) for o in objs)
+                assert len({o["colour"] for o in objs}) == len(objs)
+                # camera x is the table's: every object stands at a slot
+                assert all(min(abs(o["xyz"][0] - x) for x in demo.SLOT_X) <= demo.SLOT_JITTER for o in objs)
+                out[split].append(objs)
+        return out
+
+    got = scenes()
+    assert {o["colour"] for objs in got["train"] + got["eval"] for o in objs} == {"red", "blue"}
+    assert {len(o) for o in got["eval"]} == {2}                          # eval scenes always have the distractor
+    alone = [len(o) for o in got["train"]].count(1)
+    assert 8 <= alone <= 28 and alone % 2 == 0   # about 30%; a scene's two variants share its layout
     assert {"red", "blue", "cube", "ball"} <= set(demo.vocabulary()) and "green" not in demo.vocabulary()
+
+    monkeypatch.setattr(demo, "SCENE_COLOURS", tuple(demo.COLOURS))
+    monkeypatch.setattr(demo, "EVAL_PAIRS", (("red", "cube"), ("green", "cone"), ("blue", "bar")))
+    monkeypatch.setattr(demo, "NUM_OBJECTS", 3)
+    monkeypatch.setattr(demo, "SCENE_VARIANTS", 3)
+    monkeypatch.setattr(demo, "SLOT_X", (-0.15, 0.0, 0.15))
+    monkeypatch.setattr(demo, "SINGLE_SHARE", 0.0)
+    got = scenes(30)
+    assert {len(o) for o in got["train"] + got["eval"]} == {3}
+    assert len({o["colour"] for objs in got["train"] for o in objs}) == 6
+    assert "green" in demo.vocabulary()
 
 
 def _write_folder(root, index, size=(96, 128), source="wmh", axis_angle=True):

@@ -1,4 +1,8 @@
-"""`wh0 train --config NAME [--set key=value ...] [--steps N] [--data DIR] [--out RUN_DIR] [--resume]`."""
+"""`wh0 train --config NAME [--set key=value ...] [--steps N] [--data DIR] [--out RUN_DIR] [--resume]`.
+
+With `pretrain.steps` > 0 (the demo config) the backbone is first pretrained on the referring task into
+RUN_DIR/pretrain (reused when already there) and the policy starts from it; --init-* skips that stage.
+"""
 from __future__ import annotations
 
 import argparse
@@ -48,13 +52,19 @@ def main(argv):
         print("wh0 train: no dataset; pass --data DIR", file=sys.stderr)
         return 2
     print(cfg.to_json() if not a.quiet else f"config {cfg.name}", flush=True)
+    if cfg.pretrain.steps > 0 and not a.resume:
+        if init is not None:
+            print(f"wh0 train: pretrain.steps={cfg.pretrain.steps} is skipped: the params come from {init}",
+                  flush=True)
+        else:
+            init = f"run:{pretrain_stage(cfg, os.path.join(out, 'pretrain'), a.quiet)}"
 
     from wh0_jax.train.loop import train
 
     summary = train(cfg, out, resume=a.resume, init=init, quiet=a.quiet)
     from wh0_jax.train.plot import plot_run
 
-    png = plot_run(out)
+    png = plot_run(out) if summary["step"] > 0 else "none (no training step)"
     print(f"\nrun:        {os.path.abspath(out)}")
     print(f"checkpoint: {summary['checkpoint']}")
     if "params" in summary:
@@ -62,3 +72,18 @@ def main(argv):
     print(f"loss plot:  {png}")
     print(f"final loss: {summary['loss']:.4f} at step {summary['step']}")
     return 0
+
+
+def pretrain_stage(cfg, pre_dir: str, quiet: bool = False) -> str:
+    """The referring pretraining of the backbone (train/referring.py) into pre_dir, unless already done there."""
+    from wh0_jax.train import referring
+
+    if referring.done(cfg, pre_dir):
+        print(f"referring pretraining: reusing {pre_dir}", flush=True)
+        return pre_dir
+    print(f"referring pretraining of the backbone ({cfg.pretrain.steps} steps) into {pre_dir} ...", flush=True)
+    rep = referring.pretrain_backbone(cfg, pre_dir, quiet=quiet)
+    ev = rep["eval_accuracy"]
+    print(f"referring pretraining: {rep['seconds']:.0f} s, slot accuracy {rep['train_accuracy']:.3f} (train)"
+          + (f", {ev:.3f} (held-out eval)" if ev is not None else ""), flush=True)
+    return pre_dir
