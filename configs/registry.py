@@ -6,7 +6,7 @@ import dataclasses
 from wh0_jax.configs.base import (WH0_MIXTURE, Config, DataConfig, MeshConfig, OptimConfig, PretrainConfig,
                                   TrainConfig)
 from wh0_jax.paligemma import PaliGemmaConfig
-from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
+from wh0_jax.policy_config import DiTConfig, PolicyConfig
 
 # Paper appendix, data mixture table (robot R, WM-H-EA, WM-H per batch).
 MIXTURES = {
@@ -50,12 +50,10 @@ _REGISTRY: dict[str, Config] = {
     # The vision tower trains here (there is no pretrained one to keep frozen), unlike the paper's recipe.
     "demo": Config(
         name="demo",
-        # Guidance 1 (the conditional model alone), not the paper's 5: this small model's condition adds little
-        # to the reach yet, and guidance 5 (cond + 4 x (cond - uncond)) only spreads it: measured on the demo
-        # eval split, 16.0 / 15.9 / 18.7 cm from the target at guidance 1 / 2 / 5 (README).
+        # Sampled with the paper's guidance 5: on the demo eval split 8.3 cm from the target against 10.5 cm
+        # with the conditional model alone (guidance 1; README, "Proof of learning on the demo task").
         policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=2, freeze_vision=False,
-                            human_joint_weight=0.25, robot_joint_weight=0.25,
-                            diffusion=DiffusionConfig(cfg_scale=1.0)),
+                            human_joint_weight=0.25, robot_joint_weight=0.25),
         data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
         optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=100, schedule="cosine"),
         train=TrainConfig(steps=2500, log_every=50, ckpt_every=500, keep=2),

@@ -251,20 +251,22 @@ def test_eval_of_the_exported_artifact_matches_the_run(tiny_run, tiny_data, tmp_
 
 @pytest.mark.slow
 def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
-    """`wh0 train --config demo` then `wh0 eval`: the trained policy's hand-object distance on the held-out eval
-    split (unseen colour-shape pairs) is well below the "No model" row (measured: 16.0 against 36.6 cm at the demo's
-    guidance 1; the test takes about 8 minutes on 2 CPU cores).
-
-    Not asserted: grounding (beating the policy trained with blanked instructions, 15.3 cm, or ending nearest the
-    named object above chance), which the demo does not reach, nor the constant mean action chunk (16.8 cm), which
-    it beats by less than a margin 128 episodes resolve (README, "Proof of learning on the demo task")."""
+    """`wh0 train --config demo` (the backbone's referring pretraining, then the policy) then `wh0 eval`: on the
+    held-out eval split (unseen colour-shape pairs) the policy's hand-object distance is well below the "No model"
+    row and the constant mean action chunk, and its wrist ends nearest the named object, not the distractor, far
+    above chance (measured: 8.3 cm against 41.4 and 25.9, 100% nearest against chance 50%; about 11 minutes on 2 CPU
+    cores; README, "Proof of learning on the demo task")."""
     from wh0_jax.cli import main
 
     data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")
     assert main(["train", "--config", "demo", "--data", data, "--out", run, "--quiet"]) == 0
+    pre = json.load(open(os.path.join(run, "pretrain", "referring.json")))
+    assert pre["eval_accuracy"] > 0.9, pre                      # the backbone binds the word to its object
     assert main(["eval", "--run", run, "--data", data, "--quiet"]) == 0
     r = json.load(open(os.path.join(run, "eval", "eval_report.json")))
     d = r["hand_object_distance_cm"]
     assert r["episodes"] == 128  # the demo eval split: 96 WM-H + 32 teleop
-    assert d["policy"]["mean"] < 0.7 * d["no_model"]["mean"], d
+    assert d["policy"]["mean"] < 0.5 * d["no_model"]["mean"], d
+    assert d["policy"]["mean"] < 0.7 * d["mean_chunk"]["mean"], d      # sees more than a constant reach
+    assert r["nearest_object_is_target"]["rate"] > 0.8, r["nearest_object_is_target"]   # grounded (chance 50%)
     assert d["gt_actions"]["mean"] < 0.01
