@@ -186,7 +186,7 @@ def test_eval_cli_on_a_tiny_run(tiny_run, tiny_data, tmp_path):
     d = r["hand_object_distance_cm"]
     assert d["gt_actions"]["mean"] < 0.01           # integration of the ground truth lands on the target
     assert r["target_error_cm"]["mean"] < 0.01      # the estimated target is the demo's object position
-    assert 5 < d["no_model"]["mean"] < 40 and np.isfinite(d["policy"]["mean"])
+    assert 5 < d["no_model"]["mean"] < 60 and np.isfinite(d["policy"]["mean"])   # slots 36 cm ahead, ±24 cm
     assert set(d["per_source"]) == {"wmh", "teleop"}
     # The constant mean-chunk baseline: the stats' action_mean integrated from the wrist at t0.
     from wh0_jax import types
