@@ -79,7 +79,8 @@ def test_wh0_train_runs_the_stage_and_starts_the_policy_from_it(tmp_path, demo):
 
     run = str(tmp_path / "run")
     args = ["train", "--config", "tiny", "--data", demo, "--out", run, "--quiet", "--set", "pretrain.steps=5"]
-    assert main(args + ["--steps", "0"]) == 0
+    # --resume of a run killed before its first policy checkpoint runs the stages from the start.
+    assert main(args + ["--steps", "0", "--resume"]) == 0
     pre = os.path.join(run, "pretrain")
     assert json.load(open(os.path.join(pre, referring.REPORT)))["steps"] == 5
     # With no policy step the run's params are its initial ones: exactly the pretrained export.

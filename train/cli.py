@@ -1,7 +1,8 @@
 """`wh0 train --config NAME [--set key=value ...] [--steps N] [--data DIR] [--out RUN_DIR] [--resume]`.
 
 With `pretrain.steps` > 0 (the demo config) the backbone is first pretrained on the referring task into
-RUN_DIR/pretrain (reused when already there) and the policy starts from it; --init-* skips that stage.
+RUN_DIR/pretrain (reused when already there) and the policy starts from it; --init-* skips that stage, and
+--resume before the policy's first checkpoint runs the stages from the start.
 """
 from __future__ import annotations
 
@@ -52,7 +53,13 @@ def main(argv):
         print("wh0 train: no dataset; pass --data DIR", file=sys.stderr)
         return 2
     print(cfg.to_json() if not a.quiet else f"config {cfg.name}", flush=True)
-    if cfg.pretrain.steps > 0 and not a.resume:
+    resume = a.resume
+    ckpt_dir = os.path.join(out, "ckpt")
+    if resume and cfg.pretrain.steps > 0 and not (os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir)):
+        # Killed before the policy's first checkpoint (in the pretraining stage, say): start over from it.
+        print(f"wh0 train: {out} has no checkpoint yet; running the stages from the start", flush=True)
+        resume = False
+    if cfg.pretrain.steps > 0 and not resume:
         if init is not None:
             print(f"wh0 train: pretrain.steps={cfg.pretrain.steps} is skipped: the params come from {init}",
                   flush=True)
@@ -61,7 +68,7 @@ def main(argv):
 
     from wh0_jax.train.loop import train
 
-    summary = train(cfg, out, resume=a.resume, init=init, quiet=a.quiet)
+    summary = train(cfg, out, resume=resume, init=init, quiet=a.quiet)
     from wh0_jax.train.plot import plot_run
 
     png = plot_run(out) if summary["step"] > 0 else "none (no training step)"
