@@ -72,7 +72,7 @@ class PretrainConfig:
     """Backbone pretraining on the demo's referring task before the policy (train/referring.py); 0 steps: none."""
     steps: int = 0
     lr: float = 2e-3
-    warmup_steps: int = 100         # then cosine to 0
+    warmup_steps: int = 100         # then cosine to a tenth of lr (the policy's schedule)
     weight_decay: float = 0.01
     batch_size: int = 32
     log_every: int = 250            # loss and held-out accuracy

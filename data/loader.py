@@ -152,6 +152,17 @@ class _Source:
             return out
 
 
+def decode_frame_bgr(header: dict, payload, image_size: int, where: str) -> np.ndarray:
+    """A record's JPEG frame as BGR uint8 [image_size, image_size, 3] (area-resized when stored at another size)."""
+    buf = np.frombuffer(records.image_bytes(header, payload), np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise records.BadRecordError(f"{where}: field 'image' is not a decodable JPEG")
+    if img.shape[0] != image_size or img.shape[1] != image_size:
+        img = cv2.resize(img, (image_size, image_size), interpolation=cv2.INTER_AREA)
+    return img
+
+
 class BatchFn:
     """Builds process-local batch `step` (picklable; Grain workers run it). Returns (batch, skipped count)."""
 
@@ -263,13 +274,8 @@ class BatchFn:
         arrays = records.record_arrays(header, payload, where)
         if header["chunk"] < self.chunk:
             raise records.BadRecordError(f"{where}: chunk {header['chunk']} < cfg.policy.chunk {self.chunk}")
-        buf = np.frombuffer(records.image_bytes(header, payload), np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-        if img is None:
-            raise records.BadRecordError(f"{where}: field 'image' is not a decodable JPEG")
-        if img.shape[0] != self.image_size or img.shape[1] != self.image_size:
-            img = cv2.resize(img, (self.image_size, self.image_size), interpolation=cv2.INTER_AREA)
-        cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=out["image"][i])
+        cv2.cvtColor(decode_frame_bgr(header, payload, self.image_size, where), cv2.COLOR_BGR2RGB,
+                     dst=out["image"][i])
         st, sm = out["state"][i], out["state_mask"][i]
         if header["chunk"] == self.chunk:
             records.expand_into(header, arrays, st, sm, out["actions"][i], out["action_mask"][i])

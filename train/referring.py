@@ -16,11 +16,11 @@ given the config: batch i is a pure function of (seed, i).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,11 +33,11 @@ from wh0_jax.train.step import _decay_mask, lr_schedule
 REPORT = "referring.json"
 
 
-def slots_of(data_dir: str) -> np.ndarray:
-    """The demo layout's slot x positions (metres) from the dataset manifest."""
+def slots_of(data_dir: str, manifest: dict | None = None) -> np.ndarray:
+    """The demo layout's slot x positions (metres) from the dataset manifest (read unless given)."""
     from wh0_jax.data import records
 
-    m = records.read_manifest(data_dir)
+    m = records.read_manifest(data_dir) if manifest is None else manifest
     try:
         return np.asarray(m["demo"]["layout"]["slots_x"], np.float64)
     except (KeyError, TypeError) as e:
@@ -53,10 +53,11 @@ def referring_examples(data_dir: str, split: str, image_size: int, prompt_len: i
     it.
     """
     from wh0_jax.data import records
+    from wh0_jax.data.loader import decode_frame_bgr
     from wh0_jax.tokenizer import load_tokenizer, tokenize
 
-    slots = slots_of(data_dir)
     m = records.read_manifest(data_dir)
+    slots = slots_of(data_dir, m)
     if split not in m["splits"]:
         raise KeyError(f"{data_dir}: no split {split!r}; has {sorted(m['splits'])}")
     tok = load_tokenizer(tokenizer_dir or os.path.join(data_dir, m.get("tokenizer") or "tokenizer"))
@@ -73,13 +74,7 @@ def referring_examples(data_dir: str, split: str, image_size: int, prompt_len: i
             gap = np.abs(slots - float(xyz[0]))
             if gap.min() > 0.05:
                 raise records.BadRecordError(f"{where}: target x {xyz[0]:.3f} m is at no slot of {slots.tolist()}")
-            buf = np.frombuffer(records.image_bytes(header, payload), np.uint8)
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-            if img is None:
-                raise records.BadRecordError(f"{where}: field 'image' is not a decodable JPEG")
-            if img.shape[:2] != (image_size, image_size):
-                img = cv2.resize(img, (image_size, image_size), interpolation=cv2.INTER_AREA)
-            images.append(img[..., ::-1])
+            images.append(decode_frame_bgr(header, payload, image_size, where)[..., ::-1])
             texts.append(header["instruction"])
             fovs.append(header["fov"])
             labels.append(int(gap.argmin()))
@@ -119,13 +114,17 @@ def _logits(p, pcfg, obs):
     return cog @ p["readout"]["w"] + p["readout"]["b"]
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _predict(p, pcfg, obs):
+    return jnp.argmax(_logits(p, pcfg, obs), -1)
+
+
 def accuracy(params: dict, cfg: configs.Config, ex: dict, batch: int = 256) -> float:
     """Share of examples whose slot the read-out of `params` ({"policy", "readout"}) gets right."""
-    fn = jax.jit(lambda p, o: jnp.argmax(_logits(p, cfg.policy, o), -1))
     hits = 0
     for s in range(0, len(ex["label"]), batch):
         obs = {k: v[s:s + batch] for k, v in ex.items() if k != "label"}
-        hits += int((np.asarray(fn(params, obs)) == ex["label"][s:s + batch]).sum())
+        hits += int((np.asarray(_predict(params, cfg.policy, obs)) == ex["label"][s:s + batch]).sum())
     return hits / len(ex["label"])
 
 
@@ -148,9 +147,10 @@ def pretrain_backbone(cfg: configs.Config, out_dir: str, *, quiet: bool = False)
     t0 = time.time()
     size, plen = cfg.policy.backbone.image_size, cfg.data.prompt_len
     train_ex = referring_examples(data_dir, "train", size, plen, cfg.data.tokenizer)
-    has_eval = "eval" in records.read_manifest(data_dir)["splits"]
+    manifest = records.read_manifest(data_dir)
+    has_eval = "eval" in manifest["splits"]
     eval_ex = referring_examples(data_dir, "eval", size, plen, cfg.data.tokenizer) if has_eval else None
-    n_cls = len(slots_of(data_dir))
+    n_cls = len(slots_of(data_dir, manifest))
     rng = jax.random.PRNGKey(cfg.train.seed)
     pol = jax.device_get(policy.init(cfg.policy, rng))
     head = pol.pop("head")  # untouched here; written back with the rest
