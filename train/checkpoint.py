@@ -54,6 +54,12 @@ def restore(mgr: ocp.CheckpointManager, step: int | None, abstract_state, shardi
     return out["state"], out["data"]
 
 
+def has_checkpoints(run_dir: str) -> bool:
+    """Whether run_dir/ckpt holds any checkpoint entry."""
+    d = os.path.join(run_dir, "ckpt")
+    return os.path.isdir(d) and bool(os.listdir(d))
+
+
 def write_json(path: str, obj) -> None:
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:

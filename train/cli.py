@@ -53,9 +53,10 @@ def main(argv):
         print("wh0 train: no dataset; pass --data DIR", file=sys.stderr)
         return 2
     print(cfg.to_json() if not a.quiet else f"config {cfg.name}", flush=True)
+    from wh0_jax.train.checkpoint import has_checkpoints
+
     resume = a.resume
-    ckpt_dir = os.path.join(out, "ckpt")
-    if resume and cfg.pretrain.steps > 0 and not (os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir)):
+    if resume and cfg.pretrain.steps > 0 and not has_checkpoints(out):
         # Killed before the policy's first checkpoint (in the pretraining stage, say): start over from it.
         print(f"wh0 train: {out} has no checkpoint yet; running the stages from the start", flush=True)
         resume = False

@@ -139,7 +139,7 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
     cfg_path = os.path.join(out_dir, "config.json")
     if resume:
         ckpt.check_config(out_dir, cfg)
-    elif os.path.exists(os.path.join(out_dir, "ckpt")) and os.listdir(os.path.join(out_dir, "ckpt")):
+    elif ckpt.has_checkpoints(out_dir):
         raise ckpt.RunError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
     if pi == 0:
         configs.save(cfg, cfg_path)

@@ -162,8 +162,7 @@ def pretrain_backbone(cfg: configs.Config, out_dir: str, *, quiet: bool = False)
         cfg, optim=dataclasses.replace(cfg.optim, lr=pc.lr, warmup_steps=min(pc.warmup_steps, pc.steps - 1),
                                        schedule="cosine"),
         train=dataclasses.replace(cfg.train, steps=pc.steps)))
-    mask = {"policy": {k: v for k, v in policy.trainable_mask({**pol, "head": head}, cfg.policy).items()
-                       if k != "head"},
+    mask = {"policy": policy.trainable_mask(pol, cfg.policy),
             "readout": jax.tree.map(lambda _: True, params["readout"])}
     tx = optax.chain(optax.clip_by_global_norm(cfg.optim.grad_clip),
                      optax.masked(optax.adamw(sched, b1=cfg.optim.b1, b2=cfg.optim.b2, eps=cfg.optim.eps,
@@ -203,7 +202,7 @@ def pretrain_backbone(cfg: configs.Config, out_dir: str, *, quiet: bool = False)
     path = ckpt.save_params(out_dir, pc.steps, out)
     report = {"steps": pc.steps, "loss": loss, "classes": n_cls, "examples": int(len(train_ex["label"])),
               "train_accuracy": accuracy(params, cfg, _subset(train_ex, 4096, cfg.train.seed)),
-              "eval_accuracy": accuracy(params, cfg, eval_ex) if eval_ex is not None else None,
+              "eval_accuracy": curve[-1].get("eval_accuracy"),   # the last point is the final params
               "curve": curve, "seconds": time.time() - t0, "params": path}
     ckpt.write_json(os.path.join(out_dir, REPORT), report)
     return report
