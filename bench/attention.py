@@ -6,7 +6,8 @@
 
 Times `sum(attention(q, k, v) * w)`'s value and gradient in q, k, v (what the train step's backward needs of
 each layer, without the remat recompute) for the einsum paths and the Pallas kernels, median of --iters after
-warm-up, with the products' FLOPs (4 matmul-sized products: q.k and p.v forward, dp, dq, dk, dv backward = 6
+warm-up, and the largest relative error of the gradients against the float32 einsum path,
+with the products' FLOPs (4 matmul-sized products: q.k and p.v forward, dp, dq, dk, dv backward = 6
 products of 2*b*n*t*s*h, 6 x that in all). Prints a table and writes JSON (--json-out). On a machine without a
 GPU the Pallas rows run in the interpreter (correctness only, not a speed).
 """
@@ -43,6 +44,16 @@ def _fn(impl: str, blocks, mask, valid, scale, softcap, logits_dtype):
     return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
 
 
+def _max_rel_err(got, ref) -> float:
+    """Largest of (max |got - ref| / max |ref|) over the three gradients (the scalar loss is a sum that cancels)."""
+    (_, gg), (_, gr) = got, ref
+    errs = []
+    for x, y in zip(gg, gr):
+        x, y = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+        errs.append(float(jnp.max(jnp.abs(x - y)) / jnp.maximum(jnp.max(jnp.abs(y)), 1e-30)))
+    return max(errs)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=64)
@@ -68,7 +79,11 @@ def main(argv=None) -> int:
     lens = t - (jnp.arange(b) % 5)                     # a few padded keys, as prompts of different lengths
     valid = jnp.arange(t)[None] < lens[:, None]
     mask = valid[:, None, :] & valid[:, :, None]
+    w = w * valid[:, :, None, None]  # padded query rows are the model's padding: their outputs are not compared
     flops = 6 * 2 * b * n * t * t * h
+    # The float32 einsum path on the same inputs: every row's value and gradients are compared with it.
+    f32 = lambda x: x.astype(jnp.float32)
+    ref = _fn("einsum", None, mask, valid, h ** -0.5, a.softcap, "float32")(f32(q), f32(k), f32(v), w)
     rows = []
     for impl in a.impl.split(","):
         variants = [None]
@@ -90,18 +105,20 @@ def main(argv=None) -> int:
                         jax.block_until_ready(f(q, k, v, w))
                         times.append(time.perf_counter() - t0)
                     ms = statistics.median(times) * 1e3
-                    rows.append(dict(impl=label, ms=ms, tflops=flops / ms / 1e9, compile_s=compile_s))
+                    rows.append(dict(impl=label, ms=ms, tflops=flops / ms / 1e9, compile_s=compile_s,
+                                     max_rel_err=_max_rel_err(f(q, k, v, w), ref)))
                 except Exception as e:  # a tile that does not fit (shared memory, registers) ends only its row
                     rows.append(dict(impl=label, error=f"{type(e).__name__}: {str(e)[:300]}"))
                 print(rows[-1], flush=True)
     print(f"\nattention fwd+bwd, b={b} t={t} heads={n} kv={kv} h={h} {a.dtype}, softcap {a.softcap}; "
           f"{_common.device()}, commit {_common.commit()}")
-    print(f"{'implementation':<48} {'ms':>9} {'TFLOP/s':>9} {'compile s':>10}")
+    print(f"{'implementation':<48} {'ms':>9} {'TFLOP/s':>9} {'compile s':>10} {'max rel err':>12}")
     for r in rows:
         if "error" in r:
             print(f"{r['impl']:<48} {r['error'][:80]}")
         else:
-            print(f"{r['impl']:<48} {r['ms']:>9.3f} {r['tflops']:>9.1f} {r['compile_s']:>10.1f}")
+            print(f"{r['impl']:<48} {r['ms']:>9.3f} {r['tflops']:>9.1f} {r['compile_s']:>10.1f} "
+                  f"{r['max_rel_err']:>12.2e}")
     if a.json_out:
         with open(a.json_out, "w") as fh:
             json.dump(dict(shape=dict(b=b, t=t, heads=n, kv_heads=kv, head_dim=h, dtype=a.dtype), flops=flops,

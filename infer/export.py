@@ -21,7 +21,7 @@ import numpy as np
 from jax import export
 
 import wh0_jax
-from wh0_jax import configs, policy, types
+from wh0_jax import configs, paligemma, policy, types
 from wh0_jax.infer import artifact as art
 from wh0_jax.infer.runtime import OBS_ORDER, FastTokenizer
 from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
@@ -81,13 +81,18 @@ def inference_config(cfg: configs.Config) -> configs.Config:
 
 
 def portable_config(cfg: configs.Config) -> configs.Config:
-    """cfg with the training-only fused attention kernels (`attn_impl="pallas"`) swapped for the einsum path, the
-    same function: Triton kernels neither run on a CPU nor have jax.export's serialisation guarantee."""
+    """cfg with the training-only fused attention kernels swapped for the einsum path, the same function: the
+    decoder's `attn_impl="pallas"` (Triton kernels neither run on a CPU nor have jax.export's serialisation
+    guarantee) and the vision tower's cuDNN attention (a custom call jax.export does not allow)."""
     bb = cfg.policy.backbone
-    if bb.attn_impl != "pallas":
+    swap = {}
+    if bb.attn_impl == "pallas":
+        swap["attn_impl"] = "einsum"
+    if paligemma.vision_attn_impl(bb) == "cudnn":
+        swap["vision_attn_impl"] = "einsum"
+    if not swap:
         return cfg
-    return dataclasses.replace(cfg, policy=dataclasses.replace(
-        cfg.policy, backbone=dataclasses.replace(bb, attn_impl="einsum")))
+    return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, backbone=dataclasses.replace(bb, **swap)))
 
 
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True):

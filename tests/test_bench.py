@@ -43,7 +43,8 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
 
 
 def test_attention_bench_runs_and_writes_json(tmp_path):
-    """bench/attention.py at a tiny shape: every implementation row (the Pallas one in the interpreter) times."""
+    """bench/attention.py at a tiny shape: every implementation row (the Pallas one in the interpreter) times, and
+    its gradients agree with the float32 einsum path's to bf16 rounding."""
     out = tmp_path / "attn.json"
     r = subprocess.run([sys.executable, "bench/attention.py", "--batch", "2", "--seq", "40", "--heads", "4",
                         "--kv-heads", "2", "--head-dim", "32", "--iters", "2", "--blocks", "16,16,16,16,4,2",
@@ -54,5 +55,6 @@ def test_attention_bench_runs_and_writes_json(tmp_path):
         "einsum logits float32", "einsum logits bfloat16", "einsum_head_major logits float32",
         "einsum_head_major logits bfloat16", "pallas 16,16,16,16,4,2"]
     assert all("error" not in row and row["ms"] > 0 for row in res["rows"]), res["rows"]
+    assert all(0 < row["max_rel_err"] < 3e-2 for row in res["rows"]), res["rows"]
     assert res["flops"] == 6 * 2 * 2 * 4 * 40 * 40 * 32
     assert "TFLOP/s" in r.stdout

@@ -283,6 +283,29 @@ def test_head_major_attention_is_the_einsum_attention():
         np.asarray(paligemma.encode(params, cfg, pix, tok, m)), rtol=1e-5, atol=1e-5)
 
 
+def test_vision_attention_impl_is_the_same_tower():
+    """vision_attn_impl: the fused-attention API ("xla" on the CPU; "cudnn" is the same call on a GPU) gives the
+    einsum tower's features; by default the tower follows the decoder, with "pallas" on einsum; the export swaps
+    the tower's cuDNN attention for einsum (jax.export does not allow its custom call)."""
+    from wh0_jax.infer import export
+
+    cfg = dataclasses.replace(TINY, scan_layers=True)
+    params = paligemma.init_params(cfg, jax.random.key(4))
+    pix, _, _ = _inputs(cfg, b=2)
+    ref = np.asarray(paligemma.encode_vision(params, cfg, pix))
+    got = np.asarray(paligemma.encode_vision(params, dataclasses.replace(cfg, vision_attn_impl="xla"), pix))
+    assert np.abs(ref).max() > 0
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    assert paligemma.vision_attn_impl(dataclasses.replace(cfg, attn_impl="pallas")) == "einsum"
+    assert paligemma.vision_attn_impl(dataclasses.replace(cfg, attn_impl="einsum_head_major")) == "einsum_head_major"
+    run = get("tiny")
+    run = dataclasses.replace(run, policy=dataclasses.replace(run.policy, backbone=dataclasses.replace(
+        run.policy.backbone, attn_impl="pallas", vision_attn_impl="cudnn")))
+    bb = export.portable_config(run).policy.backbone
+    assert (bb.attn_impl, bb.vision_attn_impl) == ("einsum", "einsum")
+    assert export.portable_config(get("tiny")) == get("tiny")
+
+
 @pytest.mark.parametrize("scan", [True, False])
 def test_fused_projections_are_the_same_function(scan):
     """fuse_projections: the same params (names, shapes, init), the same features and gradients, whole stack and

@@ -88,6 +88,9 @@ class PaliGemmaConfig:
     # "pallas": the decoder's attention as fused kernels with the soft-cap (`flash_attention.py`) on a GPU, the
     # einsum path elsewhere; the vision tower (head dim 72) and the one-query last layer keep the einsum path.
     attn_impl: AttnImpl = "einsum"
+    # The vision tower's attention. SigLIP has no soft-cap, so the fused "cudnn" kernel is exact there (the export
+    # swaps it for einsum: `infer.export.portable_config`). None: the decoder's choice ("pallas" -> "einsum").
+    vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
     # Tiles of the "pallas" kernels: forward q, k; backward q, k; warps; pipeline stages (`flash_attention.Blocks`).
     attn_blocks: tuple[int, int, int, int, int, int] = (64, 64, 32, 32, 4, 2)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
@@ -288,6 +291,13 @@ def _head_major_attention(q, k, v, mask, *, scale, softcap, logits_dtype):
 # SigLIP vision tower
 # --------------------------------------------------------------------------------------------------------------
 
+def vision_attn_impl(cfg: PaliGemmaConfig) -> str:
+    """The vision tower's attention implementation: `vision_attn_impl`, else the decoder's ("pallas" -> einsum)."""
+    if cfg.vision_attn_impl is not None:
+        return cfg.vision_attn_impl
+    return "einsum" if cfg.attn_impl == "pallas" else cfg.attn_impl
+
+
 class VisionBlock(nn.Module):
     cfg: PaliGemmaConfig
 
@@ -306,8 +316,7 @@ class VisionBlock(nn.Module):
             q = dense((n, h), "q")(y)
             k = dense((n, h), "k")(y)
             v = dense((n, h), "v")(y)
-        a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None,
-                           impl="einsum" if cfg.attn_impl in ("einsum", "pallas") else cfg.attn_impl)
+        a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None, impl=vision_attn_impl(cfg))
         x = x + dense(cfg.vision_width, "o", axis=(-2, -1))(a)
         y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln2")(x)
         y = dense(cfg.vision_mlp, "fc1")(y)
