@@ -7,11 +7,18 @@ request is a dict (see PolicyClient) and each reply is {"actions": [16, 102] or 
 Inspire warm start); "reset": True starts its next episode and "prior": bool switches its prior. Inference runs
 in one worker thread (the device serves one call at a time), never on the event loop, so connections are accepted
 and served while a call is running. Binds to 127.0.0.1 unless told otherwise.
+
+Several robots on one server (`max_batch` > 1): single-frame requests from different connections that are waiting
+together run as one batched call (the artifact's batch dimension is symbolic), padded to the next size of
+`batch_sizes(max_batch)` so that only those few sizes ever compile (`wh0 serve` compiles them before serving).
+`batch_window_ms` > 0 also waits that long after the first request for others to join. Requests that carry their
+own "rng", or several frames, run alone; a batch that fails on one request's input is rerun one by one, so only
+that request gets the error. The reply's "server_timing" says the batch's size and the request's row in it.
 """
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
+import collections
 import logging
 import threading
 import time
@@ -22,11 +29,45 @@ from websockets.exceptions import ConnectionClosed
 
 from wh0_jax.infer import wire
 from wh0_jax.infer.prior import GraspPrior
-from wh0_jax.infer.runtime import InputError
+from wh0_jax.infer.runtime import InputError, hands_of, place_state
 
 log = logging.getLogger(__name__)
 _META_KEYS = ("config", "step", "origin", "image_size", "prompt_len", "chunk", "platforms", "hash", "sampler",
               "versions")
+
+
+def batch_sizes(max_batch: int) -> tuple[int, ...]:
+    """The batch sizes a server with `max_batch` runs (powers of two below it, and itself): 4 -> (1, 2, 4)."""
+    if int(max_batch) < 1:
+        raise ValueError(f"max_batch: expected >= 1, got {max_batch}")
+    sizes = [1]
+    while sizes[-1] * 2 < max_batch:
+        sizes.append(sizes[-1] * 2)
+    return tuple(sorted({*sizes, int(max_batch)}))
+
+
+def _group_key(req: dict):
+    """Requests with the same key can share a batched call; None: this one runs alone."""
+    image = req.get("image")
+    if "rng" in req or not isinstance(image, np.ndarray) or image.ndim != 3 or "instruction" not in req:
+        return None
+    state = req.get("state")
+    return (None if state is None else np.shape(state), "intrinsics" in req, "fov" in req)
+
+
+class _Work:
+    """One request waiting for the worker, with the future its connection awaits."""
+    __slots__ = ("req", "session", "loop", "future", "key")
+
+    def __init__(self, req, session, loop, future):
+        self.req, self.session, self.loop, self.future = req, session, loop, future
+        self.key = _group_key(req)
+
+    def done(self, reply=None, error: BaseException | None = None) -> None:
+        def set_():
+            if not self.future.done():  # the connection may have gone away meanwhile
+                (self.future.set_exception(error) if error is not None else self.future.set_result(reply))
+        self.loop.call_soon_threadsafe(set_)
 
 
 class _Session:
@@ -43,11 +84,21 @@ class _Session:
 class PolicyServer:
     """Serves `policy` (a runtime.Policy) on ws://host:port. `serve_forever()` blocks; `start()` runs in a thread."""
 
-    def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000, prior: bool | None = None):
+    def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000, prior: bool | None = None,
+                 max_batch: int = 1, batch_window_ms: float = 0.0):
         self.policy = policy
         self.host, self.port = host, int(port)
         self.prior_enabled = prior
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="wh0-infer")
+        self.sizes = batch_sizes(max_batch)
+        self.max_batch = int(max_batch)
+        self.batch_window_s = float(batch_window_ms) / 1000.0
+        if self.batch_window_s < 0:
+            raise ValueError(f"batch_window_ms: expected >= 0, got {batch_window_ms}")
+        self._pending: collections.deque[_Work] = collections.deque()
+        self._cond = threading.Condition()
+        self._closing = False
+        self._worker = threading.Thread(target=self._work_loop, daemon=True, name="wh0-infer")
+        self._worker.start()
         self._loop = None
         self._stop = None
         self._thread = None
@@ -55,9 +106,9 @@ class PolicyServer:
         self.metadata = {k: policy.manifest.get(k) for k in _META_KEYS}
         self.calls = 0
 
-    # -- one request (worker thread) ------------------------------------------------------------------------
-    def _infer(self, req: dict, session: _Session) -> dict:
-        t0 = time.perf_counter()
+    # -- requests (worker thread) ----------------------------------------------------------------------------
+    def _prepare(self, req: dict, session: _Session) -> dict | None:
+        """The request's session changes; a reply when there is nothing to infer, else None."""
         if "prior" in req:  # the robot switches its grasp prior on or off
             session.prior.enabled = bool(req["prior"])
         if req.get("reset"):
@@ -68,38 +119,123 @@ class PolicyServer:
         for k in ("image", "instruction"):
             if k not in req:
                 raise InputError(f"request: missing key {k!r}; expected image, instruction, fov (or intrinsics)")
-        image = req["image"]
-        batched = isinstance(image, np.ndarray) and image.ndim == 4
+        return None
+
+    def _finish(self, req: dict, session: _Session, out: np.ndarray, timing: dict) -> dict:
+        """One frame's actions -> its reply: the session's grasp prior, Inspire commands when asked."""
         hand = req.get("hand", "right")
-        if batched:
+        hands = hands_of(hand)
+        state = req.get("state")
+        full = None if state is None else place_state(np.asarray(state), hands)[0][: out.shape[-1]]
+        out = session.prior(out, hands, full)
+        reply = {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped}}
+        if req.get("inspire"):
+            reply["inspire"] = self.policy.inspire(out, hand if hand != "both" else "right",
+                                                   req.get("inspire_variant", "dexurdf"), warm=session.q_prev)
+        reply["server_timing"] = timing
+        return reply
+
+    def _infer(self, req: dict, session: _Session) -> dict:
+        t0 = time.perf_counter()
+        early = self._prepare(req, session)
+        if early is not None:
+            return early
+        image = req["image"]
+        hand = req.get("hand", "right")
+        if isinstance(image, np.ndarray) and image.ndim == 4:  # several frames of one robot: no prior
             instr = req["instruction"]
             if isinstance(instr, str):
                 instr = [instr] * len(image)
             out = self.policy.batch(list(image), list(instr), req.get("fov"), req.get("state"), hand,
                                     intrinsics=req.get("intrinsics"), rng=req.get("rng"))
-        else:
-            as1 = lambda x: None if x is None else np.asarray(x)[None]
-            state = as1(req.get("state"))
-            out = self.policy.batch([image], [req["instruction"]], as1(req.get("fov")), state, hand,
-                                    intrinsics=as1(req.get("intrinsics")), rng=req.get("rng"))[0]
-            from wh0_jax.infer.runtime import hands_of, place_state
+            return {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped},
+                    "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0}}
+        as1 = lambda x: None if x is None else np.asarray(x)[None]
+        out = self.policy.batch([image], [req["instruction"]], as1(req.get("fov")), as1(req.get("state")), hand,
+                                intrinsics=as1(req.get("intrinsics")), rng=req.get("rng"))[0]
+        return self._finish(req, session, out, {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0})
 
-            hands = hands_of(hand)
-            full = None if state is None else place_state(state[0], hands)[0][: out.shape[-1]]
-            out = session.prior(out, hands, full)
+    def _infer_group(self, group: list[_Work]) -> None:
+        """Single-frame requests of several connections (one `_group_key`) as one call, padded to a batch size."""
+        t0 = time.perf_counter()
+        live = []
+        for w in group:
+            try:
+                early = self._prepare(w.req, w.session)
+            except InputError as e:
+                w.done(error=e)
+                continue
+            (w.done(early) if early is not None else live.append(w))
+        if not live:
+            return
+        n = len(live)
+        size = next(b for b in self.sizes if b >= n)
+        rows = live + [live[0]] * (size - n)  # padding rows repeat the first request; their outputs are dropped
+        stack = lambda k: None if k not in rows[0].req else np.stack([np.asarray(w.req[k]) for w in rows])
+        try:
+            out = self.policy.batch([w.req["image"] for w in rows], [w.req["instruction"] for w in rows],
+                                    stack("fov"), stack("state"), [w.req.get("hand", "right") for w in rows],
+                                    intrinsics=stack("intrinsics"))
+        except Exception:  # one request's bad input fails the batch: run each alone, so only that one errs
+            for w in live:
+                self._run_one(w)
+            return
         infer_ms = 1000 * (time.perf_counter() - t0)
-        reply = {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped}}
-        if req.get("inspire") and not batched:
-            reply["inspire"] = self.policy.inspire(out, hand if hand != "both" else "right",
-                                                   req.get("inspire_variant", "dexurdf"), warm=session.q_prev)
-        reply["server_timing"] = {"infer_ms": infer_ms}
-        return reply
+        for i, w in enumerate(live):
+            try:
+                w.done(self._finish(w.req, w.session, out[i], {"infer_ms": infer_ms, "batch": n, "row": i}))
+            except Exception as e:
+                w.done(error=e)
+
+    def _run_one(self, w: _Work) -> None:
+        try:
+            w.done(self._infer(w.req, w.session))
+        except Exception as e:
+            w.done(error=e)
+
+    def _take(self) -> list[_Work] | None:
+        """The next request and, when batching, the waiting ones that can share its call (None: stopping)."""
+        with self._cond:
+            while not self._pending and not self._closing:
+                self._cond.wait()
+            if self._closing:
+                return None
+            first = self._pending.popleft()
+            if first.key is None or self.max_batch == 1:
+                return [first]
+            group = [first]
+            deadline = time.monotonic() + self.batch_window_s
+            while True:
+                for w in list(self._pending):
+                    if len(group) == self.max_batch:
+                        break
+                    if w.key == first.key:
+                        self._pending.remove(w)
+                        group.append(w)
+                left = deadline - time.monotonic()
+                if len(group) == self.max_batch or left <= 0 or self._closing:
+                    return group
+                self._cond.wait(left)
+
+    def _work_loop(self) -> None:
+        while (group := self._take()) is not None:
+            if len(group) == 1 and group[0].key is None:
+                self._run_one(group[0])
+            else:
+                self._infer_group(group)
+
+    def _submit(self, req: dict, session: _Session):
+        loop = asyncio.get_running_loop()
+        w = _Work(req, session, loop, loop.create_future())
+        with self._cond:
+            self._pending.append(w)
+            self._cond.notify()
+        return w.future
 
     # -- the event loop ---------------------------------------------------------------------------------------
     async def _handler(self, ws):
         session = _Session(self.policy.manifest.get("prior", {}), self.prior_enabled)
         await ws.send(wire.pack(self.metadata))
-        loop = asyncio.get_running_loop()
         try:
             async for msg in ws:
                 t0 = time.perf_counter()
@@ -107,7 +243,7 @@ class PolicyServer:
                     req = wire.unpack(msg)
                     if not isinstance(req, dict):
                         raise InputError(f"request: expected a dict, got {type(req).__name__}")
-                    reply = await loop.run_in_executor(self._pool, self._infer, req, session)
+                    reply = await self._submit(req, session)
                     self.calls += 1
                     if "server_timing" in reply:  # total: from the message's arrival, queueing included
                         reply["server_timing"]["total_ms"] = 1000 * (time.perf_counter() - t0)
@@ -148,4 +284,6 @@ class PolicyServer:
             self._loop.call_soon_threadsafe(self._stop.set)
         if self._thread is not None:
             self._thread.join(10)
-        self._pool.shutdown(wait=False)
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()

@@ -1,5 +1,5 @@
-"""The policy server and client: same actions as a direct call, batches, errors, per-connection prior, and an
-event loop that keeps serving while a call runs."""
+"""The policy server and client: same actions as a direct call, batches, errors, per-connection prior, an
+event loop that keeps serving while a call runs, and several robots' requests sharing one batched call."""
 from __future__ import annotations
 
 import threading
@@ -11,7 +11,7 @@ import pytest
 
 from wh0_jax import configs, policy
 from wh0_jax.infer import PolicyClient, export as ex, load, wire
-from wh0_jax.infer.serve import PolicyServer
+from wh0_jax.infer.serve import PolicyServer, batch_sizes
 from wh0_jax.tokenizer import build_word_tokenizer
 
 CFG = configs.get("tiny")
@@ -19,12 +19,17 @@ S = CFG.policy.backbone.image_size
 
 
 @pytest.fixture(scope="module")
-def pol(tmp_path_factory):
+def artifact(tmp_path_factory):
     d = tmp_path_factory.mktemp("serve")
     tok = build_word_tokenizer("pick up the cup".split(), str(d / "tok"))
     path = str(d / "p.wh0")
     ex.export_policy(CFG, policy.init(CFG.policy, jax.random.key(0)), path, tokenizer_dir=tok, platforms=("cpu",))
-    return load(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pol(artifact):
+    return load(artifact)
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +108,110 @@ def test_inference_does_not_block_the_event_loop():
         slow.join(10)
     finally:
         s.stop()
+
+
+def _robot_obs(i):
+    o = _obs(i)
+    del o["rng"]  # requests with their own rng run alone
+    return dict(o, hand=("right", "left", "right")[i % 3])
+
+
+def _ask_together(url, obs_list):
+    """Each obs from its own connection, all at once -> the replies (or the exceptions), in order."""
+    out = [None] * len(obs_list)
+
+    def one(i):
+        try:
+            with PolicyClient(url, timeout=60) as c:
+                out[i] = c.infer(obs_list[i])
+        except Exception as e:  # noqa: BLE001 - the test looks at it
+            out[i] = e
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(len(obs_list))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    return out
+
+
+def test_batch_sizes():
+    assert batch_sizes(1) == (1,) and batch_sizes(4) == (1, 2, 4) and batch_sizes(6) == (1, 2, 4, 6)
+    with pytest.raises(ValueError, match="max_batch"):
+        batch_sizes(0)
+    with pytest.raises(ValueError, match="batch_window_ms"):
+        PolicyServer(_SlowPolicy(), port=0, max_batch=2, batch_window_ms=-1)
+
+
+def test_robots_waiting_together_share_one_call(artifact):
+    """Three connections' single frames in one batched call (a window long enough for all three): each robot gets
+    its row of the same batched call made directly, left and right hands mixed."""
+    s = PolicyServer(load(artifact, seed=3), port=0, prior=False, max_batch=3, batch_window_ms=20_000).start()
+    try:
+        replies = _ask_together(f"ws://127.0.0.1:{s.port}", [_robot_obs(i) for i in range(3)])
+    finally:
+        s.stop()
+    assert all(isinstance(r, dict) for r in replies), replies
+    assert [r["server_timing"]["batch"] for r in replies] == [3, 3, 3]
+    rows = [r["server_timing"]["row"] for r in replies]
+    assert sorted(rows) == [0, 1, 2]
+    order = [_robot_obs(i) for i in np.argsort(rows)]
+    want = load(artifact, seed=3).batch([o["image"] for o in order], [o["instruction"] for o in order],
+                                        np.stack([o["fov"] for o in order]), np.stack([o["state"] for o in order]),
+                                        [o["hand"] for o in order])
+    for i, r in enumerate(replies):
+        assert r["actions"].shape == (16, 102)
+        np.testing.assert_allclose(r["actions"], want[rows[i]], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(replies[0]["actions"], replies[1]["actions"])
+
+
+def test_a_bad_request_in_a_batch_fails_alone(artifact):
+    s = PolicyServer(load(artifact), port=0, max_batch=3, batch_window_ms=20_000).start()
+    try:
+        obs = [_robot_obs(i) for i in range(3)]
+        obs[1]["state"] = np.full(51, np.nan, np.float32)
+        replies = _ask_together(f"ws://127.0.0.1:{s.port}", obs)
+    finally:
+        s.stop()
+    assert isinstance(replies[1], RuntimeError) and "state" in str(replies[1]), replies[1]
+    for r in (replies[0], replies[2]):
+        assert isinstance(r, dict) and np.all(np.isfinite(r["actions"])) and r["server_timing"]["batch"] == 1
+
+
+class _GatedPolicy:
+    """A stand-in whose first call waits for the test, recording every call's batch size."""
+    manifest = {"config": "gated", "prior": {"enabled": False}}
+
+    def __init__(self):
+        self.entered, self.gate = threading.Event(), threading.Event()
+        self.sizes = []
+
+    def batch(self, images, *a, **k):
+        if not self.sizes:
+            self.entered.set()
+            self.gate.wait(60)
+        self.sizes.append(len(images))
+        return np.zeros((len(images), 16, 102), np.float32)
+
+
+def test_requests_waiting_behind_a_call_run_as_one_padded_batch():
+    """No window: what queued while the device was busy goes in one call, padded to a compiled size (3 -> 4)."""
+    p = _GatedPolicy()
+    s = PolicyServer(p, port=0, max_batch=4).start()
+    try:
+        url = f"ws://127.0.0.1:{s.port}"
+        out = []
+        first = threading.Thread(target=lambda: _ask_together(url, [_robot_obs(0)]))
+        waiting = threading.Thread(target=lambda: out.extend(_ask_together(url, [_robot_obs(i) for i in range(3)])))
+        first.start()
+        assert p.entered.wait(30)  # the first request is in the device call, held by the gate
+        waiting.start()
+        t0 = time.monotonic()
+        while len(s._pending) < 3 and time.monotonic() - t0 < 60:
+            time.sleep(0.01)
+        p.gate.set()
+        first.join(60)
+        waiting.join(60)
+    finally:
+        s.stop()
+    assert p.sizes == [1, 4]
+    assert [r["server_timing"]["batch"] for r in out] == [3, 3, 3]
