@@ -58,3 +58,20 @@ def test_attention_bench_runs_and_writes_json(tmp_path):
     assert all(0 < row["max_rel_err"] < 3e-2 for row in res["rows"]), res["rows"]
     assert res["flops"] == 6 * 2 * 2 * 4 * 40 * 40 * 32
     assert "TFLOP/s" in r.stdout
+
+
+def test_serve_bench_runs_and_writes_json(tmp_path):
+    """bench/serve.py on a tiny random export: robots as client threads against the server, with and without
+    batching across connections; every row has its replies, and no call ran at more than --max-batch."""
+    out = tmp_path / "serve.json"
+    r = subprocess.run([sys.executable, "bench/serve.py", "--config", "tiny", "--robots", "1,2", "--max-batch", "1,2",
+                        "--requests", "3", "--image-hw", "48,64", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [(row["max_batch"], row["robots"]) for row in res["rows"]] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    for row in res["rows"]:
+        assert "error" not in row, row
+        assert row["replies_per_s"] > 0 and 0 < row["rtt_p50_ms"] <= row["rtt_p90_ms"]
+        assert 1 <= row["mean_batch"] <= row["max_batch"]
+    assert "replies/s" in r.stdout
