@@ -65,8 +65,12 @@ class _Work:
 
     def done(self, reply=None, error: BaseException | None = None) -> None:
         def set_():
-            if not self.future.done():  # the connection may have gone away meanwhile
-                (self.future.set_exception(error) if error is not None else self.future.set_result(reply))
+            if self.future.done():  # the connection went away meanwhile
+                return
+            if error is not None:
+                self.future.set_exception(error)
+            else:
+                self.future.set_result(reply)
         self.loop.call_soon_threadsafe(set_)
 
 
@@ -165,7 +169,10 @@ class PolicyServer:
             except InputError as e:
                 w.done(error=e)
                 continue
-            (w.done(early) if early is not None else live.append(w))
+            if early is not None:
+                w.done(early)
+            else:
+                live.append(w)
         if not live:
             return
         n = len(live)
