@@ -29,7 +29,7 @@ from websockets.exceptions import ConnectionClosed
 
 from wh0_jax.infer import wire
 from wh0_jax.infer.prior import GraspPrior
-from wh0_jax.infer.runtime import InputError, hands_of, place_state
+from wh0_jax.infer.runtime import InputError, check_image, hands_of, place_state
 
 log = logging.getLogger(__name__)
 _META_KEYS = ("config", "step", "origin", "image_size", "prompt_len", "chunk", "platforms", "hash", "sampler",
@@ -47,10 +47,13 @@ def batch_sizes(max_batch: int) -> tuple[int, ...]:
 
 
 def _group_key(req: dict):
-    """Requests with the same key can share a batched call; None: this one runs alone."""
+    """Single-frame requests with equal keys can share a batched call (a request with its own "rng" gets a key of
+    its own); None: not a single frame, it runs on its own path."""
     image = req.get("image")
-    if "rng" in req or not isinstance(image, np.ndarray) or image.ndim != 3 or "instruction" not in req:
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or "instruction" not in req:
         return None
+    if req.get("rng") is not None:
+        return object()
     state = req.get("state")
     return (None if state is None else np.shape(state), "intrinsics" in req, "fov" in req)
 
@@ -140,27 +143,24 @@ class PolicyServer:
         return reply
 
     def _infer(self, req: dict, session: _Session) -> dict:
+        """A request that is not a single frame: several frames of one robot (no grasp prior), or a malformed one."""
         t0 = time.perf_counter()
         early = self._prepare(req, session)
         if early is not None:
             return early
         image = req["image"]
-        hand = req.get("hand", "right")
-        if isinstance(image, np.ndarray) and image.ndim == 4:  # several frames of one robot: no prior
-            instr = req["instruction"]
-            if isinstance(instr, str):
-                instr = [instr] * len(image)
-            out = self.policy.batch(list(image), list(instr), req.get("fov"), req.get("state"), hand,
-                                    intrinsics=req.get("intrinsics"), rng=req.get("rng"))
-            return {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped},
-                    "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0}}
-        as1 = lambda x: None if x is None else np.asarray(x)[None]
-        out = self.policy.batch([image], [req["instruction"]], as1(req.get("fov")), as1(req.get("state")), hand,
-                                intrinsics=as1(req.get("intrinsics")), rng=req.get("rng"))[0]
-        return self._finish(req, session, out, {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0})
+        if not (isinstance(image, np.ndarray) and image.ndim == 4):
+            check_image(image)  # not a frame either: its error
+        instr = req["instruction"]
+        if isinstance(instr, str):
+            instr = [instr] * len(image)
+        out = self.policy.batch(list(image), list(instr), req.get("fov"), req.get("state"), req.get("hand", "right"),
+                                intrinsics=req.get("intrinsics"), rng=req.get("rng"))
+        return {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped},
+                "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0}}
 
     def _infer_group(self, group: list[_Work]) -> None:
-        """Single-frame requests of several connections (one `_group_key`) as one call, padded to a batch size."""
+        """Single-frame requests (one `_group_key`, several connections or one) as one call, padded to a batch size."""
         t0 = time.perf_counter()
         live = []
         for w in group:
@@ -182,10 +182,13 @@ class PolicyServer:
         try:
             out = self.policy.batch([w.req["image"] for w in rows], [w.req["instruction"] for w in rows],
                                     stack("fov"), stack("state"), [w.req.get("hand", "right") for w in rows],
-                                    intrinsics=stack("intrinsics"))
-        except Exception:  # one request's bad input fails the batch: run each alone, so only that one errs
-            for w in live:
-                self._run_one(w)
+                                    intrinsics=stack("intrinsics"), rng=rows[0].req.get("rng") if n == 1 else None)
+        except Exception as e:
+            if n == 1:
+                live[0].done(error=e)
+            else:  # one request's bad input fails the batch: each alone, so only that one gets the error
+                for w in live:
+                    self._infer_group([w])
             return
         infer_ms = 1000 * (time.perf_counter() - t0)
         for i, w in enumerate(live):
@@ -193,12 +196,6 @@ class PolicyServer:
                 w.done(self._finish(w.req, w.session, out[i], {"infer_ms": infer_ms, "batch": n, "row": i}))
             except Exception as e:
                 w.done(error=e)
-
-    def _run_one(self, w: _Work) -> None:
-        try:
-            w.done(self._infer(w.req, w.session))
-        except Exception as e:
-            w.done(error=e)
 
     def _take(self) -> list[_Work] | None:
         """The next request and, when batching, the waiting ones that can share its call (None: stopping)."""
@@ -226,10 +223,13 @@ class PolicyServer:
 
     def _work_loop(self) -> None:
         while (group := self._take()) is not None:
-            if len(group) == 1 and group[0].key is None:
-                self._run_one(group[0])
-            else:
+            if group[0].key is not None:
                 self._infer_group(group)
+                continue
+            try:
+                group[0].done(self._infer(group[0].req, group[0].session))
+            except Exception as e:
+                group[0].done(error=e)
 
     def _submit(self, req: dict, session: _Session):
         loop = asyncio.get_running_loop()

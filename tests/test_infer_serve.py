@@ -194,24 +194,26 @@ class _GatedPolicy:
 
 
 def test_requests_waiting_behind_a_call_run_as_one_padded_batch():
-    """No window: what queued while the device was busy goes in one call, padded to a compiled size (3 -> 4)."""
+    """No window: what queued while the device was busy goes in one call, padded to a compiled size (3 -> 4); a
+    request with its own rng runs alone."""
     p = _GatedPolicy()
     s = PolicyServer(p, port=0, max_batch=4).start()
     try:
         url = f"ws://127.0.0.1:{s.port}"
         out = []
         first = threading.Thread(target=lambda: _ask_together(url, [_robot_obs(0)]))
-        waiting = threading.Thread(target=lambda: out.extend(_ask_together(url, [_robot_obs(i) for i in range(3)])))
+        obs = [_robot_obs(i) for i in range(3)] + [dict(_robot_obs(3), rng=7)]  # the last with its own rng
+        waiting = threading.Thread(target=lambda: out.extend(_ask_together(url, obs)))
         first.start()
         assert p.entered.wait(30)  # the first request is in the device call, held by the gate
         waiting.start()
         t0 = time.monotonic()
-        while len(s._pending) < 3 and time.monotonic() - t0 < 60:
+        while len(s._pending) < 4 and time.monotonic() - t0 < 60:
             time.sleep(0.01)
         p.gate.set()
         first.join(60)
         waiting.join(60)
     finally:
         s.stop()
-    assert p.sizes == [1, 4]
-    assert [r["server_timing"]["batch"] for r in out] == [3, 3, 3]
+    assert p.sizes[0] == 1 and sorted(p.sizes[1:]) == [1, 4]  # the rng request ran alone
+    assert [r["server_timing"]["batch"] for r in out] == [3, 3, 3, 1]
