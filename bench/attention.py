@@ -6,9 +6,8 @@
 
 Times `sum(attention(q, k, v) * w)`'s value and gradient in q, k, v (what the train step's backward needs of
 each layer, without the remat recompute) for the einsum paths and the Pallas kernels, median of --iters after
-warm-up, and the largest relative error of the gradients against the float32 einsum path,
-with the products' FLOPs (4 matmul-sized products: q.k and p.v forward, dp, dq, dk, dv backward = 6
-products of 2*b*n*t*s*h, 6 x that in all). Prints a table and writes JSON (--json-out). On a machine without a
+warm-up, with the largest relative error of the gradients against the float32 einsum path (on the valid query
+rows) and the products' FLOPs (q.k and p.v forward, dp, dq, dk, dv backward = 6 products of 2*b*n*t*s*h). Prints a table and writes JSON (--json-out). On a machine without a
 GPU the Pallas rows run in the interpreter (correctness only, not a speed).
 """
 from __future__ import annotations
@@ -81,7 +80,7 @@ def main(argv=None) -> int:
     mask = valid[:, None, :] & valid[:, :, None]
     w = w * valid[:, :, None, None]  # padded query rows are the model's padding: their outputs are not compared
     flops = 6 * 2 * b * n * t * t * h
-    # The float32 einsum path on the same inputs: every row's value and gradients are compared with it.
+    # The float32 einsum path on the same inputs: every row's gradients are compared with it.
     f32 = lambda x: x.astype(jnp.float32)
     ref = _fn("einsum", None, mask, valid, h ** -0.5, a.softcap, "float32")(f32(q), f32(k), f32(v), w)
     rows = []
