@@ -7,8 +7,9 @@
 Times `sum(attention(q, k, v) * w)`'s value and gradient in q, k, v (what the train step's backward needs of
 each layer, without the remat recompute) for the einsum paths and the Pallas kernels, median of --iters after
 warm-up, with the largest relative error of the gradients against the float32 einsum path (on the valid query
-rows) and the products' FLOPs (q.k and p.v forward, dp, dq, dk, dv backward = 6 products of 2*b*n*t*s*h). Prints a table and writes JSON (--json-out). On a machine without a
-GPU the Pallas rows run in the interpreter (correctness only, not a speed).
+rows) and the products' FLOPs (q.k and p.v forward, dp, dq, dk, dv backward = 6 products of 2*b*n*t*s*h).
+Prints a table and writes JSON (--json-out). On a machine without a GPU the Pallas rows run in the interpreter
+(correctness only, not a speed).
 """
 from __future__ import annotations
 
