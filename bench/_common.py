@@ -16,6 +16,12 @@ def commit() -> str:
         return "unknown"
 
 
+def percentile(xs, q: float) -> float:
+    """The q-quantile (0..1) of xs, nearest rank."""
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
 def device() -> str:
     import jax
 

@@ -29,12 +29,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device  # noqa: E402
+from _common import commit, device, percentile  # noqa: E402
 
 
 def _pct(ts, q) -> float:
-    ts = sorted(ts)
-    return 1000 * ts[min(len(ts) - 1, int(round(q * (len(ts) - 1))))]
+    """The q-quantile of wall seconds ts, in ms."""
+    return 1000 * percentile(ts, q)
 
 
 def _times(f, n: int) -> list[float]:

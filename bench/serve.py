@@ -26,12 +26,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device  # noqa: E402
-
-
-def _pct(xs, q) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+from _common import commit, device, percentile  # noqa: E402
 
 
 def _robot(url: str, i: int, n: int, warm: int, h: int, w: int, out: list, start: threading.Barrier) -> None:
@@ -77,8 +72,9 @@ def run_row(url: str, robots: int, requests: int, h: int, w: int) -> dict:
         return {"robots": robots, "error": errors[0]}
     rtt = [x for r in recs for x in r["rtt_ms"]]
     wall = max(r["wall_s"] for r in recs)
-    return {"robots": robots, "replies_per_s": robots * requests / wall, "rtt_p50_ms": _pct(rtt, 0.5),
-            "rtt_p90_ms": _pct(rtt, 0.9), "infer_p50_ms": statistics.median(x for r in recs for x in r["infer_ms"]),
+    return {"robots": robots, "replies_per_s": robots * requests / wall, "rtt_p50_ms": percentile(rtt, 0.5),
+            "rtt_p90_ms": percentile(rtt, 0.9),
+            "infer_p50_ms": statistics.median(x for r in recs for x in r["infer_ms"]),
             "mean_batch": float(np.mean([x for r in recs for x in r["batch"]]))}
 
 

@@ -87,6 +87,9 @@ class _Session:
         self.prior = GraspPrior(**cfg)
         self.q_prev: dict = {}
 
+    def prior_info(self) -> dict:
+        return {"enabled": self.prior.enabled, "grasped": self.prior.grasped}
+
 
 class PolicyServer:
     """Serves `policy` (a runtime.Policy) on ws://host:port. `serve_forever()` blocks; `start()` runs in a thread."""
@@ -135,7 +138,7 @@ class PolicyServer:
         state = req.get("state")
         full = None if state is None else place_state(np.asarray(state), hands)[0][: out.shape[-1]]
         out = session.prior(out, hands, full)
-        reply = {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped}}
+        reply = {"actions": out, "prior": session.prior_info()}
         if req.get("inspire"):
             reply["inspire"] = self.policy.inspire(out, hand if hand != "both" else "right",
                                                    req.get("inspire_variant", "dexurdf"), warm=session.q_prev)
@@ -156,12 +159,11 @@ class PolicyServer:
             instr = [instr] * len(image)
         out = self.policy.batch(list(image), list(instr), req.get("fov"), req.get("state"), req.get("hand", "right"),
                                 intrinsics=req.get("intrinsics"), rng=req.get("rng"))
-        return {"actions": out, "prior": {"enabled": session.prior.enabled, "grasped": session.prior.grasped},
+        return {"actions": out, "prior": session.prior_info(),
                 "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0), "batch": 1, "row": 0}}
 
     def _infer_group(self, group: list[_Work]) -> None:
         """Single-frame requests (one `_group_key`, several connections or one) as one call, padded to a batch size."""
-        t0 = time.perf_counter()
         live = []
         for w in group:
             try:
@@ -173,8 +175,12 @@ class PolicyServer:
                 w.done(early)
             else:
                 live.append(w)
-        if not live:
-            return
+        if live:
+            self._call_rows(live)
+
+    def _call_rows(self, live: list[_Work]) -> None:
+        """The prepared single frames `live` as one policy call, each reply to its own connection."""
+        t0 = time.perf_counter()
         n = len(live)
         size = next(b for b in self.sizes if b >= n)
         rows = live + [live[0]] * (size - n)  # padding rows repeat the first request; their outputs are dropped
@@ -188,7 +194,7 @@ class PolicyServer:
                 live[0].done(error=e)
             else:  # one request's bad input fails the batch: each alone, so only that one gets the error
                 for w in live:
-                    self._infer_group([w])
+                    self._call_rows([w])
             return
         infer_ms = 1000 * (time.perf_counter() - t0)
         for i, w in enumerate(live):
