@@ -40,12 +40,16 @@ def test_kernels_equal_einsum_attention(softcap, blocks):
     def flash(q, k, v):
         return flash_attention.attention(q, k, v, valid, blocks=blocks, interpret=True, **kw)
 
-    np.testing.assert_allclose(np.asarray(flash(q, k, v) * rows), np.asarray(ref(q, k, v) * rows), atol=2e-6)
+    # Both in float32, with logits up to ~40 here (a float32 step there is 4e-6): on some CPUs the einsum path itself
+    # is 7e-6 off a float64 softmax in the outputs, ~2e-5 in the gradients, and the kernels differ from it by as
+    # much. A wrong mask, scale or cap moves them by more than 1e-2.
+    np.testing.assert_allclose(np.asarray(flash(q, k, v) * rows), np.asarray(ref(q, k, v) * rows), rtol=1e-5,
+                               atol=3e-5)
     g_ref = jax.grad(lambda *a: jnp.sum(ref(*a) * w), argnums=(0, 1, 2))(q, k, v)
     g_flash = jax.grad(lambda *a: jnp.sum(flash(*a) * w), argnums=(0, 1, 2))(q, k, v)
     for name, a, c in zip("qkv", g_flash, g_ref):
         assert float(jnp.abs(c).max()) > 0.1, name
-        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=5e-6, err_msg=f"d{name}")
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-4, atol=6e-5, err_msg=f"d{name}")
     if softcap is not None:  # the cap is active: without it the output differs
         uncapped = flash_attention.attention(q, k, v, valid, scale=h ** -0.5, softcap=None, blocks=blocks,
                                              interpret=True)
