@@ -97,10 +97,11 @@ def test_batching_leading_dims_and_vmap(round_trip):
     q_b = np.asarray(R.mano_to_inspire(pose.reshape(8, 8, 48)))
     np.testing.assert_allclose(q_b.reshape(N, 6), q2, atol=1e-5)
     q_v = np.asarray(jax.vmap(R.mano_to_inspire)(jnp.asarray(pose.reshape(8, 8, 48))))
-    # vmap compiles the lanes as [8, 8], not [64]: float32 rounding differs, within the accept tests of LM
-    np.testing.assert_allclose(q_v.reshape(N, 6), q2, atol=1e-4)
+    # vmap compiles the lanes as [8, 8], not [64]: float32 rounding differs, and after the fixed LM iterations the
+    # solutions differ by up to ~1.2e-4 rad on some CPUs: 5e-4 is still 40x inside the round trip's 0.02 rad.
+    np.testing.assert_allclose(q_v.reshape(N, 6), q2, atol=5e-4)
     one = np.asarray(R.mano_to_inspire(pose[5]))
-    np.testing.assert_allclose(one, q2[5], atol=1e-4)
+    np.testing.assert_allclose(one, q2[5], atol=5e-4)
     with pytest.raises(ValueError, match="48"):
         R.mano_to_inspire(np.zeros((2, 45)))
 
