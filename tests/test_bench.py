@@ -75,3 +75,34 @@ def test_serve_bench_runs_and_writes_json(tmp_path):
         assert row["replies_per_s"] > 0 and 0 < row["rtt_p50_ms"] <= row["rtt_p90_ms"]
         assert 1 <= row["mean_batch"] <= row["max_batch"]
     assert "replies/s" in r.stdout
+
+
+def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
+    """bench/suite.py at a tiny config: the attention stage's fastest matching tiles go to the Pallas step; a
+    stage without its inputs is skipped, not failed."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    try:
+        import suite
+    finally:
+        sys.path.pop(0)
+    rows = [{"impl": "einsum logits float32", "ms": 1.0, "max_rel_err": 1e-3},
+            {"impl": "pallas 64,64,32,32,4,2", "ms": 3.0, "max_rel_err": 1e-3},
+            {"impl": "pallas 32,32,32,32,4,2", "ms": 2.0, "max_rel_err": 0.5},   # fast but wrong
+            {"impl": "pallas 128,64,64,32,8,2", "error": "shared memory"}]
+    assert suite.pick_tiles(rows, 3e-2) == "64,64,32,32,4,2"
+    assert suite.pick_tiles(rows[:1], 3e-2) is None
+    out = tmp_path / "suite.json"
+    r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--batch", "2",
+                        "--stages", "attention,train_pallas,peer_step", "--tiles", "16,16,16,16,4,2",
+                        "--attention-args", "--batch 2 --seq 40 --heads 4 --kv-heads 2 --head-dim 32 --iters 2",
+                        "--train-args", "--steps 1 --warmup 1", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    st = json.loads(out.read_text())["stages"]
+    assert list(st) == ["attention", "train_pallas", "peer_step"]
+    assert st["attention"]["picked_tiles"] == "16,16,16,16,4,2"
+    row = st["train_pallas"]["row"]
+    assert st["train_pallas"]["tiles"] == "16,16,16,16,4,2" and row["attn"] == "pallas" and row["samples_per_s"] > 0
+    assert row["remat"] == "dots_with_no_batch_dims_and_flash" and row["softcap_applied"]
+    assert st["peer_step"] == {"skipped": "no --peer-dir"}
+    assert "train_pallas  | ok" in r.stdout

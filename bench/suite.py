@@ -1,0 +1,224 @@
+"""The accelerator measurements of the step-time and inference goals, in one run under one time budget.
+
+    python bench/suite.py --peer-dir PEER_DIR --json-out suite.json                 # one H100 / H200, ~9 minutes
+    python bench/suite.py --config tiny --batch 2 --stages attention,train_pallas,train_einsum \
+        --attention-args "--batch 2 --seq 40 --heads 4 --kv-heads 2 --head-dim 32 --iters 2" \
+        --train-args "--steps 1 --warmup 1"                                          # CPU smoke test
+
+Stages, in this order (each a child process: one that fails or overruns ends only itself):
+  attention     bench/attention.py over --tiles; picks the fastest Pallas tiles whose gradients match the float32
+                einsum path (max rel err < --max-rel-err)
+  train_pallas  bench/train_step.py: attn pallas, remat dots_with_no_batch_dims_and_flash, those tiles
+  train_einsum  bench/train_step.py: the fastest configuration measured before the kernels (einsum, bf16 attention
+                logits saved through remat, weights cast once): the baseline of the same run
+  peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
+  infer         bench/infer.py at batch 1, XLA's defaults and command buffers, PEER_DIR/peer_torch_infer.py first
+A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
+limit. The JSON is rewritten after each stage (a temp file, then a rename): a run stopped from outside keeps the
+stages it finished. Prints one table: each stage's status, its figure, and ours / peer where both ran.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer")
+# Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
+# when this much is left.
+USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 330}
+TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2")
+COMMAND_BUFFERS = ("xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
+                   "xla_gpu_graph_min_graph_size=1")
+
+
+def pick_tiles(rows: list[dict], max_rel_err: float) -> str | None:
+    """The fastest Pallas row of bench/attention.py whose gradients match -> its tiles "q,k,q_bwd,k_bwd,warps,stages"."""
+    ok = [r for r in rows if r.get("impl", "").startswith("pallas ") and "ms" in r
+          and r.get("max_rel_err", float("inf")) < max_rel_err]
+    return min(ok, key=lambda r: r["ms"])["impl"].split()[1] if ok else None
+
+
+def _find(d, key):
+    """The first value of `key` in a nested dict / list (the peer's JSON nests its result one level or two)."""
+    if isinstance(d, dict):
+        if key in d:
+            return d[key]
+        d = list(d.values())
+    if isinstance(d, list):
+        for x in d:
+            v = _find(x, key)
+            if v is not None:
+                return v
+    return None
+
+
+def _run(cmd: list[str], limit: float, cwd: Path | None = None) -> dict:
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(limit, 1.0), cwd=cwd)
+        res = {"rc": p.returncode, "stdout_tail": p.stdout[-3000:], "stderr_tail": p.stderr[-3000:]}
+    except subprocess.TimeoutExpired:
+        res = {"rc": None, "error": f"stopped at its limit of {limit:.0f} s"}
+    res.update(command=shlex.join(cmd), wall_s=time.perf_counter() - t0)
+    return res
+
+
+def _failed(r: dict, what: str) -> str:
+    """A stage's error: its last line of stderr, else the exit status."""
+    last = [l for l in r.get("stderr_tail", "").splitlines() if l.strip()]
+    return f"exit {r['rc']}, no {what}" + (f": {last[-1][:200]}" if last else "")
+
+
+def _train(a, tmp: str, name: str, args: list[str], limit: float) -> dict:
+    out = os.path.join(tmp, name + ".json")
+    cmd = [sys.executable, str(HERE / "train_step.py"), "--config", a.config, "--batch", str(a.batch), "--no-matmul",
+           "--timeout", str(int(max(limit - 15, 10))), *args, *shlex.split(a.train_args), "--json-out", out]
+    res = _run(cmd, limit)
+    if os.path.exists(out):
+        rows = json.loads(Path(out).read_text())["rows"]
+        res["row"] = {k: v for k, v in rows[0].items() if k not in ("flop_terms", "stderr_tail")}
+        if "error" in rows[0]:
+            res["error"] = rows[0]["error"]
+    elif "error" not in res:
+        res["error"] = _failed(res, "JSON")
+    return res
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paligemma2_3b_224")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--stages", default=",".join(STAGES), help="comma list, run in the order above")
+    p.add_argument("--tiles", action="append", default=None, help="Pallas tiles to try (repeat); default: " +
+                   " ".join(TILES))
+    p.add_argument("--max-rel-err", type=float, default=3e-2)
+    p.add_argument("--peer-dir", help="folder of peer_torch_step.py and peer_torch_infer.py (peer stages skipped "
+                   "without it)")
+    p.add_argument("--attention-args", default="--iters 10", help="extra bench/attention.py arguments")
+    p.add_argument("--train-args", default="--warmup 1 --steps 6", help="extra bench/train_step.py arguments")
+    p.add_argument("--budget-s", type=float, default=560.0, help="the whole run's seconds")
+    p.add_argument("--json-out")
+    a = p.parse_args(argv)
+    stages = [s for s in a.stages.split(",") if s]
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        p.error(f"--stages: unknown {bad}; choose from {','.join(STAGES)}")
+    stages = [s for s in STAGES if s in stages]
+    t_start = time.perf_counter()
+    left = lambda: a.budget_s - (time.perf_counter() - t_start)
+    res = {"bench": "suite", "date": datetime.date.today().isoformat(), "config": a.config, "batch": a.batch,
+           "command": "python bench/suite.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
+           "stages": {}}
+    tiles = None
+    peer = Path(a.peer_dir).resolve() if a.peer_dir else None
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in stages:
+            if name == "peer_step" and peer is None:
+                res["stages"][name] = {"skipped": "no --peer-dir"}
+                continue
+            if name == "train_pallas" and tiles is None and "attention" in stages:
+                res["stages"][name] = {"skipped": "no Pallas tiles passed the attention stage"}
+                continue
+            if left() < USUAL_S[name]:
+                res["stages"][name] = {"skipped": f"{left():.0f} s left of the budget, {USUAL_S[name]} s usual"}
+                continue
+            print(f"[suite] {name} ({left():.0f} s left)", file=sys.stderr, flush=True)
+            if name == "attention":
+                out = os.path.join(tmp, "attention.json")
+                blocks = [x for t in (a.tiles or TILES) for x in ("--blocks", t)]
+                r = _run([sys.executable, str(HERE / "attention.py"), *blocks, *shlex.split(a.attention_args),
+                          "--json-out", out], left())
+                if os.path.exists(out):
+                    att = json.loads(Path(out).read_text())
+                    r.update(rows=att["rows"], shape=att["shape"], device=att["device"], commit=att["commit"])
+                    tiles = pick_tiles(att["rows"], a.max_rel_err)
+                    r["picked_tiles"] = tiles
+                elif "error" not in r:
+                    r["error"] = _failed(r, "JSON")
+            elif name == "train_pallas":
+                t = tiles or (a.tiles or TILES)[0]
+                r = _train(a, tmp, name, ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
+                                          "--set", f"policy.backbone.attn_blocks=({t})"], left())
+                r["tiles"] = t
+            elif name == "train_einsum":
+                r = _train(a, tmp, name, ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
+                                          "--set", "policy.backbone.attn_logits_dtype=bfloat16",
+                                          "--set", "optim.cast_weights_once=true"], left())
+            elif name == "peer_step":
+                out = os.path.join(tmp, "peer.json")
+                r = _run([sys.executable, str(peer / "peer_torch_step.py"), "--batch", str(a.batch), "--compile",
+                          "--optim-impl", "fused", "--grad-ckpt", "--json-out", out], left(), cwd=peer)
+                if os.path.exists(out):
+                    rec = json.loads(Path(out).read_text())
+                    r.update(samples_per_s=_find(rec, "samples_per_s"), median_step_s=_find(rec, "median_step_s"),
+                             peak_mem_gib=_find(rec, "peak_mem_gib"))
+                if not r.get("samples_per_s"):
+                    r.setdefault("error", _failed(r, "samples/s"))
+            else:  # infer
+                out = os.path.join(tmp, "infer.json")
+                cmd = [sys.executable, str(HERE / "infer.py"), "--config", a.config, "--batch", "1", "--iters", "30",
+                       "--xla-opts", "", "--xla-opts", COMMAND_BUFFERS, "--json-out", out]
+                if peer is not None:
+                    cmd += ["--peer", str(peer / "peer_torch_infer.py")]
+                r = _run(cmd, left())
+                if os.path.exists(out):
+                    inf = json.loads(Path(out).read_text())
+                    r.update(results=inf["results"], peer=inf["peer"], export_s=inf["export_s"], load_s=inf["load_s"])
+                elif "error" not in r:
+                    r["error"] = _failed(r, "JSON")
+            res["stages"][name] = r
+            res["total_s"] = time.perf_counter() - t_start
+            if a.json_out:
+                _write(a.json_out, res)
+    res["total_s"] = time.perf_counter() - t_start
+    print_table(res)
+    if a.json_out:
+        _write(a.json_out, res)
+    return 0 if all("error" not in r for r in res["stages"].values()) else 1
+
+
+def _write(path: str, res: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(res, f, indent=1)
+    os.replace(tmp, path)
+
+
+def print_table(res: dict) -> None:
+    st = res["stages"]
+    peer_sps = (st.get("peer_step") or {}).get("samples_per_s")
+    print(f"\nsuite: {res['config']} batch {res['batch']}, {res['total_s']:.0f} s")
+    print(f"{'stage':<13} | {'status':<8} | figure")
+    for name, r in st.items():
+        status = "skipped" if "skipped" in r else ("error" if "error" in r else "ok")
+        fig = r.get("skipped") or r.get("error", "")
+        if status == "ok" and name == "attention":
+            ms = {row["impl"]: row.get("ms") for row in r["rows"]}
+            fig = "; ".join(f"{k} {v:.2f} ms" for k, v in ms.items() if v is not None)
+            fig += f"; picked {r['picked_tiles']}"
+        elif status == "ok" and name.startswith("train"):
+            row = r["row"]
+            fig = (f"{row['samples_per_s']:.1f} samples/s, step {row['step_s_median']:.4f} s, "
+                   f"mem {row['peak_mem_gib'] if row['peak_mem_gib'] is None else round(row['peak_mem_gib'], 1)} GiB, "
+                   f"compile {row['compile_s']:.0f} s")
+            if peer_sps:
+                fig += f", {row['samples_per_s'] / peer_sps:.2f}x the peer"
+        elif status == "ok" and name == "peer_step":
+            fig = f"{r['samples_per_s']:.1f} samples/s, step {r['median_step_s']:.4f} s"
+        elif status == "ok" and name == "infer":
+            fig = "; ".join(f"{x['xla_opts'][:20] or 'default'} b{x['batch']}: call p50 {x['p50_ms']:.2f} ms, "
+                            f"fn {x['fn_p50_ms']:.2f}" for x in r["results"])
+        print(f"{name:<13} | {status:<8} | {str(fig)[:300]}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
