@@ -1,11 +1,12 @@
-"""`wh0 bench {train,loader,infer,retarget} [ARGS...]`: runs the benchmark scripts of a source checkout's bench/."""
+"""`wh0 bench {train,loader,infer,retarget,attention,serve,scaling,suite} [ARGS...]`: runs the benchmark scripts of a source checkout's bench/."""
 from __future__ import annotations
 
 import os
 import runpy
 import sys
 
-SCRIPTS = {"train": "train_step.py", "loader": "loader.py", "infer": "infer.py", "retarget": "retarget.py"}
+SCRIPTS = {"train": "train_step.py", "loader": "loader.py", "infer": "infer.py", "retarget": "retarget.py",
+           "attention": "attention.py", "serve": "serve.py", "scaling": "scaling.py", "suite": "suite.py"}
 
 
 def bench_dir() -> str:
