@@ -1,4 +1,7 @@
-"""`wh0 bench {train,loader,infer,retarget,attention,serve,scaling,suite} [ARGS...]`: runs the benchmark scripts of a source checkout's bench/."""
+"""`wh0 bench {train,loader,infer,retarget,attention,serve,scaling,suite} [ARGS...]`: the benchmark scripts.
+
+They run from a source checkout's bench/ (an editable install).
+"""
 from __future__ import annotations
 
 import os
