@@ -41,7 +41,7 @@ COMMAND_BUFFERS = ("xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_
 
 
 def pick_tiles(rows: list[dict], max_rel_err: float) -> str | None:
-    """The fastest Pallas row of bench/attention.py whose gradients match -> its tiles "q,k,q_bwd,k_bwd,warps,stages"."""
+    """Fastest matching Pallas row of bench/attention.py -> "q,k,q_bwd,k_bwd,warps,stages"."""
     ok = [r for r in rows if r.get("impl", "").startswith("pallas ") and "ms" in r
           and r.get("max_rel_err", float("inf")) < max_rel_err]
     return min(ok, key=lambda r: r["ms"])["impl"].split()[1] if ok else None
