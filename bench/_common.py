@@ -1,6 +1,7 @@
 """What every benchmark records beside its figures: the commit and the device."""
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
@@ -14,6 +15,14 @@ def commit() -> str:
                               cwd=Path(__file__).parent, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def write_json(path, obj, indent: int = 1) -> None:
+    """obj as JSON at path, written to a temp file and renamed: a reader never sees half a result."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=indent)
+    os.replace(tmp, path)
 
 
 def percentile(xs, q: float) -> float:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import sys
 import time
@@ -120,9 +119,8 @@ def main(argv=None) -> int:
             print(f"{r['impl']:<48} {r['ms']:>9.3f} {r['tflops']:>9.1f} {r['compile_s']:>10.1f} "
                   f"{r['max_rel_err']:>12.2e}")
     if a.json_out:
-        with open(a.json_out, "w") as fh:
-            json.dump(dict(shape=dict(b=b, t=t, heads=n, kv_heads=kv, head_dim=h, dtype=a.dtype), flops=flops,
-                           device=_common.device(), commit=_common.commit(), rows=rows), fh, indent=1)
+        _common.write_json(a.json_out, dict(shape=dict(b=b, t=t, heads=n, kv_heads=kv, head_dim=h, dtype=a.dtype),
+                                            flops=flops, device=_common.device(), commit=_common.commit(), rows=rows))
     return 0
 
 

@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile  # noqa: E402
+from _common import commit, device, percentile, write_json  # noqa: E402
 
 
 def _pct(ts, q) -> float:
@@ -199,10 +199,7 @@ def main(argv=None) -> int:
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
     if a.json_out:
-        tmp_json = a.json_out + ".tmp"
-        with open(tmp_json, "w") as f:
-            json.dump(res, f, indent=1)
-        os.replace(tmp_json, a.json_out)
+        write_json(a.json_out, res)
     os.remove(path)
     os.rmdir(tmp)
     return 0

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import subprocess
@@ -75,8 +74,9 @@ def main(argv=None) -> int:
            "command": "python bench/loader.py " + " ".join(argv if argv is not None else os.sys.argv[1:]),
            "rows": rows}
     os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
-    with open(a.json, "w") as f:
-        json.dump(out, f, indent=1)
+    from _common import write_json
+
+    write_json(a.json, out)
     print(f"wrote {a.json}")
     return 0
 

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device  # noqa: E402
+from _common import commit, device, write_json  # noqa: E402
 
 from wh0_jax import retarget as R
 from wh0_jax.retarget import inspire as ins
@@ -290,7 +290,7 @@ def main(argv=None) -> int:
               "config": dataclasses.asdict(R.load_config().retarget), "rows": rows, "accuracy": acc, "dex": dex,
               "wall_s": time.perf_counter() - t0}
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(result, indent=1))
+        write_json(args.json_out, result)
         print(f"\nwrote {args.json_out}")
     print(f"total {result['wall_s']:.0f} s")
     return 0

@@ -120,9 +120,9 @@ def main(argv=None):
                 eff, f"{r['loader_wait_share']:.1%}", mem]
         print(" | ".join(f"{str(v):>11}" for v in vals))
     if a.json_out:
-        with open(a.json_out + ".tmp", "w") as fh:
-            json.dump({"config": a.config, "device": devices[0].device_kind, "rows": rows}, fh, indent=2)
-        os.replace(a.json_out + ".tmp", a.json_out)
+        from _common import write_json
+
+        write_json(a.json_out, {"config": a.config, "device": devices[0].device_kind, "rows": rows}, indent=2)
     return 0 if all("error" not in r for r in rows) else 1
 
 

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile  # noqa: E402
+from _common import commit, device, percentile, write_json  # noqa: E402
 
 
 def _robot(url: str, i: int, n: int, warm: int, h: int, w: int, out: list, start: threading.Barrier) -> None:
@@ -134,9 +134,7 @@ def main(argv=None) -> int:
            "requests": a.requests, "window_ms": a.window_ms, "rows": rows,
            "command": "python bench/serve.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     if a.json_out:
-        with open(a.json_out + ".tmp", "w") as f:
-            json.dump(res, f, indent=1)
-        os.replace(a.json_out + ".tmp", a.json_out)
+        write_json(a.json_out, res)
     os.remove(path)
     os.rmdir(tmp)
     return 0

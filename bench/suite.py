@@ -30,6 +30,10 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import write_json  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer")
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
@@ -178,19 +182,12 @@ def main(argv=None) -> int:
             res["stages"][name] = r
             res["total_s"] = time.perf_counter() - t_start
             if a.json_out:
-                _write(a.json_out, res)
+                write_json(a.json_out, res)
     res["total_s"] = time.perf_counter() - t_start
     print_table(res)
     if a.json_out:
-        _write(a.json_out, res)
+        write_json(a.json_out, res)
     return 0 if all("error" not in r for r in res["stages"].values()) else 1
-
-
-def _write(path: str, res: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=1)
-    os.replace(tmp, path)
 
 
 def print_table(res: dict) -> None:

@@ -265,10 +265,9 @@ def main(argv=None):
 
             print_profile(r["profile"], f"kernel time per step, batch {r['batch']} {r['remat']} {r['attn']}")
     if a.json_out:
-        tmp = a.json_out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"peak_tflops_measured": peak, "rows": rows}, f, indent=2)
-        os.replace(tmp, a.json_out)
+        from _common import write_json
+
+        write_json(a.json_out, {"peak_tflops_measured": peak, "rows": rows}, indent=2)
     return 0 if all("error" not in r for r in rows) else 1
 
 

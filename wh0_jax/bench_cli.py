@@ -26,12 +26,13 @@ def main(argv):
         print(f"wh0 bench {argv[0]}: {path} not found; benchmarks run from a source checkout "
               "(pip install -e .)", file=sys.stderr)
         return 2
-    old = sys.argv
-    sys.argv = [path] + list(argv[1:])
+    old = sys.argv, list(sys.path)
+    # As `python bench/NAME.py` runs it: its own folder first on the path (the scripts share bench/_common.py).
+    sys.argv, sys.path[:0] = [path] + list(argv[1:]), [os.path.dirname(path)]
     try:
         runpy.run_path(path, run_name="__main__")
     except SystemExit as e:
         return int(e.code or 0)
     finally:
-        sys.argv = old
+        sys.argv, sys.path[:] = old
     return 0
