@@ -204,8 +204,8 @@ def print_table(res: dict) -> None:
             fig += f"; picked {r['picked_tiles']}"
         elif status == "ok" and name.startswith("train"):
             row = r["row"]
-            fig = (f"{row['samples_per_s']:.1f} samples/s, step {row['step_s_median']:.4f} s, "
-                   f"mem {row['peak_mem_gib'] if row['peak_mem_gib'] is None else round(row['peak_mem_gib'], 1)} GiB, "
+            mem = "-" if row["peak_mem_gib"] is None else f"{row['peak_mem_gib']:.1f}"
+            fig = (f"{row['samples_per_s']:.1f} samples/s, step {row['step_s_median']:.4f} s, mem {mem} GiB, "
                    f"compile {row['compile_s']:.0f} s")
             if peer_sps:
                 fig += f", {row['samples_per_s'] / peer_sps:.2f}x the peer"
