@@ -12,17 +12,10 @@ import argparse
 import dataclasses
 import os
 import platform
-import subprocess
 import tempfile
 import time
 
-
-def _commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
-                                       stderr=subprocess.DEVNULL).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+from _common import commit, write_json
 
 
 def run(image_sizes, workers, batches: int, batch_size: int, data_root: str | None) -> list[dict]:
@@ -69,13 +62,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     print(f"{'size':>5} {'workers':>7} {'samples/s':>12} {'per core':>14}")
     rows = run(a.image_size, a.workers, a.batches, a.batch_size, a.data_root)
-    out = {"benchmark": "loader", "date": time.strftime("%Y-%m-%d"), "commit": _commit(),
+    out = {"benchmark": "loader", "date": time.strftime("%Y-%m-%d"), "commit": commit(),
            "machine": f"CPU, {os.cpu_count()} cores", "cpu": platform.processor() or platform.machine(),
            "command": "python bench/loader.py " + " ".join(argv if argv is not None else os.sys.argv[1:]),
            "rows": rows}
     os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
-    from _common import write_json
-
     write_json(a.json, out)
     print(f"wrote {a.json}")
     return 0

@@ -20,6 +20,8 @@ import sys
 import tempfile
 import time
 
+from _common import write_json
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -120,8 +122,6 @@ def main(argv=None):
                 eff, f"{r['loader_wait_share']:.1%}", mem]
         print(" | ".join(f"{str(v):>11}" for v in vals))
     if a.json_out:
-        from _common import write_json
-
         write_json(a.json_out, {"config": a.config, "device": devices[0].device_kind, "rows": rows}, indent=2)
     return 0 if all("error" not in r for r in rows) else 1
 

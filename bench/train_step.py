@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+from _common import print_profile, profile_kernels, write_json
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -176,8 +178,6 @@ def profile_breakdown(compiled, state, batch, steps: int = 3, top: int = 30) -> 
     """Device time per kernel over `steps` traced steps, grouped by kind and by model scope (bench/_common.py)."""
     import jax
 
-    from _common import profile_kernels
-
     box = {"state": state}
 
     def one():
@@ -261,12 +261,8 @@ def main(argv=None):
     print_table(rows, peak)
     for r in rows:
         if isinstance(r.get("profile"), dict):
-            from _common import print_profile
-
             print_profile(r["profile"], f"kernel time per step, batch {r['batch']} {r['remat']} {r['attn']}")
     if a.json_out:
-        from _common import write_json
-
         write_json(a.json_out, {"peak_tflops_measured": peak, "rows": rows}, indent=2)
     return 0 if all("error" not in r for r in rows) else 1
 
