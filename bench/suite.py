@@ -13,6 +13,8 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
                 logits saved through remat, weights cast once): the baseline of the same run
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
   infer         bench/infer.py at batch 1, XLA's defaults and command buffers, PEER_DIR/peer_torch_infer.py first
+  variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
+                per --variant: one option on top of it each (default: every entry of VARIANTS, in order)
 A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
 limit. The JSON is rewritten after each stage (a temp file, then a rename): a run stopped from outside keeps the
 stages it finished. Prints one table: each stage's status, its figure, and ours / peer where both ran.
@@ -35,13 +37,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer")
+STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "variants")
+DEFAULT_STAGES = STAGES[:5]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
-USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 330}
+USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 330, "variants": 100}
 TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2")
 COMMAND_BUFFERS = ("xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
                    "xla_gpu_graph_min_graph_size=1")
+
+
+# The step options not yet timed on a GPU, each tried alone on top of the base configuration by the variants stage:
+# name -> (train_step.py arguments, extra XLA_FLAGS).
+VARIANTS = {
+    "fused_update": (["--set", "optim.fused_update=true"], ""),
+    "fuse_projections": (["--set", "policy.backbone.fuse_projections=true"], ""),
+    "vision_cudnn": (["--set", "policy.backbone.vision_attn_impl=cudnn"], ""),
+    "dynamic_slice_fusion": ([], "--xla_gpu_enable_dynamic_slice_fusion=true"),
+    "scan_unroll_2": (["--set", "policy.backbone.scan_unroll=2"], ""),
+}
+
+
+def base_args(impl: str, tiles: str | None) -> list[str]:
+    """train_step.py arguments of the two measured bases: "pallas" (with tiles) or "einsum"."""
+    if impl == "pallas":
+        return ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
+                "--set", f"policy.backbone.attn_blocks=({tiles or TILES[0]})"]
+    if impl == "einsum":
+        return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
+                "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true"]
+    raise ValueError(f"base {impl!r}: expected 'pallas' or 'einsum'")
 
 
 def pick_tiles(rows: list[dict], max_rel_err: float) -> str | None:
@@ -65,10 +90,13 @@ def _find(d, key):
     return None
 
 
-def _run(cmd: list[str], limit: float, cwd: Path | None = None) -> dict:
+def _run(cmd: list[str], limit: float, cwd: Path | None = None, xla_flags: str = "") -> dict:
     t0 = time.perf_counter()
+    env = None
+    if xla_flags:
+        env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + xla_flags).strip()}
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(limit, 1.0), cwd=cwd)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(limit, 1.0), cwd=cwd, env=env)
         res = {"rc": p.returncode, "stdout_tail": p.stdout[-3000:], "stderr_tail": p.stderr[-3000:]}
     except subprocess.TimeoutExpired:
         res = {"rc": None, "error": f"stopped at its limit of {limit:.0f} s"}
@@ -82,11 +110,13 @@ def _failed(r: dict, what: str) -> str:
     return f"exit {r['rc']}, no {what}" + (f": {last[-1][:200]}" if last else "")
 
 
-def _train(a, tmp: str, name: str, args: list[str], limit: float) -> dict:
+def _train(a, tmp: str, name: str, args: list[str], limit: float, xla_flags: str = "") -> dict:
     out = os.path.join(tmp, name + ".json")
     cmd = [sys.executable, str(HERE / "train_step.py"), "--config", a.config, "--batch", str(a.batch), "--no-matmul",
            "--timeout", str(int(max(limit - 15, 10))), *args, *shlex.split(a.train_args), "--json-out", out]
-    res = _run(cmd, limit)
+    res = _run(cmd, limit, xla_flags=xla_flags)
+    if xla_flags:
+        res["xla_flags"] = xla_flags
     if os.path.exists(out):
         rows = json.loads(Path(out).read_text())["rows"]
         res["row"] = {k: v for k, v in rows[0].items() if k not in ("flop_terms", "stderr_tail")}
@@ -97,11 +127,32 @@ def _train(a, tmp: str, name: str, args: list[str], limit: float) -> dict:
     return res
 
 
+def _variants(a, tmp: str, done: dict, tiles: str | None, left) -> dict:
+    """Each variant's step on the faster base of this run's train stages (else --variant-base)."""
+    ran = {impl: done[f"train_{impl}"]["row"]["samples_per_s"] for impl in ("pallas", "einsum")
+           if (done.get(f"train_{impl}") or {}).get("row", {}).get("samples_per_s")}
+    base = max(ran, key=ran.get) if ran else a.variant_base
+    t = done.get("train_pallas", {}).get("tiles") or tiles or (a.tiles or TILES)[0]
+    r = {"base": base, "base_samples_per_s": ran.get(base), "runs": {}}
+    for v in a.variant or list(VARIANTS):
+        if left() < USUAL_S["variants"]:
+            r["runs"][v] = {"skipped": f"{left():.0f} s left of the budget, {USUAL_S['variants']} s usual"}
+            continue
+        print(f"[suite] variant {v} on {base} ({left():.0f} s left)", file=sys.stderr, flush=True)
+        args, flags = VARIANTS[v]
+        r["runs"][v] = _train(a, tmp, f"variant_{v}", base_args(base, t) + args, left(), flags)
+    return r
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--stages", default=",".join(STAGES), help="comma list, run in the order above")
+    p.add_argument("--stages", default=",".join(DEFAULT_STAGES), help="comma list, run in the order above")
+    p.add_argument("--variant", action="append", default=None, choices=sorted(VARIANTS),
+                   help="variants stage: the options to try (repeat); default: all, in the order of VARIANTS")
+    p.add_argument("--variant-base", default="pallas", choices=("pallas", "einsum"),
+                   help="variants stage: the base when neither train stage ran in this run")
     p.add_argument("--tiles", action="append", default=None, help="Pallas tiles to try (repeat); default: " +
                    " ".join(TILES))
     p.add_argument("--max-rel-err", type=float, default=3e-2)
@@ -150,13 +201,12 @@ def main(argv=None) -> int:
                     r["error"] = _failed(r, "JSON")
             elif name == "train_pallas":
                 t = tiles or (a.tiles or TILES)[0]
-                r = _train(a, tmp, name, ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
-                                          "--set", f"policy.backbone.attn_blocks=({t})"], left())
+                r = _train(a, tmp, name, base_args("pallas", t), left())
                 r["tiles"] = t
             elif name == "train_einsum":
-                r = _train(a, tmp, name, ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
-                                          "--set", "policy.backbone.attn_logits_dtype=bfloat16",
-                                          "--set", "optim.cast_weights_once=true"], left())
+                r = _train(a, tmp, name, base_args("einsum", None), left())
+            elif name == "variants":
+                r = _variants(a, tmp, res["stages"], tiles, left)
             elif name == "peer_step":
                 out = os.path.join(tmp, "peer.json")
                 r = _run([sys.executable, str(peer / "peer_torch_step.py"), "--batch", str(a.batch), "--compile",
@@ -190,6 +240,15 @@ def main(argv=None) -> int:
     return 0 if all("error" not in r for r in res["stages"].values()) else 1
 
 
+def _train_figure(row: dict, peer_sps: float | None) -> str:
+    mem = "-" if row["peak_mem_gib"] is None else f"{row['peak_mem_gib']:.1f}"
+    fig = (f"{row['samples_per_s']:.1f} samples/s, step {row['step_s_median']:.4f} s, mem {mem} GiB, "
+           f"compile {row['compile_s']:.0f} s")
+    if peer_sps:
+        fig += f", {row['samples_per_s'] / peer_sps:.2f}x the peer"
+    return fig
+
+
 def print_table(res: dict) -> None:
     st = res["stages"]
     peer_sps = (st.get("peer_step") or {}).get("samples_per_s")
@@ -203,18 +262,25 @@ def print_table(res: dict) -> None:
             fig = "; ".join(f"{k} {v:.2f} ms" for k, v in ms.items() if v is not None)
             fig += f"; picked {r['picked_tiles']}"
         elif status == "ok" and name.startswith("train"):
-            row = r["row"]
-            mem = "-" if row["peak_mem_gib"] is None else f"{row['peak_mem_gib']:.1f}"
-            fig = (f"{row['samples_per_s']:.1f} samples/s, step {row['step_s_median']:.4f} s, mem {mem} GiB, "
-                   f"compile {row['compile_s']:.0f} s")
-            if peer_sps:
-                fig += f", {row['samples_per_s'] / peer_sps:.2f}x the peer"
+            fig = _train_figure(r["row"], peer_sps)
         elif status == "ok" and name == "peer_step":
             fig = f"{r['samples_per_s']:.1f} samples/s, step {r['median_step_s']:.4f} s"
         elif status == "ok" and name == "infer":
             fig = "; ".join(f"{x['xla_opts'][:20] or 'default'} b{x['batch']}: call p50 {x['p50_ms']:.2f} ms, "
                             f"fn {x['fn_p50_ms']:.2f}" for x in r["results"])
+        elif status == "ok" and name == "variants":
+            base = r["base_samples_per_s"]
+            fig = f"base {r['base']}" + (f" ({base:.1f} samples/s in this run)" if base else "")
         print(f"{name:<13} | {status:<8} | {str(fig)[:300]}")
+        if status == "ok" and name == "variants":
+            for v, vr in r["runs"].items():
+                vs = "skipped" if "skipped" in vr else ("error" if "error" in vr else "ok")
+                vf = vr.get("skipped") or vr.get("error", "")
+                if vs == "ok":
+                    vf = _train_figure(vr["row"], peer_sps)
+                    if base:
+                        vf += f", {vr['row']['samples_per_s'] / base:.3f}x the base"
+                print(f"  {v:<11} | {vs:<8} | {str(vf)[:300]}")
 
 
 if __name__ == "__main__":

@@ -165,6 +165,7 @@ def run_one(spec: dict) -> dict:
         **{k: spec[k] for k in ("config", "batch", "devices")},
         "remat": cfg.policy.backbone.remat_policy, "attn": cfg.policy.backbone.attn_impl,
         "softcap_applied": cfg.policy.backbone.attn_softcap is not None,
+        "set": spec["set"], "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "step_s_median": med, "step_s_p10": float(q[0]), "step_s_p90": float(q[1]),
         "samples_per_s": spec["batch"] / med, "samples_per_s_per_device": spec["batch"] / med / spec["devices"],
         "peak_mem_gib": None if peak is None else peak / 2 ** 30, "compile_s": compile_s, "loss": loss,

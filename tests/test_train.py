@@ -182,3 +182,50 @@ def test_casting_weights_once_gives_the_per_layer_cast_step():
     for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p0)):
         assert a.dtype == b.dtype == np.float32
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+
+
+def test_fused_adamw_is_the_optax_chain():
+    """optim.fused_update (one pass per leaf) gives optax's clip + AdamW + schedule: params, moments and counts,
+    clipped and unclipped steps, masked weight decay, and the backbone held during llm_freeze_steps."""
+    from wh0_jax.train import step as st
+
+    cfg = configs.override(CFG, {"optim.warmup_steps": 2, "optim.llm_freeze_steps": 2, "optim.lr": 1e-2})
+    state = st.init_state(cfg, jax.random.PRNGKey(0))
+    batch = policy.example_batch(cfg.policy, 4, jax.random.PRNGKey(1), prompt_len=cfg.data.prompt_len)
+    runs = {}
+    for fused in (False, True):
+        s = jax.tree.map(lambda x: x, state)
+        hist = []
+        steps = {clip: jax.jit(st.make_train_step(
+            configs.override(cfg, {"optim.fused_update": fused, "optim.grad_clip": clip}))) for clip in (1e-3, 1e3)}
+        for clip in (1e-3, 1e3, 1e3, 1e-3):  # clipped, unclipped (held, then free), clipped
+            s, m = steps[clip](s, batch)
+            hist.append(float(m["grad_norm"]))
+        runs[fused] = (s, hist)
+    (s0, h0), (s1, h1) = runs[False], runs[True]
+    np.testing.assert_allclose(h1, h0, rtol=1e-6)
+    assert jax.tree.structure(s1["opt_state"]) == jax.tree.structure(s0["opt_state"])
+    for a, b in zip(jax.tree.leaves(s1["opt_state"]), jax.tree.leaves(s0["opt_state"])):
+        assert a.dtype == b.dtype
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-12)
+    moved = 0
+    for a, b, p in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s0["params"]),
+                       jax.tree.leaves(state["params"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+        moved += int(not np.array_equal(np.asarray(a), np.asarray(p)))
+    assert moved > 0.9 * len(jax.tree.leaves(state["params"]))
+
+
+def test_fused_adamw_holds_the_backbone_while_frozen():
+    """During llm_freeze_steps the fused update leaves every backbone param untouched and moves the head."""
+    from wh0_jax.train import step as st
+
+    cfg = configs.override(CFG, {"optim.llm_freeze_steps": 5, "optim.fused_update": True, "optim.lr": 1e-2})
+    state = st.init_state(cfg, jax.random.PRNGKey(0))
+    batch = policy.example_batch(cfg.policy, 4, jax.random.PRNGKey(1), prompt_len=cfg.data.prompt_len)
+    new, _ = jax.jit(st.make_train_step(cfg))(jax.tree.map(lambda x: x, state), batch)
+    same = lambda k: all(np.array_equal(np.asarray(a), np.asarray(b))
+                         for a, b in zip(jax.tree.leaves(new["params"][k]), jax.tree.leaves(state["params"][k])))
+    assert same("backbone")
+    assert not same("head")  # adaLN-Zero: at step 1 only the head's last layers have gradients; they move
+    assert all(int(c) == 1 for c in jax.tree.leaves(new["opt_state"]) if np.ndim(c) == 0)  # counts advanced
