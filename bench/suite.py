@@ -160,6 +160,8 @@ def main(argv=None) -> int:
                    "without it)")
     p.add_argument("--attention-args", default="--iters 10", help="extra bench/attention.py arguments")
     p.add_argument("--train-args", default="--warmup 1 --steps 6", help="extra bench/train_step.py arguments")
+    p.add_argument("--profile", action="store_true", help="train_pallas also traces 3 steps and keeps the kernel "
+                   "breakdown (bench/train_step.py --profile; about 30 s more)")
     p.add_argument("--budget-s", type=float, default=560.0, help="the whole run's seconds")
     p.add_argument("--json-out")
     a = p.parse_args(argv)
@@ -201,7 +203,7 @@ def main(argv=None) -> int:
                     r["error"] = _failed(r, "JSON")
             elif name == "train_pallas":
                 t = tiles or (a.tiles or TILES)[0]
-                r = _train(a, tmp, name, base_args("pallas", t), left())
+                r = _train(a, tmp, name, base_args("pallas", t) + (["--profile"] if a.profile else []), left())
                 r["tiles"] = t
             elif name == "train_einsum":
                 r = _train(a, tmp, name, base_args("einsum", None), left())
