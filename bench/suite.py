@@ -50,11 +50,12 @@ COMMAND_BUFFERS = ("xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_
 # The step options not yet timed on a GPU, each tried alone on top of the base configuration by the variants stage:
 # name -> (train_step.py arguments, extra XLA_FLAGS).
 VARIANTS = {
-    "fused_update": (["--set", "optim.fused_update=true"], ""),
     "fuse_projections": (["--set", "policy.backbone.fuse_projections=true"], ""),
     "vision_cudnn": (["--set", "policy.backbone.vision_attn_impl=cudnn"], ""),
     "dynamic_slice_fusion": ([], "--xla_gpu_enable_dynamic_slice_fusion=true"),
     "scan_unroll_2": (["--set", "policy.backbone.scan_unroll=2"], ""),
+    # Last: on the CPU, XLA compiles it and optax's chain to the same fusions (bench/RESULTS.md).
+    "fused_update": (["--set", "optim.fused_update=true"], ""),
 }
 
 
