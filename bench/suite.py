@@ -54,8 +54,6 @@ VARIANTS = {
     "vision_cudnn": (["--set", "policy.backbone.vision_attn_impl=cudnn"], ""),
     "dynamic_slice_fusion": ([], "--xla_gpu_enable_dynamic_slice_fusion=true"),
     "scan_unroll_2": (["--set", "policy.backbone.scan_unroll=2"], ""),
-    # Last: on the CPU, XLA compiles it and optax's chain to the same fusions (bench/RESULTS.md).
-    "fused_update": (["--set", "optim.fused_update=true"], ""),
 }
 
 
@@ -283,7 +281,7 @@ def print_table(res: dict) -> None:
                     vf = _train_figure(vr["row"], peer_sps)
                     if base:
                         vf += f", {vr['row']['samples_per_s'] / base:.3f}x the base"
-                print(f"  {v:<11} | {vs:<8} | {str(vf)[:300]}")
+                print(f"  {v:<20} | {vs:<8} | {str(vf)[:300]}")
 
 
 if __name__ == "__main__":

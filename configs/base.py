@@ -49,9 +49,6 @@ class OptimConfig:
     # Cast kernels / embeddings to the compute dtype once per step, not at every use inside the layer stack.
     # Same numbers (a test); off until its step time and memory are measured on the GPU (bench/RESULTS.md).
     cast_weights_once: bool = False
-    # The clipped AdamW update as one elementwise pass per parameter (train/adamw.py) instead of optax's chain of
-    # tree maps; the same state and numbers (a test). Off until its step time is measured on the GPU.
-    fused_update: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

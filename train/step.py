@@ -15,7 +15,6 @@ import optax
 
 from wh0_jax import policy, sharding
 from wh0_jax.configs import Config
-from wh0_jax.train import adamw
 from wh0_jax.types import SOURCES
 
 
@@ -121,7 +120,6 @@ def make_train_step(cfg: Config) -> Callable[[dict, dict], tuple[dict, dict]]:
     freeze_steps = int(cfg.optim.llm_freeze_steps)
     ema_decay = cfg.optim.ema_decay
     cast_once = bool(cfg.optim.cast_weights_once)
-    fused, o = bool(cfg.optim.fused_update), cfg.optim
 
     def train_step(state: dict, batch: dict) -> tuple[dict, dict]:
         rng = jax.random.fold_in(state["rng"], state["step"])
@@ -132,26 +130,16 @@ def make_train_step(cfg: Config) -> Callable[[dict, dict], tuple[dict, dict]]:
             return policy.loss(merge_params(weights, state["frozen"]), cfg.policy, batch, rng)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-        # VITRA's llm_freeze_step: the backbone waits while the head warms up.
-        hold = state["step"] < freeze_steps if freeze_steps > 0 else None
-        if fused:
-            hold_tree = None if hold is None else {
-                k: jax.tree.map(lambda _: hold if k == "backbone" else None, v) for k, v in grads.items()}
-            params, opt_state, grad_norm = adamw.fused_update(
-                grads, state["opt_state"], state["params"], lr_fn=sched, b1=o.b1, b2=o.b2, eps=o.eps,
-                weight_decay=o.weight_decay, decay_mask=_decay_mask(state["params"]), max_norm=o.grad_clip,
-                hold=hold_tree)
-        else:
-            updates, opt_state = opt.update(grads, state["opt_state"], state["params"])
-            if hold is not None:
-                updates = {**updates, "backbone": jax.tree.map(lambda u: jnp.where(hold, jnp.zeros_like(u), u),
-                                                               updates["backbone"])}
-            params = optax.apply_updates(state["params"], updates)
-            grad_norm = optax.tree.norm(grads)
+        updates, opt_state = opt.update(grads, state["opt_state"], state["params"])
+        if freeze_steps > 0:  # VITRA's llm_freeze_step: the backbone waits while the head warms up
+            hold = state["step"] < freeze_steps
+            updates = {**updates, "backbone": jax.tree.map(lambda u: jnp.where(hold, jnp.zeros_like(u), u),
+                                                           updates["backbone"])}
+        params = optax.apply_updates(state["params"], updates)
         new = {**state, "step": state["step"] + 1, "params": params, "opt_state": opt_state}
         if ema_decay is not None:
             new["ema"] = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state["ema"], params)
-        out = {"loss": loss, "grad_norm": grad_norm, "lr": sched(state["step"])}
+        out = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": sched(state["step"])}
         out.update({k: v for k, v in metrics.items() if k != "per_example_loss" and jnp.ndim(v) == 0})
         if "per_example_loss" in metrics and "source" in batch:
             per = metrics["per_example_loss"]
