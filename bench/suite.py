@@ -114,8 +114,6 @@ def _train(a, tmp: str, name: str, args: list[str], limit: float, xla_flags: str
     cmd = [sys.executable, str(HERE / "train_step.py"), "--config", a.config, "--batch", str(a.batch), "--no-matmul",
            "--timeout", str(int(max(limit - 15, 10))), *args, *shlex.split(a.train_args), "--json-out", out]
     res = _run(cmd, limit, xla_flags=xla_flags)
-    if xla_flags:
-        res["xla_flags"] = xla_flags
     if os.path.exists(out):
         rows = json.loads(Path(out).read_text())["rows"]
         res["row"] = {k: v for k, v in rows[0].items() if k not in ("flop_terms", "stderr_tail")}

@@ -182,4 +182,3 @@ def test_casting_weights_once_gives_the_per_layer_cast_step():
     for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p0)):
         assert a.dtype == b.dtype == np.float32
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
-
