@@ -57,11 +57,13 @@ VARIANTS = {
 }
 
 
-def base_args(impl: str, tiles: str | None) -> list[str]:
+def base_args(impl: str, tiles: str = "") -> list[str]:
     """train_step.py arguments of the two measured bases: "pallas" (with tiles) or "einsum"."""
     if impl == "pallas":
+        if not tiles:
+            raise ValueError("the pallas base needs its tiles")
         return ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
-                "--set", f"policy.backbone.attn_blocks=({tiles or TILES[0]})"]
+                "--set", f"policy.backbone.attn_blocks=({tiles})"]
     if impl == "einsum":
         return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
                 "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true"]
@@ -124,12 +126,12 @@ def _train(a, tmp: str, name: str, args: list[str], limit: float, xla_flags: str
     return res
 
 
-def _variants(a, tmp: str, done: dict, tiles: str | None, left) -> dict:
-    """Each variant's step on the faster base of this run's train stages (else --variant-base)."""
+def _variants(a, tmp: str, done: dict, tiles: str, left) -> dict:
+    """Each variant's step on the faster base of this run's train stages (else --variant-base); the Pallas base
+    with `tiles`, those of the train_pallas stage."""
     ran = {impl: done[f"train_{impl}"]["row"]["samples_per_s"] for impl in ("pallas", "einsum")
            if (done.get(f"train_{impl}") or {}).get("row", {}).get("samples_per_s")}
     base = max(ran, key=ran.get) if ran else a.variant_base
-    t = done.get("train_pallas", {}).get("tiles") or tiles or (a.tiles or TILES)[0]
     r = {"base": base, "base_samples_per_s": ran.get(base), "runs": {}}
     for v in a.variant or list(VARIANTS):
         if left() < USUAL_S["variants"]:
@@ -137,7 +139,7 @@ def _variants(a, tmp: str, done: dict, tiles: str | None, left) -> dict:
             continue
         print(f"[suite] variant {v} on {base} ({left():.0f} s left)", file=sys.stderr, flush=True)
         args, flags = VARIANTS[v]
-        r["runs"][v] = _train(a, tmp, f"variant_{v}", base_args(base, t) + args, left(), flags)
+        r["runs"][v] = _train(a, tmp, f"variant_{v}", base_args(base, tiles) + args, left(), flags)
     return r
 
 
@@ -172,7 +174,8 @@ def main(argv=None) -> int:
     res = {"bench": "suite", "date": datetime.date.today().isoformat(), "config": a.config, "batch": a.batch,
            "command": "python bench/suite.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
            "stages": {}}
-    tiles = None
+    tiles = None  # the attention stage's pick
+    pallas_tiles = lambda: tiles or (a.tiles or TILES)[0]
     peer = Path(a.peer_dir).resolve() if a.peer_dir else None
     with tempfile.TemporaryDirectory() as tmp:
         for name in stages:
@@ -199,13 +202,13 @@ def main(argv=None) -> int:
                 elif "error" not in r:
                     r["error"] = _failed(r, "JSON")
             elif name == "train_pallas":
-                t = tiles or (a.tiles or TILES)[0]
+                t = pallas_tiles()
                 r = _train(a, tmp, name, base_args("pallas", t) + (["--profile"] if a.profile else []), left())
                 r["tiles"] = t
             elif name == "train_einsum":
-                r = _train(a, tmp, name, base_args("einsum", None), left())
+                r = _train(a, tmp, name, base_args("einsum"), left())
             elif name == "variants":
-                r = _variants(a, tmp, res["stages"], tiles, left)
+                r = _variants(a, tmp, res["stages"], pallas_tiles(), left)
             elif name == "peer_step":
                 out = os.path.join(tmp, "peer.json")
                 r = _run([sys.executable, str(peer / "peer_torch_step.py"), "--batch", str(a.batch), "--compile",
