@@ -239,7 +239,8 @@ def main(argv=None) -> int:
     print_table(res)
     if a.json_out:
         write_json(a.json_out, res)
-    return 0 if all("error" not in r for r in res["stages"].values()) else 1
+    runs = [*res["stages"].values(), *res["stages"].get("variants", {}).get("runs", {}).values()]
+    return 0 if all("error" not in r for r in runs) else 1
 
 
 def _train_figure(row: dict, peer_sps: float | None) -> str:
@@ -251,14 +252,20 @@ def _train_figure(row: dict, peer_sps: float | None) -> str:
     return fig
 
 
+def _outcome(r: dict) -> tuple[str, str]:
+    """(status, its message) of a stage or a variant's run: skipped, error or ok."""
+    if "skipped" in r:
+        return "skipped", r["skipped"]
+    return ("error", r["error"]) if "error" in r else ("ok", "")
+
+
 def print_table(res: dict) -> None:
     st = res["stages"]
     peer_sps = (st.get("peer_step") or {}).get("samples_per_s")
     print(f"\nsuite: {res['config']} batch {res['batch']}, {res['total_s']:.0f} s")
     print(f"{'stage':<13} | {'status':<8} | figure")
     for name, r in st.items():
-        status = "skipped" if "skipped" in r else ("error" if "error" in r else "ok")
-        fig = r.get("skipped") or r.get("error", "")
+        status, fig = _outcome(r)
         if status == "ok" and name == "attention":
             ms = {row["impl"]: row.get("ms") for row in r["rows"]}
             fig = "; ".join(f"{k} {v:.2f} ms" for k, v in ms.items() if v is not None)
@@ -276,8 +283,7 @@ def print_table(res: dict) -> None:
         print(f"{name:<13} | {status:<8} | {str(fig)[:300]}")
         if status == "ok" and name == "variants":
             for v, vr in r["runs"].items():
-                vs = "skipped" if "skipped" in vr else ("error" if "error" in vr else "ok")
-                vf = vr.get("skipped") or vr.get("error", "")
+                vs, vf = _outcome(vr)
                 if vs == "ok":
                     vf = _train_figure(vr["row"], peer_sps)
                     if base:
