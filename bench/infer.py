@@ -2,7 +2,7 @@
 
     python bench/infer.py [--config paligemma2_3b_224] [--run RUN_DIR] [--batch 1,4] [--iters 30]
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
-                          [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...]
+                          [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -13,6 +13,8 @@ With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child
 device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
 Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
 (`load(..., compiler_options=...)`) and times it again: one row per variant and batch size.
+--profile traces the exported function of each variant at the first batch size (`jax.profiler`) and prints its GPU
+kernel time by kind and its top kernels.
 """
 from __future__ import annotations
 
@@ -103,6 +105,20 @@ def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant
     return rows
 
 
+def _profile_fn(pol, b: int, h: int, w: int) -> dict:
+    """Kernel breakdown of the exported function alone (preprocessed inputs of batch b), printed and returned."""
+    from _common import print_profile, profile_kernels
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
+    obs = pol.preprocess(images, ["pick up the red cup"] * b, np.full((b, 2), 1.1),
+                         rng.normal(0, 0.3, (b, 51)).astype(np.float32), "right")
+    key = np.array([0, 1], np.uint32)
+    pr = profile_kernels(lambda: np.asarray(pol.sample_normalized(obs, key)), steps=5)
+    print_profile(pr, f"exported sample, batch {b}")
+    return pr
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paligemma2_3b_224", help="config of the random-init export")
@@ -123,6 +139,8 @@ def main(argv=None) -> int:
     p.add_argument("--xla-opts", action="append", default=None, metavar="'K=V [K=V ...]'",
                    help="XLA compiler options of the loaded policy, e.g. xla_gpu_graph_min_graph_size=1; repeat "
                         "for variants, each timed in turn (\"\" for the defaults)")
+    p.add_argument("--profile", action="store_true",
+                   help="trace the exported function at the first batch size and print its kernel breakdown")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     from wh0_jax.infer.runtime import parse_compiler_options
@@ -158,7 +176,7 @@ def main(argv=None) -> int:
     print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB) in {export_s:.1f} s", flush=True)
 
     h, w = (int(x) for x in a.image_hw.split(","))
-    rows = []
+    rows, profiles = [], {}
     load_s = None
     for vname, opts in variants:
         t0 = time.perf_counter()
@@ -171,6 +189,8 @@ def main(argv=None) -> int:
             pol.resize_on_device = False
         resize_on_device = bool(pol.resize_on_device)
         rows += _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
+        if a.profile:
+            profiles[vname or "default"] = _profile_fn(pol, batches[0], h, w)
         del pol  # its device buffers go before the next variant's
 
     peer_p50 = {}
@@ -195,7 +215,7 @@ def main(argv=None) -> int:
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
            "overrides": a.set, "resize_on_device": resize_on_device,
-           "peer": peers, "total_s": time.perf_counter() - t_start,
+           "peer": peers, "profiles": profiles, "total_s": time.perf_counter() - t_start,
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
     if a.json_out:

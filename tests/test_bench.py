@@ -30,7 +30,7 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1,2", "--iters", "3",
                         "--warmup", "1", "--set", "policy.backbone.fuse_projections=true", "--host-resize",
                         "--xla-opts", "", "--xla-opts", "xla_gpu_graph_min_graph_size=1",
-                        "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                        "--profile", "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert [(row["xla_opts"], row["batch"]) for row in res["results"]] == [
@@ -40,6 +40,9 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     assert res["results"][1]["out_shape"] == [2, 16, 102]
     assert res["overrides"] == ["policy.backbone.fuse_projections=true"] and res["resize_on_device"] is False
     assert "call p50 ms" in r.stdout
+    # --profile traces each variant's exported function (no GPU kernels on the CPU, but the trace is read back)
+    assert set(res["profiles"]) == {"default", "xla_gpu_graph_min_graph_size=1"}
+    assert all(p["wall_ms"] > 0 and "by_kind_ms" in p for p in res["profiles"].values())
 
 
 def test_attention_bench_runs_and_writes_json(tmp_path):
