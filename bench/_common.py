@@ -83,7 +83,8 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
 
     Returns per call: device kernel time, the wall time, the busy time (union of kernel intervals: wall - busy is
     time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
-    fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata.
+    fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata and
+    the top (kernel, HLO instruction, scope) triples (one kernel name, e.g. a memcpy, can serve many instructions).
     """
     import collections
     import glob
@@ -103,7 +104,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
     prof = ProfileData.from_file(files[0])
     names = hlo_op_names(hlo_text) if hlo_text else {}
-    per, scopes = collections.Counter(), collections.Counter()
+    per, scopes, ops = collections.Counter(), collections.Counter(), collections.Counter()
     intervals, count = [], 0
     for plane in prof.planes:
         if not plane.name.startswith("/device:GPU"):
@@ -118,7 +119,9 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
                 if names:
                     st = dict(ev.stats)
                     op = str(st.get("hlo_op") or ev.name)
-                    scopes[scope_of(names.get(op, names.get(ev.name, op)))] += ev.duration_ns
+                    scope = scope_of(names.get(op, names.get(ev.name, op)))
+                    scopes[scope] += ev.duration_ns
+                    ops[(ev.name[:80], op, scope)] += ev.duration_ns
     busy, end = 0, None
     for a, b in sorted(intervals):
         if end is None or a > end:
@@ -135,12 +138,15 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
             "kernels_per_step": count / steps,
             "by_kind_ms": {k: ms(v) for k, v in kinds.most_common()},
             "top_kernels_ms": [(n[:120], ms(t)) for n, t in per.most_common(top)],
-            "by_scope_ms": [(n, ms(t)) for n, t in scopes.most_common(40)]}
+            "by_scope_ms": [(n, ms(t)) for n, t in scopes.most_common(40)],
+            "top_ops_ms": [(k, op, sc, ms(t)) for (k, op, sc), t in ops.most_common(top)]}
 
 
 def print_profile(pr: dict, title: str) -> None:
     print(f"\n{title}: {pr['step_device_ms']:.1f} ms of kernels, busy {pr['busy_ms']:.1f} of "
           f"{pr['wall_ms']:.1f} ms wall, {pr['kernels_per_step']:.0f} kernels per call")
+    if pr.get("compiler_options"):
+        print(f"  traced executable compiled with: {pr['compiler_options']}")
     for k, v in pr["by_kind_ms"].items():
         print(f"  {k:<14} {v:8.2f} ms")
     for n, v in pr["top_kernels_ms"]:
@@ -149,3 +155,7 @@ def print_profile(pr: dict, title: str) -> None:
         print("  by model scope:")
         for n, v in pr["by_scope_ms"]:
             print(f"  {v:8.2f} ms  {n}")
+    if pr.get("top_ops_ms"):
+        print("  top HLO instructions (kernel, instruction, scope):")
+        for k, op, sc, v in pr["top_ops_ms"]:
+            print(f"  {v:8.2f} ms  {k}  {op}  {sc}")

@@ -133,10 +133,11 @@ def run_one(spec: dict) -> dict:
                                                    prompt_len=cfg.data.prompt_len))
     step = jit_train_step(cfg, mesh, shard, batch_np)
     t0 = time.perf_counter()
-    compiled = step.lower(
+    lowered = step.lower(
         jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard),
         {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
-         for k, v in batch_np.items()}).compile()
+         for k, v in batch_np.items()})
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     state, _ = create_state(cfg, mesh, rng)
     batch = sharding.global_batch(mesh, batch_np)
@@ -155,7 +156,7 @@ def run_one(spec: dict) -> dict:
         jax.block_until_ready((state, m))
         times.append(time.perf_counter() - t0)
     loss = float(m["loss"])
-    breakdown = profile_breakdown(compiled, state, batch) if spec.get("profile") else None
+    breakdown = profile_breakdown(lowered, compiled, state, batch) if spec.get("profile") else None
     stats = devices[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     med = statistics.median(times)
@@ -175,17 +176,34 @@ def run_one(spec: dict) -> dict:
     }
 
 
-def profile_breakdown(compiled, state, batch, steps: int = 3, top: int = 30) -> dict:
-    """Device time per kernel over `steps` traced steps, grouped by kind and by model scope (bench/_common.py)."""
+# Traced without CUDA-graph command buffers: a kernel replayed inside one carries no HLO instruction in the trace,
+# so it could not be given a model scope. The timed rows keep the default (command buffers on).
+TRACE_OPTIONS = {"xla_gpu_enable_command_buffer": ""}
+
+
+def profile_breakdown(lowered, compiled, state, batch, steps: int = 3, top: int = 30) -> dict:
+    """Device time per kernel over `steps` traced steps, grouped by kind, by model scope and by HLO instruction.
+
+    On a GPU the traced executable is the same lowering compiled with `TRACE_OPTIONS` (every kernel attributed);
+    its wall time per step is in the result beside the timed one, so the cost of the difference is visible.
+    """
     import jax
 
+    traced, options = compiled, "default"
+    if jax.devices()[0].platform == "gpu":
+        try:
+            traced, options = lowered.compile(compiler_options=TRACE_OPTIONS), json.dumps(TRACE_OPTIONS)
+        except Exception as e:  # an XLA without the option: trace the timed executable (scopes partly unknown)
+            options = f"default ({type(e).__name__}: {str(e)[:200]})"
     box = {"state": state}
 
     def one():
-        box["state"], m = compiled(box["state"], batch)
+        box["state"], m = traced(box["state"], batch)
         jax.block_until_ready((box["state"], m))
 
-    return profile_kernels(one, steps=steps, top=top, hlo_text=compiled.as_text())
+    pr = profile_kernels(one, steps=steps, top=top, hlo_text=traced.as_text())
+    pr["compiler_options"] = options
+    return pr
 
 
 def matmul_tflops() -> float | None:
