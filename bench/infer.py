@@ -109,13 +109,24 @@ def _profile_fn(pol, b: int, h: int, w: int) -> dict:
     """Kernel breakdown of the exported function alone (preprocessed inputs of batch b), printed and returned."""
     from _common import print_profile, profile_kernels
 
+    from wh0_jax.infer.runtime import OBS_ORDER
+
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
     obs = pol.preprocess(images, ["pick up the red cup"] * b, np.full((b, 2), 1.1),
                          rng.normal(0, 0.3, (b, 51)).astype(np.float32), "right")
     key = np.array([0, 1], np.uint32)
-    pr = profile_kernels(lambda: np.asarray(pol.sample_normalized(obs, key)), steps=5)
-    print_profile(pr, f"exported sample, batch {b}")
+    pol.sample_normalized(obs, key)  # compiled (and cached) for this batch size
+    t0 = time.perf_counter()
+    try:  # the optimised HLO of what runs, for the model scopes: the same compile, read back from the cache
+        hlo = pol._fn.lower(pol._params, {k: obs[k] for k in OBS_ORDER}, key).compile().as_text()
+    except Exception as e:  # the breakdown by kernel kind stands without it
+        print(f"optimised HLO not read back ({type(e).__name__}: {str(e)[:200]}): no model scopes", flush=True)
+        hlo = None
+    hlo_s = time.perf_counter() - t0
+    pr = profile_kernels(lambda: np.asarray(pol.sample_normalized(obs, key)), steps=5, hlo_text=hlo)
+    pr["hlo_read_back_s"] = hlo_s
+    print_profile(pr, f"exported sample, batch {b} (HLO read back in {hlo_s:.1f} s)")
     return pr
 
 
@@ -140,7 +151,11 @@ def main(argv=None) -> int:
                    help="XLA compiler options of the loaded policy, e.g. xla_gpu_graph_min_graph_size=1; repeat "
                         "for variants, each timed in turn (\"\" for the defaults)")
     p.add_argument("--profile", action="store_true",
-                   help="trace the exported function at the first batch size and print its kernel breakdown")
+                   help="trace the exported function at the first batch size and print its kernel breakdown (by "
+                        "model scope too: its optimised HLO is read back through the compilation cache)")
+    p.add_argument("--compile-cache", default=None,
+                   help="jax persistent compilation cache directory (default none, so 'first call' is a full "
+                        "compile; --profile without it uses a temporary one)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     from wh0_jax.infer.runtime import parse_compiler_options
@@ -157,6 +172,12 @@ def main(argv=None) -> int:
             print(json.dumps(peers[-1])[:600], flush=True)
 
     import jax
+
+    cache = a.compile_cache or (tempfile.mkdtemp(prefix="wh0_bench_cc_") if a.profile else None)
+    if cache:  # before the export's first compile, so that every compile of this process goes through it
+        os.makedirs(cache, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
     from wh0_jax.infer import export as ex
     from wh0_jax.infer import load
@@ -180,7 +201,8 @@ def main(argv=None) -> int:
     load_s = None
     for vname, opts in variants:
         t0 = time.perf_counter()
-        pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
+        pol = load(path, compiler_options=opts, verify=load_s is None,  # the hash is checked once
+                   compile_cache=cache)
         jax.block_until_ready(pol._params)
         if load_s is None:
             load_s = time.perf_counter() - t0
@@ -214,7 +236,7 @@ def main(argv=None) -> int:
            "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
-           "overrides": a.set, "resize_on_device": resize_on_device,
+           "overrides": a.set, "compile_cache": bool(a.compile_cache), "resize_on_device": resize_on_device,
            "peer": peers, "profiles": profiles, "total_s": time.perf_counter() - t_start,
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
