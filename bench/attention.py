@@ -14,7 +14,6 @@ Prints a table and writes JSON (--json-out). On a machine without a GPU the Pall
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import sys
 import time
@@ -90,7 +89,7 @@ def main(argv=None) -> int:
             variants = [flash_attention.Blocks(*map(int, s.split(","))) for s in (a.blocks or ["64,64,32,32,4,2"])]
         for blocks in variants:
             for ldt in (("float32", "bfloat16") if impl.startswith("einsum") else ("float32",)):
-                label = impl + ("" if blocks is None else " " + ",".join(str(x) for x in dataclasses.astuple(blocks)))
+                label = impl + ("" if blocks is None else " " + blocks.spec())
                 if impl.startswith("einsum"):
                     label += f" logits {ldt}"
                 f = _fn(impl, blocks, mask, valid, h ** -0.5, a.softcap, ldt)

@@ -8,11 +8,13 @@
 Stages, in this order (each a child process: one that fails or overruns ends only itself):
   attention     bench/attention.py over --tiles; picks the fastest Pallas tiles whose gradients match the float32
                 einsum path (max rel err < --max-rel-err)
-  train_pallas  bench/train_step.py: attn pallas, remat dots_with_no_batch_dims_and_flash, those tiles
+  train_pallas  bench/train_step.py: attn pallas, remat dots_with_no_batch_dims_and_flash, those tiles, the
+                vision tower's attention through cuDNN (SigLIP has no soft-cap)
   train_einsum  bench/train_step.py: the fastest configuration measured before the kernels (einsum, bf16 attention
                 logits saved through remat, weights cast once): the baseline of the same run
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
-  infer         bench/infer.py at batch 1, XLA's defaults and command buffers, PEER_DIR/peer_torch_infer.py first
+  infer         bench/infer.py at batch 1, XLA's defaults and INFER_OPTIONS, --profile, PEER_DIR/peer_torch_infer.py
+                first
   variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
                 per --variant: one option on top of it each (default: every entry of VARIANTS, in order)
 A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
@@ -41,19 +43,25 @@ STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "va
 DEFAULT_STAGES = STAGES[:5]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
-USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 330, "variants": 100}
-TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2")
-COMMAND_BUFFERS = ("xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
-                   "xla_gpu_graph_min_graph_size=1")
+USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 380, "variants": 100}
+# The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field 1 is the dk/dv kernel per kv head.
+TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "32,32,32,32,4,2,1",
+         "64,64,64,32,4,2,1", "64,64,32,32,4,3")
+# The infer stage's second compile of the exported policy: cuBLAS instead of Triton for its GEMMs (M = 290 rows in
+# the decoder, 36 in the DiT). Command buffers for every thunk were the option before: no change on an H200.
+INFER_OPTIONS = "xla_gpu_enable_triton_gemm=false"
 
 
 # The step options not yet timed on a GPU, each tried alone on top of the base configuration by the variants stage:
 # name -> (train_step.py arguments, extra XLA_FLAGS).
+# (Timed on an H200 on 2026-12-19 and dropped from this list, bench/RESULTS.md: fuse_projections 0.97x,
+# dynamic-slice fusion 1.00x, scan_unroll=2 0.96x at +24 GiB; the cuDNN vision attention, 1.01x, is in the base.)
 VARIANTS = {
-    "fuse_projections": (["--set", "policy.backbone.fuse_projections=true"], ""),
-    "vision_cudnn": (["--set", "policy.backbone.vision_attn_impl=cudnn"], ""),
-    "dynamic_slice_fusion": ([], "--xla_gpu_enable_dynamic_slice_fusion=true"),
-    "scan_unroll_2": (["--set", "policy.backbone.scan_unroll=2"], ""),
+    # The decoder and tower stacks unrolled: no stacked weights sliced per layer and no saved residuals copied
+    # into stacked buffers (the step's `memcpy128` kernels); a longer compile, and XLA's schedule decides memory.
+    "no_scan": (["--set", "policy.backbone.scan_layers=false"], ""),
+    # The step without CUDA-graph command buffers (XLA's default puts most kernels in them).
+    "command_buffers_off": ([], "--xla_gpu_enable_command_buffer="),
 }
 
 
@@ -63,7 +71,7 @@ def base_args(impl: str, tiles: str = "") -> list[str]:
         if not tiles:
             raise ValueError("the pallas base needs its tiles")
         return ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
-                "--set", f"policy.backbone.attn_blocks=({tiles})"]
+                "--set", f"policy.backbone.attn_blocks=({tiles})", "--set", "policy.backbone.vision_attn_impl=cudnn"]
     if impl == "einsum":
         return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
                 "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true"]
@@ -222,7 +230,7 @@ def main(argv=None) -> int:
             else:  # infer
                 out = os.path.join(tmp, "infer.json")
                 cmd = [sys.executable, str(HERE / "infer.py"), "--config", a.config, "--batch", "1", "--iters", "30",
-                       "--xla-opts", "", "--xla-opts", COMMAND_BUFFERS, "--json-out", out]
+                       "--xla-opts", "", "--xla-opts", INFER_OPTIONS, "--profile", "--json-out", out]
                 if peer is not None:
                     cmd += ["--peer", str(peer / "peer_torch_infer.py")]
                 r = _run(cmd, left())

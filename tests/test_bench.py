@@ -103,7 +103,7 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--batch", "2",
                         "--stages", "attention,train_pallas,peer_step,variants", "--tiles", "16,16,16,16,4,2",
-                        "--variant", "fuse_projections", "--variant", "dynamic_slice_fusion",
+                        "--variant", "no_scan", "--variant", "command_buffers_off",
                         "--attention-args", "--batch 2 --seq 40 --heads 4 --kv-heads 2 --head-dim 32 --iters 2",
                         "--train-args", "--steps 1 --warmup 1", "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -119,12 +119,13 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     # The variants stage: each option alone on the base that ran (pallas, the same tiles).
     var = st["variants"]
     assert var["base"] == "pallas" and var["base_samples_per_s"] == row["samples_per_s"]
-    fu, dsf = var["runs"]["fuse_projections"]["row"], var["runs"]["dynamic_slice_fusion"]["row"]
-    assert fu["set"]["policy.backbone.fuse_projections"] is True
-    assert fu["attn"] == "pallas" and fu["samples_per_s"] > 0
-    assert fu["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
+    ns, cb = var["runs"]["no_scan"]["row"], var["runs"]["command_buffers_off"]["row"]
+    assert ns["set"]["policy.backbone.scan_layers"] is False
+    assert ns["attn"] == "pallas" and ns["samples_per_s"] > 0
+    assert ns["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
+    assert ns["set"]["policy.backbone.vision_attn_impl"] == "cudnn"
     # A variant of XLA flags reaches the step's process (the row records its XLA_FLAGS); the base's options stay.
-    assert "--xla_gpu_enable_dynamic_slice_fusion=true" in dsf["xla_flags"]
-    assert "policy.backbone.fuse_projections" not in dsf["set"]
-    assert dsf["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
-    assert "  fuse_projections     | ok" in r.stdout
+    assert "--xla_gpu_enable_command_buffer=" in cb["xla_flags"]
+    assert "policy.backbone.scan_layers" not in cb["set"]
+    assert cb["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
+    assert "  no_scan              | ok" in r.stdout

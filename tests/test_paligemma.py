@@ -284,7 +284,7 @@ def test_head_major_attention_is_the_einsum_attention():
 
 
 def test_vision_attention_impl_is_the_same_tower():
-    """vision_attn_impl: the fused-attention API ("xla" on the CPU; "cudnn" is the same call on a GPU) gives the
+    """vision_attn_impl: the fused-attention API ("xla"; "cudnn", which off a GPU is "xla") gives the
     einsum tower's features; by default the tower follows the decoder, with "pallas" on einsum; the export swaps
     the tower's cuDNN attention for einsum (jax.export does not allow its custom call)."""
     from wh0_jax.infer import export
@@ -296,6 +296,9 @@ def test_vision_attention_impl_is_the_same_tower():
     got = np.asarray(paligemma.encode_vision(params, dataclasses.replace(cfg, vision_attn_impl="xla"), pix))
     assert np.abs(ref).max() > 0
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    if jax.default_backend() != "gpu":  # a GPU config runs on the CPU: "cudnn" there is XLA's implementation
+        got = np.asarray(paligemma.encode_vision(params, dataclasses.replace(cfg, vision_attn_impl="cudnn"), pix))
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
     assert paligemma.vision_attn_impl(dataclasses.replace(cfg, attn_impl="pallas")) == "einsum"
     assert paligemma.vision_attn_impl(dataclasses.replace(cfg, attn_impl="einsum_head_major")) == "einsum_head_major"
     run = get("tiny")

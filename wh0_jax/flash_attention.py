@@ -39,12 +39,20 @@ class Blocks:
     k_bwd: int = 32      # backward: keys per program (dk/dv kernel) and per step (dq kernel)
     warps: int = 4
     stages: int = 2
+    group_dkv: int = 0   # 1: one dk/dv program per kv head, looping over its group's query heads (GQA)
 
     def __post_init__(self):
         for f in dataclasses.fields(self)[:4]:
             n = getattr(self, f.name)
             if n < 16 or n & (n - 1):
                 raise ValueError(f"flash attention block {f.name}={n}: must be a power of two >= 16")
+        if self.group_dkv not in (0, 1):
+            raise ValueError(f"flash attention group_dkv={self.group_dkv}: must be 0 or 1")
+
+    def spec(self) -> str:
+        """"q,k,q_bwd,k_bwd,warps,stages[,1]": the tuple `attn_blocks` and bench/attention.py's --blocks take."""
+        fields = dataclasses.astuple(self)
+        return ",".join(str(x) for x in (fields if self.group_dkv else fields[:6]))
 
 
 def _round_up(n: int, m: int) -> int:
@@ -142,6 +150,30 @@ def _dkv_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_r
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
+def _dkv_group_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
+                      scale, softcap, block_q, group):
+    """dk, dv of one kv head's key tile, summed over its `group` query heads in the accumulators: q-like refs are
+    [t, group, h], vectors [group, t]; the outputs are the kv head's, in k's dtype (no per-query-head buffer)."""
+    k, v = k_ref[...], v_ref[...]
+    valid = valid_ref[...]
+    dk = dv = jnp.zeros(k.shape, jnp.float32)
+    for gi in range(group):
+        def step(i, carry, gi=gi):
+            dk, dv = carry
+            qs = pl.ds(i * block_q, block_q)
+            q, do = q_ref[qs, gi, :], do_ref[qs, gi, :]
+            p, dcap = _recompute(q, k, valid, lse_ref[gi, qs], scale, softcap)
+            dv = dv + _dot(p.astype(do.dtype), do, trans_a=True)
+            dp = _dot(do, v, trans_b=True)
+            ds = _logit_grad(p, dp, delta_ref[gi, qs], dcap, scale)
+            dk = dk + _dot(ds.astype(q.dtype), q, trans_a=True)
+            return dk, dv
+
+        dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // block_q, step, (dk, dv))
+    dk_ref[...] = dk.astype(dk_ref.dtype)
+    dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
 def _dq_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *, scale, softcap, block_k):
     q, do = q_ref[...], do_ref[...]
     lse, delta = lse_ref[...], delta_ref[...]
@@ -191,13 +223,11 @@ def _forward(q, k, v, valid, scale, softcap, blocks: Blocks, interpret: bool):
     )(q, k, v, valid)
 
 
-def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, interpret: bool):
+def _dkv_per_head(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, interpret: bool):
+    """dk, dv with one program per (key tile, batch, query head): float32 [b, s, n, h] per query head, then summed
+    over each kv head's group outside the kernel."""
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
-    delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
-    params = _compiler_params(blocks, interpret)
-    # dk, dv per query head ([b, s, n, h], float32: tiles of k_bwd rows laid out as q's), summed over each kv
-    # head's group below.
     sp = _specs(t, s, n, kv, h, blocks.k_bwd)
     dk, dv = pl.pallas_call(
         functools.partial(_dkv_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd),
@@ -211,6 +241,35 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
     g = n // kv
     dk = dk.reshape(b, s, kv, g, h).sum(axis=3).astype(k.dtype)
     dv = dv.reshape(b, s, kv, g, h).sum(axis=3).astype(v.dtype)
+    return dk, dv
+
+
+def _dkv_grouped(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, interpret: bool):
+    """dk, dv with one program per (key tile, batch, kv head), its group's query heads summed in the kernel."""
+    b, t, n, h = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    g, rows = n // kv, blocks.k_bwd
+    q_group = pl.BlockSpec((None, t, g, h), lambda i, bi, ki: (bi, 0, ki, 0))
+    kv_tile = pl.BlockSpec((None, rows, None, h), lambda i, bi, ki: (bi, i, ki, 0))
+    vec_group = pl.BlockSpec((None, g, t), lambda i, bi, ki: (bi, ki, 0))
+    valid_tile = pl.BlockSpec((None, rows), lambda i, bi, ki: (bi, i))
+    return pl.pallas_call(
+        functools.partial(_dkv_group_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd, group=g),
+        grid=(s // rows, b, kv),
+        in_specs=[q_group, kv_tile, kv_tile, valid_tile, q_group, vec_group, vec_group],
+        out_specs=[kv_tile, kv_tile],
+        out_shape=[jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
+        compiler_params=params, interpret=interpret, name="flash_attention_dkv_grouped",
+    )(q, k, v, valid, do, lse, delta)
+
+
+def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, interpret: bool):
+    b, t, n, h = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
+    params = _compiler_params(blocks, interpret)
+    dkv = _dkv_grouped if blocks.group_dkv and n > kv else _dkv_per_head
+    dk, dv = dkv(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret)
     sp = _specs(t, s, n, kv, h, blocks.q_bwd)
     dq = pl.pallas_call(
         functools.partial(_dq_kernel, scale=scale, softcap=softcap, block_k=blocks.k_bwd),

@@ -91,8 +91,9 @@ class PaliGemmaConfig:
     # The vision tower's attention. SigLIP has no soft-cap, so the fused "cudnn" kernel is exact there (the export
     # swaps it for einsum: `infer.export.portable_config`). None: the decoder's choice ("pallas" -> "einsum").
     vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
-    # Tiles of the "pallas" kernels: forward q, k; backward q, k; warps; pipeline stages (`flash_attention.Blocks`).
-    attn_blocks: tuple[int, int, int, int, int, int] = (64, 64, 32, 32, 4, 2)
+    # Tiles of the "pallas" kernels: forward q, k; backward q, k; warps; pipeline stages; optionally a 7th, 1: the
+    # dk/dv kernel per kv head over its query-head group (`flash_attention.Blocks`).
+    attn_blocks: tuple[int, ...] = (64, 64, 32, 32, 4, 2)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
@@ -230,7 +231,7 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
 
     q: [b t n h], k/v: [b s k h], mask: [b t s] bool (or None) -> [b t n h].
     The einsum paths and "pallas" apply the logit soft-cap; cuDNN / XLA's fused path cannot, so they refuse a
-    config that has one. `logits_dtype`: the dtype the einsum path's q.k product is stored in (soft-cap and softmax
+    config that has one. Off a GPU, "cudnn" is the same `dot_product_attention` call with XLA's implementation. `logits_dtype`: the dtype the einsum path's q.k product is stored in (soft-cap and softmax
     in float32). "pallas" takes the mask as `kv_valid` [b s] (bidirectional over the valid keys: `mask` must be
     that mask) and `blocks` (`flash_attention.Blocks`).
     """
@@ -246,6 +247,8 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
         if softcap is not None:
             raise ValueError(f"attn_impl={impl!r} cannot apply the attention logit soft-cap {softcap}; "
                              "use attn_impl='einsum' or set attn_softcap=None")
+        if impl == "cudnn" and jax.default_backend() != "gpu":
+            impl = "xla"  # off a GPU: the same call through XLA (a config tuned for the GPU runs on the CPU)
         m = None if mask is None else mask[:, None, :, :]
         return jax.nn.dot_product_attention(q, k, v, mask=m, scale=scale, implementation=impl)
     b, t, n, h = q.shape
