@@ -23,7 +23,8 @@ def _qkv(b, t, n, kv, h, seed=0, scale=3.0):
 
 
 @pytest.mark.parametrize("softcap,blocks", [(5.0, SMALL), (None, flash_attention.Blocks(32, 16, 16, 32)),
-                                            (5.0, dataclasses.replace(SMALL, group_dkv=1))])
+                                            (5.0, dataclasses.replace(SMALL, gqa=1)),
+                                            (5.0, dataclasses.replace(SMALL, gqa=2))])
 def test_kernels_equal_einsum_attention(softcap, blocks):
     """Output and dq, dk, dv of the kernels (Pallas interpreter) equal the einsum path's on the valid rows:
     grouped kv heads, logits large enough that the soft-cap bends them, padded keys, lengths not a block multiple."""

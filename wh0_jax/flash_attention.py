@@ -39,20 +39,23 @@ class Blocks:
     k_bwd: int = 32      # backward: keys per program (dk/dv kernel) and per step (dq kernel)
     warps: int = 4
     stages: int = 2
-    group_dkv: int = 0   # 1: one dk/dv program per kv head, looping over its group's query heads (GQA)
+    # Grouped kv heads (GQA): 0 every kernel per query head; 1 the dk/dv kernel per kv head, looping over its
+    # group's query heads; 2 the group's query heads packed as rows of one kv head (q [b, t*g, kv, h], transposed
+    # outside the kernels), so every kernel runs per kv head, each program on g times the query rows.
+    gqa: int = 0
 
     def __post_init__(self):
         for f in dataclasses.fields(self)[:4]:
             n = getattr(self, f.name)
             if n < 16 or n & (n - 1):
                 raise ValueError(f"flash attention block {f.name}={n}: must be a power of two >= 16")
-        if self.group_dkv not in (0, 1):
-            raise ValueError(f"flash attention group_dkv={self.group_dkv}: must be 0 or 1")
+        if self.gqa not in (0, 1, 2):
+            raise ValueError(f"flash attention gqa={self.gqa}: must be 0, 1 or 2")
 
     def spec(self) -> str:
-        """"q,k,q_bwd,k_bwd,warps,stages[,1]": the tuple `attn_blocks` and bench/attention.py's --blocks take."""
+        """"q,k,q_bwd,k_bwd,warps,stages[,gqa]": the tuple `attn_blocks` and bench/attention.py's --blocks take."""
         fields = dataclasses.astuple(self)
-        return ",".join(str(x) for x in (fields if self.group_dkv else fields[:6]))
+        return ",".join(str(x) for x in (fields if self.gqa else fields[:6]))
 
 
 def _round_up(n: int, m: int) -> int:
@@ -268,7 +271,7 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
     s, kv = k.shape[1], k.shape[2]
     delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
     params = _compiler_params(blocks, interpret)
-    dkv = _dkv_grouped if blocks.group_dkv and n > kv else _dkv_per_head
+    dkv = _dkv_grouped if blocks.gqa == 1 and n > kv else _dkv_per_head
     dk, dv = dkv(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret)
     sp = _specs(t, s, n, kv, h, blocks.q_bwd)
     dq = pl.pallas_call(
@@ -327,6 +330,12 @@ def attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks:
         raise ValueError(f"flash attention: kv_valid {kv_valid.shape}, expected {(b, s)}")
     if h & (h - 1) or h < 16:
         raise ValueError(f"flash attention: head dim {h} must be a power of two >= 16")
+    g = n // kv
+    if blocks.gqa == 2 and g > 1:  # row t*g + i is query head i of each group at position t (mask: keys only)
+        pack = lambda x: x.reshape(b, t, kv, g, h).transpose(0, 1, 3, 2, 4).reshape(b, t * g, kv, h)
+        out = attention(pack(q), k, v, kv_valid, scale=scale, softcap=softcap,
+                        blocks=dataclasses.replace(blocks, gqa=0), interpret=interpret)
+        return out.reshape(b, t, g, kv, h).transpose(0, 1, 3, 2, 4).reshape(b, t, n, h)
     # Queries: forward programs of q rows, dq programs and dk/dv loop steps of q_bwd rows; keys: forward loop steps
     # of k, dk/dv programs and dq loop steps of k_bwd.
     tp = _round_up(t, math.lcm(blocks.q, blocks.q_bwd))

@@ -91,8 +91,8 @@ class PaliGemmaConfig:
     # The vision tower's attention. SigLIP has no soft-cap, so the fused "cudnn" kernel is exact there (the export
     # swaps it for einsum: `infer.export.portable_config`). None: the decoder's choice ("pallas" -> "einsum").
     vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
-    # Tiles of the "pallas" kernels: forward q, k; backward q, k; warps; pipeline stages; optionally a 7th, 1: the
-    # dk/dv kernel per kv head over its query-head group (`flash_attention.Blocks`).
+    # Tiles of the "pallas" kernels: forward q, k; backward q, k; warps; pipeline stages; optionally a 7th, the
+    # grouped-kv-head mode (`flash_attention.Blocks.gqa`).
     attn_blocks: tuple[int, ...] = (64, 64, 32, 32, 4, 2)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
