@@ -43,7 +43,7 @@ STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "va
 DEFAULT_STAGES = STAGES[:5]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
-USUAL_S = {"attention": 60, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 380, "variants": 100}
+USUAL_S = {"attention": 90, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 380, "variants": 100}
 # The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field is the grouped-kv-head mode (Blocks.gqa).
 TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "32,32,32,32,4,2,1",
          "64,64,32,32,4,2,2", "32,32,32,32,4,2,2", "64,64,32,32,4,3")
