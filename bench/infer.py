@@ -71,15 +71,19 @@ def run_peer(path: str, batches: str, iters: int, extra: str, timeout: float) ->
             os.remove(out)
 
 
+def _inputs(b: int, h: int, w: int):
+    """A call's inputs for b robots: camera frames [h, w, 3] uint8, instructions, FoV, hand states."""
+    rng = np.random.default_rng(b)
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
+    return (images, ["pick up the red cup and put it in the bowl"] * b, np.full((b, 2), 1.1),
+            rng.normal(0, 0.3, (b, 51)).astype(np.float32))
+
+
 def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant: str) -> list[dict]:
     """Rows of call / fn / pre latencies per batch size for one loaded policy."""
-    rng = np.random.default_rng(0)
     rows = []
     for b in batches:
-        images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
-        instr = ["pick up the red cup and put it in the bowl"] * b
-        fov = np.full((b, 2), 1.1)
-        state = rng.normal(0, 0.3, (b, 51)).astype(np.float32)
+        images, instr, fov, state = _inputs(b, h, w)
         if b == 1:
             call = lambda: pol(images[0], instr[0], fov[0], state[0], "right")
         else:
@@ -111,10 +115,7 @@ def _profile_fn(pol, b: int, h: int, w: int) -> dict:
 
     from wh0_jax.infer.runtime import OBS_ORDER
 
-    rng = np.random.default_rng(0)
-    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(b)]
-    obs = pol.preprocess(images, ["pick up the red cup"] * b, np.full((b, 2), 1.1),
-                         rng.normal(0, 0.3, (b, 51)).astype(np.float32), "right")
+    obs = pol.preprocess(*_inputs(b, h, w), "right")
     key = np.array([0, 1], np.uint32)
     pol.sample_normalized(obs, key)  # compiled (and cached) for this batch size
     t0 = time.perf_counter()

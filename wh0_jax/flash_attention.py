@@ -131,21 +131,23 @@ def _logit_grad(p, dp, delta, dcap, scale):
     return ds * scale
 
 
+def _dkv_accumulate(dk, dv, q, do, lse, delta, k, v, valid, scale, softcap):
+    """dk, dv of a key tile plus one query tile's contribution (q, do [rows, h]; lse, delta [rows])."""
+    p, dcap = _recompute(q, k, valid, lse, scale, softcap)
+    dv = dv + _dot(p.astype(do.dtype), do, trans_a=True)
+    ds = _logit_grad(p, _dot(do, v, trans_b=True), delta, dcap, scale)
+    return dk + _dot(ds.astype(q.dtype), q, trans_a=True), dv
+
+
 def _dkv_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
                 scale, softcap, block_q):
     k, v = k_ref[...], v_ref[...]
     valid = valid_ref[...]
 
     def step(i, carry):
-        dk, dv = carry
         qs = pl.ds(i * block_q, block_q)
-        q, do = q_ref[qs, :], do_ref[qs, :]
-        p, dcap = _recompute(q, k, valid, lse_ref[qs], scale, softcap)
-        dv = dv + _dot(p.astype(do.dtype), do, trans_a=True)
-        dp = _dot(do, v, trans_b=True)
-        ds = _logit_grad(p, dp, delta_ref[qs], dcap, scale)
-        dk = dk + _dot(ds.astype(q.dtype), q, trans_a=True)
-        return dk, dv
+        return _dkv_accumulate(*carry, q_ref[qs, :], do_ref[qs, :], lse_ref[qs], delta_ref[qs], k, v, valid,
+                               scale, softcap)
 
     zeros = jnp.zeros(k.shape, jnp.float32)
     dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // block_q, step, (zeros, zeros))
@@ -162,15 +164,9 @@ def _dkv_group_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref
     dk = dv = jnp.zeros(k.shape, jnp.float32)
     for gi in range(group):
         def step(i, carry, gi=gi):
-            dk, dv = carry
             qs = pl.ds(i * block_q, block_q)
-            q, do = q_ref[qs, gi, :], do_ref[qs, gi, :]
-            p, dcap = _recompute(q, k, valid, lse_ref[gi, qs], scale, softcap)
-            dv = dv + _dot(p.astype(do.dtype), do, trans_a=True)
-            dp = _dot(do, v, trans_b=True)
-            ds = _logit_grad(p, dp, delta_ref[gi, qs], dcap, scale)
-            dk = dk + _dot(ds.astype(q.dtype), q, trans_a=True)
-            return dk, dv
+            return _dkv_accumulate(*carry, q_ref[qs, gi, :], do_ref[qs, gi, :], lse_ref[gi, qs], delta_ref[gi, qs],
+                                   k, v, valid, scale, softcap)
 
         dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // block_q, step, (dk, dv))
     dk_ref[...] = dk.astype(dk_ref.dtype)
