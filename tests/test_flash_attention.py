@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -100,23 +104,78 @@ def test_export_of_a_pallas_config_uses_the_einsum_path(monkeypatch):
     assert export.portable_config(cfg).policy.backbone.attn_impl == "einsum"
 
 
-def test_kernels_lower_for_the_gpu():
+@pytest.mark.parametrize("gqa", [0, 1])
+def test_kernels_lower_for_the_gpu(gqa):
     """The forward and both backward kernels lower to Triton for CUDA (checked here without a GPU): three
-    fused calls at the 3B model's attention shape in bf16."""
+    fused calls at the 3B model's attention shape in bf16 (gqa=1: the dk/dv kernel per kv head)."""
     b, t, n, kv, h = 2, 290, 8, 4, 256
     q = jax.ShapeDtypeStruct((b, t, n, h), jnp.bfloat16)
     k = jax.ShapeDtypeStruct((b, t, kv, h), jnp.bfloat16)
     valid = jax.ShapeDtypeStruct((b, t), jnp.bool_)
 
     def grads(q, k, v, valid):
-        f = lambda q, k, v: flash_attention.attention(q, k, v, valid, scale=h ** -0.5, softcap=50.0)
+        f = lambda q, k, v: flash_attention.attention(q, k, v, valid, scale=h ** -0.5, softcap=50.0,
+                                                      blocks=flash_attention.Blocks(gqa=gqa))
         return jax.grad(lambda *a: f(*a).astype(jnp.float32).sum(), argnums=(0, 1, 2))(q, k, v)
 
     exp = jax.export.export(jax.jit(grads), platforms=["cuda"],
                             disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])
     text = exp(q, k, k, valid).mlir_module()
-    for name in ("flash_attention_fwd", "flash_attention_dkv", "flash_attention_dq"):
+    dkv = "flash_attention_dkv_grouped" if gqa else "flash_attention_dkv"
+    for name in ("flash_attention_fwd", dkv, "flash_attention_dq"):
         assert f'name = "{name}"' in text, name
+
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    from wh0_jax import configs, flash_attention, policy, sharding
+    from wh0_jax.train.step import create_state, jit_train_step
+    assert len(jax.devices()) == 8
+    mesh = sharding.make_mesh(2, 4)
+    rng = np.random.default_rng(0)
+    b, t, n, kv, h = 8, 24, 4, 2, 16
+    q = jnp.asarray(rng.normal(0, 2, (b, t, n, h)), jnp.float32)
+    k = jnp.asarray(rng.normal(0, 2, (b, t, kv, h)), jnp.float32)
+    v = jnp.asarray(rng.normal(0, 1, (b, t, kv, h)), jnp.float32)
+    valid = jnp.arange(t)[None] < jnp.asarray(rng.integers(10, t + 1, (b, 1)))
+    blocks = flash_attention.Blocks(16, 16, 16, 16)
+    f = lambda q, k, v, m: jnp.sum(flash_attention.attention(q, k, v, m, scale=0.25, softcap=5.0, blocks=blocks,
+                                                             interpret=True) ** 2)
+    grads = lambda *a: jax.value_and_grad(f, argnums=(0, 1, 2))(*a)
+
+    def sharded(*a):
+        with flash_attention.batch_sharded(mesh, sharding.BATCH_AXES):
+            return grads(*a)
+
+    args = [jax.device_put(x, sharding.batch_sharding(mesh, x.ndim)) for x in (q, k, v, valid)]
+    # In the context the kernels run on each device's batch row (a manual computation on [1, ...] blocks), and
+    # give the unsharded value and gradients; outside it XLA places them.
+    text = jax.jit(sharded).lower(*args).as_text()
+    assert "manual_computation" in text and "tensor<1x24x4x16xf32>" in text
+    assert "manual_computation" not in jax.jit(grads).lower(*args).as_text()
+    (val, g), (val0, g0) = jax.jit(sharded)(*args), grads(q, k, v, valid)
+    assert abs(float(val) - float(val0)) < 1e-4 * abs(float(val0)), (val, val0)
+    for a, c in zip(g, g0):
+        assert float(jnp.abs(a - c).max()) < 1e-4 * float(jnp.abs(c).max())
+    # The train step enters the context: a Pallas config's decoder layers run per shard on the 2 x 4 mesh.
+    flash_attention.INTERPRET_OFF_GPU = True
+    cfg = configs.override(configs.get("tiny"), {"data.batch_size": 8, "data.prompt_len": 14,
+                                                 "policy.backbone.attn_impl": "pallas",
+                                                 "policy.backbone.attn_blocks": (16, 16, 16, 16, 4, 2)})
+    batch = jax.device_get(policy.example_batch(cfg.policy, 8, jax.random.PRNGKey(3), prompt_len=14))
+    state, shard = create_state(cfg, mesh, jax.random.PRNGKey(0))
+    text = jit_train_step(cfg, mesh, shard, batch).lower(state, sharding.global_batch(mesh, batch)).as_text()
+    assert "manual_computation" in text
+    print("OK")
+""")
+
+
+def test_kernels_run_per_batch_shard_under_a_mesh():
+    """XLA does not partition a pallas_call: inside `batch_sharded` (which the train step enters) the kernels run
+    on each device's batch shard through shard_map, with the unsharded results (8 CPU devices, interpreter)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
 
 
 def test_bad_shapes_and_blocks_are_refused():

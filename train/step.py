@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from wh0_jax import policy, sharding
+from wh0_jax import flash_attention, policy, sharding
 from wh0_jax.configs import Config
 from wh0_jax.types import SOURCES
 
@@ -154,7 +154,14 @@ def make_train_step(cfg: Config) -> Callable[[dict, dict], tuple[dict, dict]]:
 
 
 def jit_train_step(cfg: Config, mesh, state_shard, batch_example: dict):
-    """train_step jitted with explicit shardings, the state donated."""
+    """train_step jitted with explicit shardings, the state donated; the fused attention kernels, which XLA does
+    not partition, run per batch shard (`flash_attention.batch_sharded`)."""
     batch_shard = {k: sharding.batch_sharding(mesh, jnp.ndim(v)) for k, v in batch_example.items()}
-    return jax.jit(make_train_step(cfg), in_shardings=(state_shard, batch_shard),
+    step = make_train_step(cfg)
+
+    def sharded_step(state, batch):
+        with flash_attention.batch_sharded(mesh, sharding.BATCH_AXES):
+            return step(state, batch)
+
+    return jax.jit(sharded_step, in_shardings=(state_shard, batch_shard),
                    out_shardings=(state_shard, sharding.replicated(mesh)), donate_argnums=(0,))

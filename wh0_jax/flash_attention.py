@@ -15,6 +15,8 @@ kernels' Triton calls have no jax.export compatibility guarantee, so the exporte
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import functools
 import math
@@ -22,12 +24,28 @@ import math
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.sharding import PartitionSpec as P
 
 # Off a GPU, `paligemma`'s attn_impl="pallas" takes the einsum path (the same function); True runs these kernels
 # in Pallas' interpreter there instead (the tests do, to check the kernels without a GPU).
 INTERPRET_OFF_GPU = False
 
 _MASKED = -1e30  # logit of a masked key: finite, so a row's running max never makes inf - inf
+
+# (mesh, batch axes) while `batch_sharded` is active: `attention` then runs per batch shard.
+_BATCH_MESH: contextvars.ContextVar = contextvars.ContextVar("flash_attention_batch_mesh", default=None)
+
+
+@contextlib.contextmanager
+def batch_sharded(mesh, axes):
+    """While tracing inside this context, `attention` runs its kernels on each device's shard of the batch
+    (`jax.shard_map` over `axes` of `mesh` on the batch dimension). XLA does not partition a `pallas_call`: under a
+    sharded jit it would gather the whole batch's q, k and v to every device and attend over all of it there."""
+    token = _BATCH_MESH.set((mesh, tuple(axes)))
+    try:
+        yield
+    finally:
+        _BATCH_MESH.reset(token)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,6 +335,21 @@ def attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks:
     dtype before the second product). Differentiable in q, k, v (custom VJP with its own backward kernels).
     """
     blocks = blocks or Blocks()
+    ctx = _BATCH_MESH.get()
+    if ctx is not None:
+        mesh, axes = ctx
+        axes = tuple(a for a in axes if a in mesh.shape and mesh.shape[a] > 1)
+        shards = math.prod(mesh.shape[a] for a in axes)
+        if axes and q.shape[0] % shards == 0:  # else XLA's (gathered) placement: the same numbers
+            local = functools.partial(_attention, scale=scale, softcap=softcap, blocks=blocks, interpret=interpret)
+            spec = P(axes)
+            return jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 4, out_specs=spec, check_vma=False)(
+                q, k, v, kv_valid)
+    return _attention(q, k, v, kv_valid, scale=scale, softcap=softcap, blocks=blocks, interpret=interpret)
+
+
+def _attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks: Blocks, interpret: bool):
+    """`attention` on the arrays as given (one device's, inside `batch_sharded`)."""
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
     if k.shape != v.shape or k.shape[0] != b or k.shape[3] != h or n % kv:
@@ -329,8 +362,8 @@ def attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks:
     g = n // kv
     if blocks.gqa == 2 and g > 1:  # row t*g + i is query head i of each group at position t (mask: keys only)
         pack = lambda x: x.reshape(b, t, kv, g, h).transpose(0, 1, 3, 2, 4).reshape(b, t * g, kv, h)
-        out = attention(pack(q), k, v, kv_valid, scale=scale, softcap=softcap,
-                        blocks=dataclasses.replace(blocks, gqa=0), interpret=interpret)
+        out = _attention(pack(q), k, v, kv_valid, scale=scale, softcap=softcap,
+                         blocks=dataclasses.replace(blocks, gqa=0), interpret=interpret)
         return out.reshape(b, t, g, kv, h).transpose(0, 1, 3, 2, 4).reshape(b, t, n, h)
     # Queries: forward programs of q rows, dq programs and dk/dv loop steps of q_bwd rows; keys: forward loop steps
     # of k, dk/dv programs and dq loop steps of k_bwd.
