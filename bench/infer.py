@@ -23,6 +23,7 @@ import datetime
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -245,6 +246,8 @@ def main(argv=None) -> int:
         write_json(a.json_out, res)
     os.remove(path)
     os.rmdir(tmp)
+    if cache and not a.compile_cache:  # the temporary cache of --profile
+        shutil.rmtree(cache, ignore_errors=True)
     return 0
 
 
