@@ -43,10 +43,12 @@ STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "va
 DEFAULT_STAGES = STAGES[:5]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
-USUAL_S = {"attention": 90, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 380, "variants": 100}
+USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 380, "variants": 100}
 # The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field is the grouped-kv-head mode (Blocks.gqa).
-TILES = ("64,64,32,32,4,2", "64,64,32,32,8,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "32,32,32,32,4,2,1",
-         "64,64,32,32,4,2,2", "32,32,32,32,4,2,2", "64,64,32,32,4,3")
+# Backward tiles of 64 (q_bwd: the dk/dv loop's rows and the dq programs'; k_bwd: the dk/dv programs' rows) have
+# not been timed before: their float32 accumulators [64, 256] want 8 warps.
+TILES = ("64,64,32,32,4,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "64,64,32,32,4,2,2", "32,32,32,32,4,2,2",
+         "64,64,64,32,8,2", "64,64,32,64,8,2", "64,64,64,64,8,2,1", "128,64,32,32,8,2", "64,64,32,32,4,3")
 # The infer stage's second compile of the exported policy: cuBLAS instead of Triton for its GEMMs (M = 290 rows in
 # the decoder, 36 in the DiT). Command buffers for every thunk were the option before: no change on an H200.
 INFER_OPTIONS = "xla_gpu_enable_triton_gemm=false"
