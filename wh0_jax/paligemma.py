@@ -231,9 +231,10 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
 
     q: [b t n h], k/v: [b s k h], mask: [b t s] bool (or None) -> [b t n h].
     The einsum paths and "pallas" apply the logit soft-cap; cuDNN / XLA's fused path cannot, so they refuse a
-    config that has one. Off a GPU, "cudnn" is the same `dot_product_attention` call with XLA's implementation. `logits_dtype`: the dtype the einsum path's q.k product is stored in (soft-cap and softmax
-    in float32). "pallas" takes the mask as `kv_valid` [b s] (bidirectional over the valid keys: `mask` must be
-    that mask) and `blocks` (`flash_attention.Blocks`).
+    config that has one; off a GPU, "cudnn" is the same `dot_product_attention` call with XLA's implementation.
+    `logits_dtype`: the dtype the einsum path's q.k product is stored in (soft-cap and softmax in float32).
+    "pallas" takes the mask as `kv_valid` [b s] (bidirectional over the valid keys: `mask` must be that mask) and
+    `blocks` (`flash_attention.Blocks`).
     """
     if impl == "pallas":
         on_gpu = jax.default_backend() == "gpu"
