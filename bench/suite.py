@@ -76,7 +76,8 @@ def base_args(impl: str, tiles: str = "") -> list[str]:
                 "--set", f"policy.backbone.attn_blocks=({tiles})", "--set", "policy.backbone.vision_attn_impl=cudnn"]
     if impl == "einsum":
         return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
-                "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true"]
+                "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true",
+                "--set", "policy.backbone.vision_attn_impl=einsum"]
     raise ValueError(f"base {impl!r}: expected 'pallas' or 'einsum'")
 
 

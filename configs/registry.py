@@ -37,6 +37,14 @@ _DEMO_BACKBONE = PaliGemmaConfig(
     dtype="float32", remat_policy="none", extra_embed_scale="none", init_std=None)
 _DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32")
 
+# The paper's model trains with the fastest exact step measured (bench/RESULTS.md, 2026-12-19: 121.3 samples/s at
+# batch 64 on an H200, against 116.1 for the einsum path's best and 97.0 for the PyTorch peer's): the decoder's
+# attention as the fused soft-capped Pallas kernels, their remat policy, and cuDNN's fused attention in the frozen
+# tower, which has no soft-cap. Off a GPU (CPU, TPU) both take XLA's paths, the same function; exports swap them
+# for einsum. On a GPU without cuDNN's fused attention (before sm80): `--set policy.backbone.vision_attn_impl=einsum`.
+_PAPER_POLICY = PolicyConfig(backbone=PaliGemmaConfig(
+    attn_impl="pallas", remat_policy="dots_with_no_batch_dims_and_flash", vision_attn_impl="cudnn"))
+
 _REGISTRY: dict[str, Config] = {
     # Tests: runs on CPU in seconds.
     "tiny": Config(
@@ -62,10 +70,11 @@ _REGISTRY: dict[str, Config] = {
         pretrain=PretrainConfig(steps=1500, lr=2e-3, warmup_steps=100),
     ),
     # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.
-    "paligemma2_3b_224": Config(name="paligemma2_3b_224"),
+    "paligemma2_3b_224": Config(name="paligemma2_3b_224", policy=_PAPER_POLICY),
     # The paper's co-training recipe (section 4, appendix): from VITRA, R:W-EA:W = 0.28:0.04:0.68, 256 global.
     "wh0_50k": Config(
         name="wh0_50k",
+        policy=_PAPER_POLICY,
         data=DataConfig(mixture=WH0_MIXTURE, batch_size=256),
         train=TrainConfig(steps=40000, ckpt_every=2000, init=None),
     ),
