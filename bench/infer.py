@@ -175,14 +175,13 @@ def main(argv=None) -> int:
 
     import jax
 
-    cache = a.compile_cache or (tempfile.mkdtemp(prefix="wh0_bench_cc_") if a.profile else None)
-    if cache:  # before the export's first compile, so that every compile of this process goes through it
-        os.makedirs(cache, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
     from wh0_jax.infer import export as ex
     from wh0_jax.infer import load
+    from wh0_jax.infer.runtime import use_compile_cache
+
+    cache = a.compile_cache or (tempfile.mkdtemp(prefix="wh0_bench_cc_") if a.profile else None)
+    if cache:  # before the export's first compile, so that every compile of this process goes through it
+        use_compile_cache(cache)
 
     tmp = tempfile.mkdtemp(prefix="wh0_bench_infer_")
     path = os.path.join(tmp, "policy.wh0")
@@ -203,8 +202,7 @@ def main(argv=None) -> int:
     load_s = None
     for vname, opts in variants:
         t0 = time.perf_counter()
-        pol = load(path, compiler_options=opts, verify=load_s is None,  # the hash is checked once
-                   compile_cache=cache)
+        pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
         jax.block_until_ready(pol._params)
         if load_s is None:
             load_s = time.perf_counter() - t0

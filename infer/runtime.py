@@ -469,6 +469,13 @@ def _check_platform(path: str, manifest: dict) -> None:
                                 f"jax runs on {plat!r}; re-export with `wh0 export ... --platforms {plat}`")
 
 
+def use_compile_cache(path: str) -> None:
+    """jax's persistent compilation cache in `path` for this process, every compile kept (from the next one on)."""
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
 def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None,
          compiler_options: dict | None = None) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
@@ -484,9 +491,7 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     from jax import export
 
     if compile_cache:
-        os.makedirs(compile_cache, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        use_compile_cache(compile_cache)
 
     r = art.Reader(path)
     try:
