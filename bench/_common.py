@@ -78,13 +78,32 @@ def scope_of(op_name: str) -> str:
     return f"{'bwd' if bwd else 'fwd'} {area} {'/'.join(parts[-3:])}"
 
 
-def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | None = None) -> dict:
+def save_hlo(hlo_text: str, tag: str) -> str | None:
+    """With WH0_BENCH_HLO_DIR set, writes the optimised HLO text there as TAG.hlo.txt.gz (temp file, then rename)
+    for reading offline (which fusions a kernel holds); -> the path, or None when the variable is unset."""
+    import gzip
+
+    d = os.environ.get("WH0_BENCH_HLO_DIR")
+    if not d or not hlo_text:
+        return None
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, re.sub(r"[^\w.\-]", "_", tag) + ".hlo.txt.gz")
+    tmp = path + ".tmp"
+    with gzip.open(tmp, "wt") as f:
+        f.write(hlo_text)
+    os.replace(tmp, path)
+    return path
+
+
+def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | None = None,
+                    tag: str = "profile") -> dict:
     """Trace `steps` calls of `run_once()` (each blocks) and break the GPU kernel time down.
 
     Returns per call: device kernel time, the wall time, the busy time (union of kernel intervals: wall - busy is
     time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
     fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata and
     the top (kernel, HLO instruction, scope) triples (one kernel name, e.g. a memcpy, can serve many instructions).
+    The HLO text is also written by `save_hlo(hlo_text, tag)`.
     """
     import collections
     import glob
@@ -94,6 +113,9 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     import jax
     from jax.profiler import ProfileData
 
+    saved = save_hlo(hlo_text, tag)
+    if saved:
+        print(f"optimised HLO written to {saved}", flush=True)
     run_once()
     d = tempfile.mkdtemp()
     with jax.profiler.trace(d):
@@ -105,6 +127,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     prof = ProfileData.from_file(files[0])
     names = hlo_op_names(hlo_text) if hlo_text else {}
     per, scopes, ops = collections.Counter(), collections.Counter(), collections.Counter()
+    scope_n = collections.Counter()
     intervals, count = [], 0
     for plane in prof.planes:
         if not plane.name.startswith("/device:GPU"):
@@ -121,6 +144,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
                     op = str(st.get("hlo_op") or ev.name)
                     scope = scope_of(names.get(op, names.get(ev.name, op)))
                     scopes[scope] += ev.duration_ns
+                    scope_n[scope] += 1
                     ops[(ev.name[:80], op, scope)] += ev.duration_ns
     busy, end = 0, None
     for a, b in sorted(intervals):
@@ -139,6 +163,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
             "by_kind_ms": {k: ms(v) for k, v in kinds.most_common()},
             "top_kernels_ms": [(n[:120], ms(t)) for n, t in per.most_common(top)],
             "by_scope_ms": [(n, ms(t)) for n, t in scopes.most_common(40)],
+            "kernels_by_scope": [(n, scope_n[n] / steps) for n, _ in scopes.most_common(40)],
             "top_ops_ms": [(k, op, sc, ms(t)) for (k, op, sc), t in ops.most_common(top)]}
 
 
@@ -153,8 +178,9 @@ def print_profile(pr: dict, title: str) -> None:
         print(f"  {v:8.2f} ms  {n}")
     if pr["by_scope_ms"]:
         print("  by model scope:")
+        counts = dict(pr.get("kernels_by_scope", []))
         for n, v in pr["by_scope_ms"]:
-            print(f"  {v:8.2f} ms  {n}")
+            print(f"  {v:8.2f} ms  {counts.get(n, 0):6.0f} kernels  {n}")
     if pr.get("top_ops_ms"):
         print("  top HLO instructions (kernel, instruction, scope):")
         for k, op, sc, v in pr["top_ops_ms"]:

@@ -14,7 +14,7 @@ device (before JAX takes the card), once per --peer-args, and the table gives ou
 Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
 (`load(..., compiler_options=...)`) and times it again: one row per variant and batch size.
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`) and prints its GPU
-kernel time by kind and its top kernels.
+kernel time by kind and its top kernels; with WH0_BENCH_HLO_DIR set, its optimised HLO is written there (gzip).
 """
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant
     return rows
 
 
-def _profile_fn(pol, b: int, h: int, w: int) -> dict:
+def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
     """Kernel breakdown of the exported function alone (preprocessed inputs of batch b), printed and returned."""
     from _common import print_profile, profile_kernels
 
@@ -126,7 +126,8 @@ def _profile_fn(pol, b: int, h: int, w: int) -> dict:
         print(f"optimised HLO not read back ({type(e).__name__}: {str(e)[:200]}): no model scopes", flush=True)
         hlo = None
     hlo_s = time.perf_counter() - t0
-    pr = profile_kernels(lambda: np.asarray(pol.sample_normalized(obs, key)), steps=5, hlo_text=hlo)
+    pr = profile_kernels(lambda: np.asarray(pol.sample_normalized(obs, key)), steps=5, hlo_text=hlo,
+                         tag=tag)
     pr["hlo_read_back_s"] = hlo_s
     print_profile(pr, f"exported sample, batch {b} (HLO read back in {hlo_s:.1f} s)")
     return pr
@@ -212,7 +213,8 @@ def main(argv=None) -> int:
         resize_on_device = bool(pol.resize_on_device)
         rows += _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
         if a.profile:
-            profiles[vname or "default"] = _profile_fn(pol, batches[0], h, w)
+            profiles[vname or "default"] = _profile_fn(pol, batches[0], h, w,
+                                                               f"infer_b{batches[0]}_{vname or 'default'}")
         del pol  # its device buffers go before the next variant's
 
     peer_p50 = {}

@@ -239,7 +239,8 @@ def main(argv=None) -> int:
                 r = _run(cmd, left())
                 if os.path.exists(out):
                     inf = json.loads(Path(out).read_text())
-                    r.update(results=inf["results"], peer=inf["peer"], export_s=inf["export_s"], load_s=inf["load_s"])
+                    r.update(results=inf["results"], peer=inf["peer"], export_s=inf["export_s"], load_s=inf["load_s"],
+                             profiles=inf.get("profiles", {}))
                 elif "error" not in r:
                     r["error"] = _failed(r, "JSON")
             res["stages"][name] = r

@@ -9,6 +9,8 @@ bf16 matmul rate measured in the same run with a large `jnp.dot`.
     python bench/train_step.py --config paligemma2_3b_224 --batch 8,16,32,64 --remat nothing_saveable \
         --attn einsum --json-out results.json
     python bench/train_step.py --config tiny --batch 2 --steps 2 --warmup 1     # CPU smoke test
+
+With --profile and WH0_BENCH_HLO_DIR set, the traced executable's optimised HLO is also written there (gzip).
 """
 from __future__ import annotations
 
@@ -156,7 +158,8 @@ def run_one(spec: dict) -> dict:
         jax.block_until_ready((state, m))
         times.append(time.perf_counter() - t0)
     loss = float(m["loss"])
-    breakdown = profile_breakdown(lowered, compiled, state, batch) if spec.get("profile") else None
+    tag = f"train_b{spec['batch']}_{spec.get('attn') or 'default'}_{spec.get('remat') or 'default'}"
+    breakdown = profile_breakdown(lowered, compiled, state, batch, tag=tag) if spec.get("profile") else None
     stats = devices[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     med = statistics.median(times)
@@ -181,7 +184,7 @@ def run_one(spec: dict) -> dict:
 TRACE_OPTIONS = {"xla_gpu_enable_command_buffer": ""}
 
 
-def profile_breakdown(lowered, compiled, state, batch, steps: int = 3, top: int = 30) -> dict:
+def profile_breakdown(lowered, compiled, state, batch, steps: int = 3, top: int = 30, tag: str = "train") -> dict:
     """Device time per kernel over `steps` traced steps, grouped by kind, by model scope and by HLO instruction.
 
     On a GPU the traced executable is the same lowering compiled with `TRACE_OPTIONS` (every kernel attributed);
@@ -201,7 +204,7 @@ def profile_breakdown(lowered, compiled, state, batch, steps: int = 3, top: int 
         box["state"], m = traced(box["state"], batch)
         jax.block_until_ready((box["state"], m))
 
-    pr = profile_kernels(one, steps=steps, top=top, hlo_text=traced.as_text())
+    pr = profile_kernels(one, steps=steps, top=top, hlo_text=traced.as_text(), tag=tag)
     pr["compiler_options"] = options
     return pr
 
