@@ -3,6 +3,7 @@
     python bench/infer.py [--config paligemma2_3b_224] [--run RUN_DIR] [--batch 1,4] [--iters 30]
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
                           [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
+                          [--layout stacked,unstacked]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -12,7 +13,8 @@ p50 / p90 over --iters calls after warm-up.
 With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child process of this run on the same
 device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
 Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
-(`load(..., compiler_options=...)`) and times it again: one row per variant and batch size.
+(`load(..., compiler_options=...)`) and times it again: one row per variant and batch size. Each --layout is one
+export (the param layout of `export_policy(..., unstack=...)`), timed with every variant.
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`) and prints its GPU
 kernel time by kind and its top kernels; with WH0_BENCH_HLO_DIR set, its optimised HLO is written there (gzip).
 """
@@ -159,8 +161,14 @@ def main(argv=None) -> int:
     p.add_argument("--compile-cache", default=None,
                    help="jax persistent compilation cache directory (default none, so 'first call' is a full "
                         "compile; --profile without it uses a temporary one)")
+    p.add_argument("--layout", default="stacked",
+                   help="comma list of param layouts to export and time in turn: stacked (the layer stacks as "
+                        "trained) and/or unstacked (each layer's weights their own arrays: export's unstack)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
+    layouts = [x.strip() for x in a.layout.split(",") if x.strip()]
+    if not layouts or set(layouts) - {"stacked", "unstacked"}:
+        p.error(f"--layout {a.layout!r}: expected a comma list of stacked, unstacked")
     from wh0_jax.infer.runtime import parse_compiler_options
 
     variants = [(v, parse_compiler_options(v.split())) for v in (a.xla_opts or [""])]
@@ -186,49 +194,61 @@ def main(argv=None) -> int:
 
     tmp = tempfile.mkdtemp(prefix="wh0_bench_infer_")
     path = os.path.join(tmp, "policy.wh0")
-    t0 = time.perf_counter()
-    if a.run:
-        m = ex.export_run(a.run, path, params_dtype=a.params_dtype)
-    else:
-        from wh0_jax import configs
-
-        cfg = configs.override(configs.get(a.config), dict(kv.split("=", 1) for kv in a.set))
-        m = ex.export_random(cfg, path, params_dtype=a.params_dtype)
-    export_s = time.perf_counter() - t0
-    size_mb = os.path.getsize(path) / 2 ** 20
-    print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB) in {export_s:.1f} s", flush=True)
-
     h, w = (int(x) for x in a.image_hw.split(","))
-    rows, profiles = [], {}
-    load_s = None
-    for vname, opts in variants:
+    rows, profiles, exports = [], {}, {}
+    load_s = export_s = size_mb = m = None
+    for layout in layouts:
         t0 = time.perf_counter()
-        pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
-        jax.block_until_ready(pol._params)
-        if load_s is None:
-            load_s = time.perf_counter() - t0
-            print(f"artifact load (hash check + device put) {load_s:.2f} s", flush=True)
-        if a.host_resize:
-            pol.resize_on_device = False
-        resize_on_device = bool(pol.resize_on_device)
-        rows += _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
-        if a.profile:
-            profiles[vname or "default"] = _profile_fn(pol, batches[0], h, w,
-                                                               f"infer_b{batches[0]}_{vname or 'default'}")
-        del pol  # its device buffers go before the next variant's
+        unstack = layout == "unstacked"
+        if a.run:
+            m = ex.export_run(a.run, path, params_dtype=a.params_dtype, unstack=unstack)
+        else:
+            from wh0_jax import configs
+
+            cfg = configs.override(configs.get(a.config), dict(kv.split("=", 1) for kv in a.set))
+            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack)
+        export_s = time.perf_counter() - t0
+        size_mb = os.path.getsize(path) / 2 ** 20
+        print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {layout}) in {export_s:.1f} s",
+              flush=True)
+        exports[layout] = {"export_s": export_s, "artifact_mib": size_mb}
+        load_s = None
+        for vname, opts in variants:
+            t0 = time.perf_counter()
+            pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
+            jax.block_until_ready(pol._params)
+            if load_s is None:
+                load_s = time.perf_counter() - t0
+                exports[layout]["load_s"] = load_s
+                exports[layout]["param_leaves"] = len(pol._params)
+                print(f"artifact load (hash check + device put) {load_s:.2f} s, {len(pol._params)} param leaves",
+                      flush=True)
+            if a.host_resize:
+                pol.resize_on_device = False
+            resize_on_device = bool(pol.resize_on_device)
+            tag = vname if len(layouts) == 1 else f"{layout} {vname}".strip()
+            new_rows = _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
+            for r in new_rows:
+                r["layout"] = layout
+            rows += new_rows
+            if a.profile:
+                profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w,
+                                                         f"infer_b{batches[0]}_{layout}_{vname or 'default'}")
+            del pol  # its device buffers go before the next variant's
+        os.remove(path)
 
     peer_p50 = {}
     for pr in peers:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
+    print(f"{'layout':<9} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
           f"{'pre p50 ms':>10} | {'first call s':>12} | peer")
-    print("-" * 117)
+    print("-" * 129)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
-        print(f"{(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
+        print(f"{r['layout']:<9} | {(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
               f"{r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | {r['pre_p50_ms']:>10.2f} | "
               f"{r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:
@@ -239,12 +259,11 @@ def main(argv=None) -> int:
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
            "overrides": a.set, "compile_cache": bool(a.compile_cache), "resize_on_device": resize_on_device,
-           "peer": peers, "profiles": profiles, "total_s": time.perf_counter() - t_start,
+           "peer": peers, "profiles": profiles, "exports": exports, "total_s": time.perf_counter() - t_start,
            "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
     if a.json_out:
         write_json(a.json_out, res)
-    os.remove(path)
     os.rmdir(tmp)
     if cache and not a.compile_cache:  # the temporary cache of --profile
         shutil.rmtree(cache, ignore_errors=True)

@@ -64,15 +64,20 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
     return policy.cast_compute(params, cfg.policy)
 
 
-def inference_config(cfg: configs.Config) -> configs.Config:
+def inference_config(cfg: configs.Config, unstack: bool = False) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
     each layer's weights out of the stack, the trip-count round trip). Unrolled, the full 3B `policy.sample` at
     batch 1 went from 22.45 to 16.43 ms on an H100 (jitted in-process, bench/RESULTS.md), for a first compile of
     about a minute instead of 15 s (`load(..., compile_cache=DIR)` keeps it). Same numbers otherwise.
+    unstack: the stacks unscanned instead (`policy.unstacked_config`; params in the layout of
+    `policy.unstack_layers`, each layer's weights their own arrays): no layer's weights are sliced out of a stack,
+    so a GEMM library call (cuBLAS) reads them in place, for 12 times the param leaves to pass per call.
     """
     p = cfg.policy
+    if unstack:
+        p = policy.unstacked_config(p)
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
                              remat_policy="none")
     dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none")
@@ -95,10 +100,13 @@ def portable_config(cfg: configs.Config) -> configs.Config:
     return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, backbone=dataclasses.replace(bb, **swap)))
 
 
-def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True):
-    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`)."""
+def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = False):
+    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`;
+    with unstack too, the leaves are those of `policy.unstack_layers(params)`)."""
+    if unroll and unstack:
+        params = policy.unstack_layers(params)
     leaves, treedef = jax.tree.flatten(params)
-    fn = jax.jit(sample_function(portable_config(inference_config(cfg) if unroll else cfg), treedef))
+    fn = jax.jit(sample_function(portable_config(inference_config(cfg, unstack) if unroll else cfg), treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
     exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves
@@ -151,11 +159,13 @@ def _aval_json(a) -> dict:
 
 def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
-                  origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None) -> dict:
+                  origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
+                  unstack: bool = False) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
-    "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results).
+    "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results);
+    unstack: each layer's weights stored and passed as their own arrays (`inference_config`), not as stacks.
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -163,7 +173,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         params = cast_for_inference(params, cfg)
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
-    exp, leaves = build(cfg, params, platforms)
+    exp, leaves = build(cfg, params, platforms, unstack=unstack)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})
@@ -178,6 +188,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "action_dim": p.action_dim, "state_dim": p.state_dim,
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
+        "layers": "unstacked" if unstack else "stacked",
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order

@@ -361,6 +361,25 @@ def test_compute_dtype_params_give_the_same_actions(tmp_path):
     np.testing.assert_array_equal(pa.sample_normalized(obs, key), pb.sample_normalized(obs, key))
 
 
+def test_unstacked_export_gives_the_same_actions(tmp_path):
+    """An export with each layer's weights as their own arrays (unstack) passes the leaves of
+    `policy.unstack_layers`, says so in its manifest, and samples the same actions (float32, to rounding)."""
+    cfg = configs.get("tiny")
+    params = policy.init(cfg.policy, jax.random.key(0))
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    a = ex.export_policy(cfg, params, str(tmp_path / "s.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    b = ex.export_policy(cfg, params, str(tmp_path / "u.wh0"), tokenizer_dir=tok, platforms=("cpu",), unstack=True)
+    assert (a["layers"], b["layers"]) == ("stacked", "unstacked")
+    assert a["param_count"] == b["param_count"]
+    pa, pb = load(str(tmp_path / "s.wh0")), load(str(tmp_path / "u.wh0"))
+    assert len(pa._params) == len(jax.tree.leaves(params))
+    assert len(pb._params) == len(jax.tree.leaves(policy.unstack_layers(params))) > len(pa._params)
+    obs = pa.preprocess(*_inputs(2))
+    key = np.array([3, 4], np.uint32)
+    want = pa.sample_normalized(obs, key)
+    np.testing.assert_allclose(pb.sample_normalized(obs, key), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+
+
 def test_export_cli(run, tmp_path, capsys):
     from wh0_jax import cli
 

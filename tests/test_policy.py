@@ -243,15 +243,17 @@ def _per_step_sample(p, cfg, obs, rng, scale):
 @pytest.mark.parametrize("unroll", [False, True])
 def test_sample_equals_per_step_head_eps(live, batch, unroll):
     """The sampler's prepare-once / denoise-per-step split computes what per-step head_eps calls do (fp32), looped
-    and unrolled as exported, for guidance 1 and 5, with right, left and both hands in one batch."""
-    cfg = inference_config(get("tiny")).policy if unroll else CFG
+    and as exported (unrolled, unstacked params), for guidance 1 and 5, with right, left and both hands in one
+    batch."""
+    cfg = inference_config(get("tiny"), unstack=True).policy if unroll else CFG
+    params = policy.unstack_layers(live) if unroll else live
     mask = jnp.stack([jnp.asarray(types.hand_action_mask(h)) for h in (("left", "right"), ("right",), ("left",))])
     obs = dict(_obs(batch), action_mask=mask)
     fast = jax.jit(lambda p, o, r, s: policy.sample(p, cfg, o, r, cfg_scale=s))
-    ref = jax.jit(lambda p, o, r, s: _per_step_sample(p, cfg, o, r, s))
+    ref = jax.jit(lambda p, o, r, s: _per_step_sample(p, CFG, o, r, s))  # the scanned model, stacked params
     for s in (1.0, 5.0):
         want = np.asarray(ref(live, obs, jax.random.key(15), s))
-        got = np.asarray(fast(live, obs, jax.random.key(15), s))
+        got = np.asarray(fast(params, obs, jax.random.key(15), s))
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
         assert np.all(got[np.asarray(mask) == 0] == 0.0)
 
@@ -296,3 +298,25 @@ def test_cognition_only_last_layer_matches_full_layer(params, batch, scan):
     assert any(np.abs(g).max() > 1e-4 for g in g_full)  # the check sees real decoder gradients
     for a, b in zip(g_full, g_pruned):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+
+
+def test_unstack_layers_is_the_unscanned_layout_with_the_same_loss(live, batch):
+    """unstack_layers gives exactly the tree an unscanned config initialises (names, shapes, dtypes), layer i's
+    leaves are slice i of the stacks, the caller's tree is untouched, and the unscanned model computes the same
+    loss from it as the scanned one from the stacks; a second unstack changes nothing."""
+    flat = policy.unstacked_config(CFG)
+    want = jax.eval_shape(lambda k: policy.init(flat, k), jax.random.key(0))
+    got = policy.unstack_layers(live)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+    assert "layers" in live["backbone"]["llm"] and "blocks" in live["head"]  # not changed in place
+    last = CFG.backbone.depth - 1
+    np.testing.assert_array_equal(got["backbone"]["llm"][f"layers_{last}"]["up"]["kernel"],
+                                  live["backbone"]["llm"]["layers"]["up"]["kernel"][last])
+    np.testing.assert_array_equal(got["head"]["blocks_0"]["qkv"]["kernel"], live["head"]["blocks"]["qkv"]["kernel"][0])
+    assert jax.tree.structure(policy.unstack_layers(got)) == jax.tree.structure(got)
+    rng = jax.random.key(3)
+    a = jax.jit(lambda p: policy.loss(p, CFG, batch, rng)[0])(live)
+    b = jax.jit(lambda p: policy.loss(p, flat, batch, rng)[0])(got)
+    np.testing.assert_allclose(float(b), float(a), rtol=1e-6)

@@ -98,7 +98,7 @@ class PaliGemmaConfig:
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
     scan_layers: bool = True
-    scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack (the export does, for latency)
+    scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack
     # One matmul for q, k, v (and one for the MLP's gate and up) on kernels concatenated per use; the params stay
     # as checkpoints hold them (separate q, k, v, gate, up). Fewer, wider matmuls, and no sum of three input
     # gradients in the backward. The same function (`test_fused_projections_are_the_same_function`).

@@ -29,6 +29,8 @@ DDIM from a given noise; `sample_head` is the DiT part of `sample`, from a given
 """
 from __future__ import annotations
 
+import dataclasses
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -42,8 +44,8 @@ from wh0_jax.paligemma import init_params as _init_backbone
 from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
-           "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "load", "obs_from_vitra",
-           "BATCH_KEYS", "OBS_KEYS"]
+           "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "unstack_layers",
+           "unstacked_config", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -118,6 +120,45 @@ def cast_compute(params: dict, cfg: PolicyConfig) -> dict:
         dt = jnp.dtype(cfg.dit.dtype if getattr(path[0], "key", None) == "head" else cfg.backbone.dtype)
         return x.astype(dt) if x.dtype != dt else x
     return jax.tree_util.tree_map_with_path(cast, params)
+
+
+# The scanned layer stacks: (path of the module, name of its stack); unscanned, layer i is `name_{i}` there.
+_STACKS = ((("backbone", "img"), "blocks"), (("backbone", "llm"), "layers"), (("head",), "blocks"))
+
+
+def _layer(a, i: int):
+    """Slice i of a stacked leaf (an array, or the abstract value of one)."""
+    if isinstance(a, jax.ShapeDtypeStruct):
+        return jax.ShapeDtypeStruct(a.shape[1:], a.dtype)
+    return a[i]
+
+
+def unstacked_config(cfg: PolicyConfig) -> PolicyConfig:
+    """cfg with every layer stack unscanned (the vision tower, the decoder, the DiT): one module per layer."""
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, scan_layers=False),
+                               dit=dataclasses.replace(cfg.dit, scan_layers=False))
+
+
+def unstack_layers(params: dict) -> dict:
+    """Params of scanned stacks -> the same numbers in the layout of `unstacked_config`: each stack's [L, ...]
+    leaves become L subtrees `name_0` ... `name_{L-1}` (each layer its own arrays, so nothing is sliced out of a
+    stack when a layer runs). Stacks already unstacked are left as they are."""
+    out = dict(params)
+    for path, name in _STACKS:
+        parent, node = out, None
+        for key in path:  # copy the dicts on the way down: the caller's tree is not changed
+            node = dict(parent[key])
+            parent[key] = node
+            parent = node
+        if name not in node:
+            continue
+        stacked = node.pop(name)
+        depth = {int(x.shape[0]) for x in jax.tree.leaves(stacked)}
+        if len(depth) != 1:
+            raise ValueError(f"params/{'/'.join(path)}/{name}: leaves disagree on the layer count {sorted(depth)}")
+        for i in range(depth.pop()):
+            node[f"{name}_{i}"] = jax.tree.map(lambda a: _layer(a, i), stacked)
+    return out
 
 
 def trainable_mask(params: dict, cfg: PolicyConfig) -> dict:
