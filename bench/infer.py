@@ -163,12 +163,14 @@ def main(argv=None) -> int:
                         "compile; --profile without it uses a temporary one)")
     p.add_argument("--layout", default="stacked",
                    help="comma list of param layouts to export and time in turn: stacked (the layer stacks as "
-                        "trained) and/or unstacked (each layer's weights their own arrays: export's unstack)")
+                        "trained), unstacked (each layer's weights their own arrays: export's unstack), and either "
+                        "with '+packed' (q|k|v and gate|up kernels packed: export's pack)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     layouts = [x.strip() for x in a.layout.split(",") if x.strip()]
-    if not layouts or set(layouts) - {"stacked", "unstacked"}:
-        p.error(f"--layout {a.layout!r}: expected a comma list of stacked, unstacked")
+    known = {"stacked", "unstacked", "stacked+packed", "unstacked+packed"}
+    if not layouts or set(layouts) - known:
+        p.error(f"--layout {a.layout!r}: expected a comma list of {sorted(known)}")
     from wh0_jax.infer.runtime import parse_compiler_options
 
     variants = [(v, parse_compiler_options(v.split())) for v in (a.xla_opts or [""])]
@@ -199,14 +201,14 @@ def main(argv=None) -> int:
     load_s = export_s = size_mb = m = None
     for layout in layouts:
         t0 = time.perf_counter()
-        unstack = layout == "unstacked"
+        unstack, pack = layout.startswith("unstacked"), layout.endswith("+packed")
         if a.run:
-            m = ex.export_run(a.run, path, params_dtype=a.params_dtype, unstack=unstack)
+            m = ex.export_run(a.run, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack)
         else:
             from wh0_jax import configs
 
             cfg = configs.override(configs.get(a.config), dict(kv.split("=", 1) for kv in a.set))
-            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack)
+            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack)
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {layout}) in {export_s:.1f} s",
@@ -233,7 +235,7 @@ def main(argv=None) -> int:
             rows += new_rows
             if a.profile:
                 profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w,
-                                                         f"infer_b{batches[0]}_{layout}_{vname or 'default'}")
+                                                         f"infer_b{batches[0]}_{layout.replace('+', '_')}_{vname or 'default'}")
             del pol  # its device buffers go before the next variant's
         os.remove(path)
 
@@ -242,13 +244,13 @@ def main(argv=None) -> int:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'layout':<9} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
+    print(f"{'layout':<16} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
           f"{'pre p50 ms':>10} | {'first call s':>12} | peer")
-    print("-" * 129)
+    print("-" * 136)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
-        print(f"{r['layout']:<9} | {(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
+        print(f"{r['layout']:<16} | {(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
               f"{r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | {r['pre_p50_ms']:>10.2f} | "
               f"{r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:

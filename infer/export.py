@@ -64,7 +64,7 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
     return policy.cast_compute(params, cfg.policy)
 
 
-def inference_config(cfg: configs.Config, unstack: bool = False) -> configs.Config:
+def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
@@ -74,10 +74,14 @@ def inference_config(cfg: configs.Config, unstack: bool = False) -> configs.Conf
     unstack: the stacks unscanned instead (`policy.unstacked_config`; params in the layout of
     `policy.unstack_layers`, each layer's weights their own arrays): no layer's weights are sliced out of a stack,
     so a GEMM library call (cuBLAS) reads them in place, for 12 times the param leaves to pass per call.
+    pack: the backbone's q|k|v and gate|up kernels packed into one leaf each (`policy.packed_config`; params of
+    `policy.pack_projections`): one wider matmul each, nothing concatenated per call.
     """
     p = cfg.policy
     if unstack:
         p = policy.unstacked_config(p)
+    if pack:
+        p = policy.packed_config(p)
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
                              remat_policy="none")
     dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none")
@@ -100,13 +104,16 @@ def portable_config(cfg: configs.Config) -> configs.Config:
     return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, backbone=dataclasses.replace(bb, **swap)))
 
 
-def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = False):
+def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = False,
+          pack: bool = False):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`;
-    with unstack too, the leaves are those of `policy.unstack_layers(params)`)."""
+    with unstack and pack too, the leaves are those of `policy.unstack_layers` and `policy.pack_projections`)."""
     if unroll and unstack:
         params = policy.unstack_layers(params)
+    if unroll and pack:
+        params = policy.pack_projections(params)
     leaves, treedef = jax.tree.flatten(params)
-    fn = jax.jit(sample_function(portable_config(inference_config(cfg, unstack) if unroll else cfg), treedef))
+    fn = jax.jit(sample_function(portable_config(inference_config(cfg, unstack, pack) if unroll else cfg), treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
     exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves
@@ -160,12 +167,13 @@ def _aval_json(a) -> dict:
 def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
                   origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
-                  unstack: bool = False) -> dict:
+                  unstack: bool = False, pack: bool = False) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
     "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results);
-    unstack: each layer's weights stored and passed as their own arrays (`inference_config`), not as stacks.
+    unstack: each layer's weights stored and passed as their own arrays (`inference_config`), not as stacks;
+    pack: the backbone's q|k|v and gate|up kernels stored packed, one matmul each (`inference_config`).
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -173,7 +181,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         params = cast_for_inference(params, cfg)
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
-    exp, leaves = build(cfg, params, platforms, unstack=unstack)
+    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})
@@ -188,7 +196,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "action_dim": p.action_dim, "state_dim": p.state_dim,
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
-        "layers": "unstacked" if unstack else "stacked",
+        "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order

@@ -361,19 +361,25 @@ def test_compute_dtype_params_give_the_same_actions(tmp_path):
     np.testing.assert_array_equal(pa.sample_normalized(obs, key), pb.sample_normalized(obs, key))
 
 
-def test_unstacked_export_gives_the_same_actions(tmp_path):
-    """An export with each layer's weights as their own arrays (unstack) passes the leaves of
-    `policy.unstack_layers`, says so in its manifest, and samples the same actions (float32, to rounding)."""
+@pytest.mark.parametrize("pack", [False, True])
+def test_unstacked_export_gives_the_same_actions(tmp_path, pack):
+    """An export with each layer's weights as their own arrays (unstack), packed projections or not, passes the
+    leaves of `policy.unstack_layers` (and `pack_projections`), says so in its manifest, and samples the same
+    actions as the stacked export (float32, to rounding)."""
     cfg = configs.get("tiny")
     params = policy.init(cfg.policy, jax.random.key(0))
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
     a = ex.export_policy(cfg, params, str(tmp_path / "s.wh0"), tokenizer_dir=tok, platforms=("cpu",))
-    b = ex.export_policy(cfg, params, str(tmp_path / "u.wh0"), tokenizer_dir=tok, platforms=("cpu",), unstack=True)
+    b = ex.export_policy(cfg, params, str(tmp_path / "u.wh0"), tokenizer_dir=tok, platforms=("cpu",), unstack=True,
+                         pack=pack)
     assert (a["layers"], b["layers"]) == ("stacked", "unstacked")
+    assert (a["projections"], b["projections"]) == ("separate", "packed" if pack else "separate")
     assert a["param_count"] == b["param_count"]
     pa, pb = load(str(tmp_path / "s.wh0")), load(str(tmp_path / "u.wh0"))
     assert len(pa._params) == len(jax.tree.leaves(params))
-    assert len(pb._params) == len(jax.tree.leaves(policy.unstack_layers(params))) > len(pa._params)
+    flat = policy.unstack_layers(params)
+    want_leaves = len(jax.tree.leaves(policy.pack_projections(flat) if pack else flat))
+    assert len(pb._params) == want_leaves > len(pa._params)
     obs = pa.preprocess(*_inputs(2))
     key = np.array([3, 4], np.uint32)
     want = pa.sample_normalized(obs, key)

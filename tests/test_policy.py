@@ -320,3 +320,32 @@ def test_unstack_layers_is_the_unscanned_layout_with_the_same_loss(live, batch):
     a = jax.jit(lambda p: policy.loss(p, CFG, batch, rng)[0])(live)
     b = jax.jit(lambda p: policy.loss(p, flat, batch, rng)[0])(got)
     np.testing.assert_allclose(float(b), float(a), rtol=1e-6)
+
+
+@pytest.mark.parametrize("unstack", [False, True])
+def test_pack_projections_is_the_packed_layout_with_the_same_loss(live, batch, unstack):
+    """pack_projections gives exactly the tree a packed_projections config initialises, its qkv / gate_up leaves
+    are the separate kernels (and the tower's biases) side by side, and the packed model computes the same loss,
+    stacked and unstacked; packing twice changes nothing."""
+    base = policy.unstacked_config(CFG) if unstack else CFG
+    params = policy.unstack_layers(live) if unstack else live
+    cfg = policy.packed_config(base)
+    want = jax.eval_shape(lambda k: policy.init(cfg, k), jax.random.key(0))
+    got = policy.pack_projections(params)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+    dec = got["backbone"]["llm"]["layers_0" if unstack else "layers"]
+    sep = params["backbone"]["llm"]["layers_0" if unstack else "layers"]
+    ax = 0 if unstack else 1
+    np.testing.assert_array_equal(dec["gate_up"]["kernel"],
+                                  jnp.concatenate([sep["gate"]["kernel"], sep["up"]["kernel"]], axis=ax + 1))
+    vis = got["backbone"]["img"]["blocks_1" if unstack else "blocks"]
+    vsep = params["backbone"]["img"]["blocks_1" if unstack else "blocks"]
+    np.testing.assert_array_equal(vis["qkv"]["bias"], jnp.concatenate([vsep[n]["bias"] for n in "qkv"], axis=ax))
+    assert "q" in sep and "q" not in dec  # the caller's tree is not changed
+    assert jax.tree.structure(policy.pack_projections(got)) == jax.tree.structure(got)
+    rng = jax.random.key(3)
+    a = jax.jit(lambda p: policy.loss(p, base, batch, rng)[0])(params)
+    b = jax.jit(lambda p: policy.loss(p, cfg, batch, rng)[0])(got)
+    np.testing.assert_allclose(float(b), float(a), rtol=1e-6)

@@ -103,6 +103,11 @@ class PaliGemmaConfig:
     # as checkpoints hold them (separate q, k, v, gate, up). Fewer, wider matmuls, and no sum of three input
     # gradients in the backward. The same function (`test_fused_projections_are_the_same_function`).
     fuse_projections: bool = False
+    # The params hold each block's q|k|v kernels (and the decoder MLP's gate|up) already concatenated, as one leaf
+    # "qkv" (and "gate_up"): what an inference export stores (`policy.pack_projections`). One wider matmul each, as
+    # with fuse_projections, and nothing concatenated per call; at batch 1 the narrow k and v matmuls (the tower's
+    # 1152 wide, the decoder's 1024) each filled a small part of the GPU's processors.
+    packed_projections: bool = False
 
     @property
     def num_patches(self) -> int:
@@ -185,12 +190,17 @@ def fused_projection(x, params: list, dtype):
     """x [..., d] through the DenseParams `params` as one matmul on their kernels concatenated along the first
     feature axis (heads, or the MLP width) -> the outputs split back, one per param, in the compute dtype."""
     kernels = [k.astype(dtype) for k, _ in params]
-    w = jnp.concatenate(kernels, axis=1)
-    y = jax.lax.dot_general(x.astype(dtype), w, (((x.ndim - 1,), (0,)), ((), ())))
-    if params[0][1] is not None:
-        y = y + jnp.concatenate([b.astype(dtype) for _, b in params], axis=0)
-    cuts = np.cumsum([k.shape[1] for k in kernels])[:-1].tolist()
-    return jnp.split(y, cuts, axis=x.ndim - 1)
+    bias = None if params[0][1] is None else jnp.concatenate([b.astype(dtype) for _, b in params], axis=0)
+    return packed_projection(x, jnp.concatenate(kernels, axis=1), bias, [k.shape[1] for k in kernels], dtype)
+
+
+def packed_projection(x, kernel, bias, sizes, dtype):
+    """x [..., d] through one kernel [d, f, ...] (bias [f, ...] or None) whose first feature axis packs several
+    projections of `sizes` (summing to f) -> their outputs, split back, in the compute dtype."""
+    y = jax.lax.dot_general(x.astype(dtype), kernel.astype(dtype), (((x.ndim - 1,), (0,)), ((), ())))
+    if bias is not None:
+        y = y + bias.astype(dtype)
+    return jnp.split(y, np.cumsum(sizes)[:-1].tolist(), axis=x.ndim - 1)
 
 
 def rms_normalize(x, eps: float):
@@ -313,7 +323,10 @@ class VisionBlock(nn.Module):
         n, h = cfg.vision_heads, cfg.vision_head_dim
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, dtype=dt, param_dtype=pdt, name=name)
         y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln1")(x)
-        if cfg.fuse_projections:
+        if cfg.packed_projections:
+            w, b = DenseParams(cfg.vision_width, (3 * n, h), param_dtype=pdt, name="qkv")()
+            q, k, v = packed_projection(y, w, b, (n, n, n), dt)
+        elif cfg.fuse_projections:
             w = [DenseParams(cfg.vision_width, (n, h), param_dtype=pdt, name=nm)() for nm in ("q", "k", "v")]
             q, k, v = fused_projection(y, w, dt)
         else:
@@ -411,7 +424,16 @@ class DecoderBlock(nn.Module):
             x, y_q, q_pos, m = x[:, -keep_last:], y[:, -keep_last:], positions[:, -keep_last:], m[:, -keep_last:]
         else:
             y_q = y
-        if cfg.fuse_projections:
+        if cfg.packed_projections:
+            nq, nkv = cfg.heads, cfg.kv_heads
+            w, _ = DenseParams(cfg.width, (nq + 2 * nkv, cfg.head_dim), use_bias=False, param_dtype=pdt,
+                               kernel_init=init, name="qkv")()
+            if keep_last is None:
+                q, k, v = packed_projection(y, w, None, (nq, nkv, nkv), dt)
+            else:  # q on the kept rows only
+                (q,) = packed_projection(y_q, w[:, :nq], None, (nq,), dt)
+                k, v = packed_projection(y, w[:, nq:], None, (nkv, nkv), dt)
+        elif cfg.fuse_projections:
             heads_w = lambda heads, name: DenseParams(cfg.width, (heads, cfg.head_dim), use_bias=False,
                                                       param_dtype=pdt, kernel_init=init, name=name)()
             wq, wk, wv = heads_w(cfg.heads, "q"), heads_w(cfg.kv_heads, "k"), heads_w(cfg.kv_heads, "v")
@@ -439,7 +461,11 @@ class DecoderBlock(nn.Module):
         a = checkpoint_name(a, "attn_out")
         x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
         y = RMSNorm(cfg.rms_eps, name="pre_mlp_norm")(x)
-        if cfg.fuse_projections:
+        if cfg.packed_projections:
+            w, _ = DenseParams(cfg.width, (2 * cfg.mlp,), use_bias=False, param_dtype=pdt, kernel_init=init,
+                               name="gate_up")()
+            gate, up = packed_projection(y, w, None, (cfg.mlp, cfg.mlp), dt)
+        elif cfg.fuse_projections:
             mlp_w = lambda name: DenseParams(cfg.width, (cfg.mlp,), use_bias=False, param_dtype=pdt,
                                              kernel_init=init, name=name)()
             gate, up = fused_projection(y, [mlp_w("gate"), mlp_w("up")], dt)

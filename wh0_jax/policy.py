@@ -45,7 +45,7 @@ from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
            "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "unstack_layers",
-           "unstacked_config", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
+           "unstacked_config", "pack_projections", "packed_config", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -158,6 +158,44 @@ def unstack_layers(params: dict) -> dict:
             raise ValueError(f"params/{'/'.join(path)}/{name}: leaves disagree on the layer count {sorted(depth)}")
         for i in range(depth.pop()):
             node[f"{name}_{i}"] = jax.tree.map(lambda a: _layer(a, i), stacked)
+    return out
+
+
+def packed_config(cfg: PolicyConfig) -> PolicyConfig:
+    """cfg whose backbone params hold packed projections (`pack_projections`)."""
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, packed_projections=True))
+
+
+# (the packed leaf, the projections it packs) per block: the decoder's and the vision tower's.
+_PACKS = {("backbone", "llm"): (("qkv", ("q", "k", "v")), ("gate_up", ("gate", "up"))),
+          ("backbone", "img"): (("qkv", ("q", "k", "v")),)}
+
+
+def pack_projections(params: dict) -> dict:
+    """Params -> the same numbers in the layout of `packed_config`: in every decoder block q, k, v become one
+    "qkv" kernel (concatenated along the heads) and gate, up one "gate_up" (along the MLP width); in every vision
+    block q, k, v become one "qkv" (kernel and bias). Stacked and unstacked layouts alike; the caller's tree is
+    not changed, and an already packed tree comes back as it was."""
+    out = dict(params)
+    for path, packs in _PACKS.items():
+        parent = out
+        for key in path:
+            parent[key] = dict(parent[key])
+            parent = parent[key]
+        for name, block in list(parent.items()):
+            if not isinstance(block, dict) or not (name in ("layers", "blocks") or name.startswith(("layers_",
+                                                                                                "blocks_"))):
+                continue
+            stacked = 1 if name in ("layers", "blocks") else 0  # the leading layer axis of a scanned stack
+            block = dict(block)
+            for packed, parts in packs:
+                if not all(pt in block for pt in parts):
+                    continue
+                leaves = [block.pop(pt) for pt in parts]
+                # kernel [(L,) d, f, ...] on its first feature axis; bias [(L,) f, ...] on its first axis
+                block[packed] = {k: jnp.concatenate([lf[k] for lf in leaves], axis=stacked + (k == "kernel"))
+                                 for k in leaves[0]}
+            parent[name] = block
     return out
 
 
