@@ -59,6 +59,9 @@ INFER_OPTIONS = "xla_gpu_enable_triton_gemm=false"
 # (Timed on an H200 on 2026-12-19 and dropped from this list, bench/RESULTS.md: fuse_projections 0.97x,
 # dynamic-slice fusion 1.00x, scan_unroll=2 0.96x at +24 GiB; the cuDNN vision attention, 1.01x, is in the base.)
 VARIANTS = {
+    # q|k|v and gate|up kernels held packed in the params (one leaf each; the optimiser state too): one matmul each
+    # and one input gradient, with no per-step concatenation (what made fuse_projections 0.97x).
+    "packed": (["--set", "policy.backbone.packed_projections=true"], ""),
     # The decoder and tower stacks unrolled: no stacked weights sliced per layer and no saved residuals copied
     # into stacked buffers (the step's `memcpy128` kernels); a longer compile, and XLA's schedule decides memory.
     "no_scan": (["--set", "policy.backbone.scan_layers=false"], ""),

@@ -45,13 +45,19 @@ def _hf_hidden(model, cfg, pix, tok, mask):
     return out.last_hidden_state.numpy(), am
 
 
-@pytest.mark.parametrize("scan", [True, False])
-def test_encode_matches_transformers(tiny_ckpt, scan):
+@pytest.mark.parametrize("scan,packed", [(True, False), (False, False), (True, True)])
+def test_encode_matches_transformers(tiny_ckpt, scan, packed):
+    from wh0_jax import policy
+
     path, model = tiny_ckpt
     cfg, params = hf.load_paligemma(path, dtype="float32", remat_policy="none", scan_layers=scan)
     cfg = dataclasses.replace(cfg, dtype="float32")
     if not scan:  # unscanned layers: split the stacked arrays into per-layer entries
         params = _unstack(params, cfg)
+    if packed:  # q|k|v and gate|up kernels as one leaf each, as an inference export holds them
+        cfg = dataclasses.replace(cfg, packed_projections=True)
+        params = policy.pack_projections({"backbone": params})["backbone"]
+        assert "qkv" in params["llm"]["layers"] and "q" not in params["img"]["blocks"]
     pix, tok, mask = _inputs(cfg)
     ours = np.asarray(paligemma.encode(params, cfg, pix, tok, mask))
     ref, valid = _hf_hidden(model, cfg, pix, tok, mask)

@@ -349,3 +349,18 @@ def test_pack_projections_is_the_packed_layout_with_the_same_loss(live, batch, u
     a = jax.jit(lambda p: policy.loss(p, base, batch, rng)[0])(params)
     b = jax.jit(lambda p: policy.loss(p, cfg, batch, rng)[0])(got)
     np.testing.assert_allclose(float(b), float(a), rtol=1e-6)
+
+
+def test_adapt_layout_follows_the_config(live):
+    """adapt_layout brings checkpoint-layout params to what a config's modules read: unchanged for the trained
+    layout, unstacked per part, packed on request, and idempotent."""
+    same = policy.adapt_layout(live, CFG)
+    assert jax.tree.structure(same) == jax.tree.structure(live)
+    head_flat = dataclasses.replace(CFG, dit=dataclasses.replace(CFG.dit, scan_layers=False))
+    got = policy.adapt_layout(live, head_flat)
+    assert "blocks_0" in got["head"] and "layers" in got["backbone"]["llm"]
+    cfg = policy.packed_config(policy.unstacked_config(CFG))
+    got = policy.adapt_layout(live, cfg)
+    want = jax.eval_shape(lambda k: policy.init(cfg, k), jax.random.key(0))
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    assert jax.tree.structure(policy.adapt_layout(got, cfg)) == jax.tree.structure(got)

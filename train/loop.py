@@ -6,6 +6,8 @@ Multi-host: `jax.distributed.initialize()` runs first when the environment names
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import os
@@ -33,12 +35,20 @@ def maybe_initialize_distributed(force: bool = False) -> None:
 
 
 def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
-    """Policy params from "hf:DIR" (backbone from a PaliGemma2 checkpoint), "run:DIR", "vitra:DIR" or None.
+    """Policy params from "hf:DIR" (backbone from a PaliGemma2 checkpoint), "run:DIR", "vitra:DIR" or None, in
+    the layout of cfg (`policy.adapt_layout`: e.g. packed projections).
 
     "vitra:DIR" is what `wh0 convert vitra` wrote; its model must compute what cfg.policy does.
     """
     if init is None:
         return None
+    from wh0_jax import policy
+
+    params = _init_params_from(cfg, init, rng)
+    return policy.adapt_layout(params, cfg.policy)
+
+
+def _init_params_from(cfg: configs.Config, init: str, rng) -> dict:
     kind, _, path = init.partition(":")
     from wh0_jax import policy
 
@@ -52,7 +62,9 @@ def init_params_from(cfg: configs.Config, init: str | None, rng) -> dict | None:
         if arch:
             raise ValueError(f"--init-hf {path}: checkpoint architecture differs from config "
                              f"{cfg.name!r} in {arch}")
-        params = jax.device_get(policy.init(cfg.policy, rng))
+        base = dataclasses.replace(cfg.policy, backbone=dataclasses.replace(
+            cfg.policy.backbone, scan_layers=True, packed_projections=False))  # the layout of the checkpoint
+        params = jax.device_get(policy.init(base, rng))
         params["backbone"] = backbone
         return params
     if kind == "run":

@@ -45,7 +45,7 @@ from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
            "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "unstack_layers",
-           "unstacked_config", "pack_projections", "packed_config", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
+           "unstacked_config", "pack_projections", "packed_config", "adapt_layout", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -139,12 +139,15 @@ def unstacked_config(cfg: PolicyConfig) -> PolicyConfig:
                                dit=dataclasses.replace(cfg.dit, scan_layers=False))
 
 
-def unstack_layers(params: dict) -> dict:
+def unstack_layers(params: dict, parts=("backbone", "head")) -> dict:
     """Params of scanned stacks -> the same numbers in the layout of `unstacked_config`: each stack's [L, ...]
     leaves become L subtrees `name_0` ... `name_{L-1}` (each layer its own arrays, so nothing is sliced out of a
-    stack when a layer runs). Stacks already unstacked are left as they are."""
+    stack when a layer runs). Only the stacks under `parts` (top-level keys); those already unstacked are left as
+    they are."""
     out = dict(params)
     for path, name in _STACKS:
+        if path[0] not in parts:
+            continue
         parent, node = out, None
         for key in path:  # copy the dicts on the way down: the caller's tree is not changed
             node = dict(parent[key])
@@ -197,6 +200,17 @@ def pack_projections(params: dict) -> dict:
                                  for k in leaves[0]}
             parent[name] = block
     return out
+
+
+def adapt_layout(params: dict, cfg: PolicyConfig) -> dict:
+    """Params in the layout checkpoints hold (scanned stacks, separate projections) -> the layout cfg's modules
+    read: the stacks cfg unscans unstacked (`unstack_layers`), projections packed when cfg packs them
+    (`pack_projections`). A tree already in that layout comes back as it was."""
+    parts = tuple(p for p, scanned in (("backbone", cfg.backbone.scan_layers), ("head", cfg.dit.scan_layers))
+                  if not scanned)
+    if parts:
+        params = unstack_layers(params, parts)
+    return pack_projections(params) if cfg.backbone.packed_projections else params
 
 
 def trainable_mask(params: dict, cfg: PolicyConfig) -> dict:
