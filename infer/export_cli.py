@@ -22,6 +22,11 @@ def main(argv: list[str]) -> int:
                    help="compute: kernels / embeddings in the compute dtype (bf16 models: half the size)")
     p.add_argument("--seed", type=int, default=0, help="--random-init seed")
     p.add_argument("--no-prior", action="store_true", help="grasp prior off by default in the artifact")
+    p.add_argument("--layers", default="stacked", choices=["stacked", "unstacked"],
+                   help="unstacked: each layer's weights stored and passed as their own arrays (not sliced out of "
+                        "a stack per call)")
+    p.add_argument("--projections", default="separate", choices=["separate", "packed"],
+                   help="packed: the backbone's q|k|v and gate|up kernels stored as one leaf each (one matmul)")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
@@ -29,7 +34,8 @@ def main(argv: list[str]) -> int:
 
     plats = tuple(x.strip() for x in a.platforms.split(",") if x.strip())
     prior = dict(ex.DEFAULT_PRIOR, enabled=not a.no_prior)
-    kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior)
+    kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior,
+              unstack=a.layers == "unstacked", pack=a.projections == "packed")
     t0 = time.perf_counter()
     try:
         if a.run:
@@ -47,6 +53,7 @@ def main(argv: list[str]) -> int:
         return 1
     size = os.path.getsize(a.out) / 2 ** 20
     print(f"wrote {a.out} ({size:.1f} MiB) in {time.perf_counter() - t0:.1f} s: config {m['config']}, step "
-          f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}), platforms {m['platforms']}, "
+          f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}, {m['layers']} layers, "
+          f"{m['projections']} projections), platforms {m['platforms']}, "
           f"sha256 {m['hash'][:16]}")
     return 0

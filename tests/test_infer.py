@@ -395,6 +395,10 @@ def test_export_cli(run, tmp_path, capsys):
                      "--no-prior"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert load(path).prior.enabled is False
+    assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--platforms", "cpu",
+                     "--layers", "unstacked", "--projections", "packed"]) == 0
+    assert "unstacked layers, packed projections" in capsys.readouterr().out
+    assert load(path).manifest["projections"] == "packed"
     assert cli.main(["export", "--run", str(tmp_path / "nope"), "--out", path]) == 2
     assert cli.main(["export", "--run", out, "--out", path]) == 1        # no tokenizer at hand
     assert "pass --tokenizer" in capsys.readouterr().err
