@@ -15,7 +15,7 @@ guidance); the caller passes which rows as a bool vector, so dropout and guidanc
 
 A sampler knows its timesteps up front, so it runs the model in two parts: `DiT.prepare` once (the condition and
 state tokens, and the adaLN modulations of every block and the final layer at every step, one batched matmul over
-the stacked blocks) and `DiT.denoise` per step (action tokens, blocks, output). Together they are `DiT.__call__`.
+the stacked blocks, one per block when unscanned) and `DiT.denoise` per step (action tokens, blocks, output). Together they are `DiT.__call__`.
 """
 from __future__ import annotations
 
@@ -195,15 +195,15 @@ class DiT(nn.Module):
         """Positions start:stop of the learned positional embedding (0, 1: condition and state; 2: actions)."""
         return self.pos_embed.astype(self._dtype())[None, start:stop]
 
-    def _adaln_params(self) -> dict:
-        """Every block's adaLN params, stacked over blocks: {"kernel": [L d 6d], "bias": [L 6d]}.
-
-        Scanned blocks store them stacked (read in place); unscanned ones are stacked here (a copy).
-        """
+    def _adaln_all(self, sc: Float[Array, "m d"]) -> Float[Array, "L m 6d"]:
+        """Every block's adaLN output for the rows sc (= silu(c)): one batched matmul over the stacked kernels of
+        scanned blocks, read in place; one matmul per block for unscanned ones (no stacked copy of their kernels)."""
         p = self.variables["params"]
         if self.cfg.scan_layers:
-            return p["blocks"]["adaLN"]
-        return jax.tree.map(lambda *a: jnp.stack(a), *[p[f"blocks_{i}"]["adaLN"] for i in range(self.cfg.depth)])
+            return _stacked_linear(p["blocks"]["adaLN"], sc, self._dtype())
+        one = lambda a: {"kernel": a["kernel"][None], "bias": a["bias"][None]}  # noqa: E731
+        return jnp.concatenate([_stacked_linear(one(p[f"blocks_{i}"]["adaLN"]), sc, self._dtype())
+                                for i in range(self.cfg.depth)], axis=0)
 
     def run_blocks(self, h: Float[Array, "n s d"], c: Float[Array, "n d"] | None,
                    mod: Float[Array, "L n 6d"] | None = None) -> Float[Array, "n s d"]:
@@ -252,7 +252,7 @@ class DiT(nn.Module):
         z = self.cond_embed(cog, uncond)
         c = z[None] + self.time_embed(t)[:, None]                     # [S n d]
         sc = nn.silu(c)
-        mod = _stacked_linear(self._adaln_params(), sc.reshape((-1, sc.shape[-1])), self._dtype())  # [L S*n 6d]
+        mod = self._adaln_all(sc.reshape((-1, sc.shape[-1])))                                       # [L S*n 6d]
         mod = mod.reshape(mod.shape[:1] + sc.shape[:2] + mod.shape[-1:])                           # [L S n 6d]
         prefix = jnp.stack([z, self.state_token(state, state_mask)], axis=1) + self._pos(0, 2)
         return {"prefix": prefix, "mod": mod, "final_mod": self.final_adaLN(sc)}
