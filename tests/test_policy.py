@@ -300,16 +300,21 @@ def test_cognition_only_last_layer_matches_full_layer(params, batch, scan):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
 
 
+def _assert_layout_of(params, cfg):
+    """params have exactly the tree (names, shapes, dtypes) that `policy.init(cfg)` gives."""
+    want = jax.eval_shape(lambda k: policy.init(cfg, k), jax.random.key(0))
+    assert jax.tree.structure(params) == jax.tree.structure(want)
+    for g, w in zip(jax.tree.leaves(params), jax.tree.leaves(want)):
+        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+
+
 def test_unstack_layers_is_the_unscanned_layout_with_the_same_loss(live, batch):
     """unstack_layers gives exactly the tree an unscanned config initialises (names, shapes, dtypes), layer i's
     leaves are slice i of the stacks, the caller's tree is untouched, and the unscanned model computes the same
     loss from it as the scanned one from the stacks; a second unstack changes nothing."""
     flat = policy.unstacked_config(CFG)
-    want = jax.eval_shape(lambda k: policy.init(flat, k), jax.random.key(0))
     got = policy.unstack_layers(live)
-    assert jax.tree.structure(got) == jax.tree.structure(want)
-    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+    _assert_layout_of(got, flat)
     assert "layers" in live["backbone"]["llm"] and "blocks" in live["head"]  # not changed in place
     last = CFG.backbone.depth - 1
     np.testing.assert_array_equal(got["backbone"]["llm"][f"layers_{last}"]["up"]["kernel"],
@@ -330,11 +335,8 @@ def test_pack_projections_is_the_packed_layout_with_the_same_loss(live, batch, u
     base = policy.unstacked_config(CFG) if unstack else CFG
     params = policy.unstack_layers(live) if unstack else live
     cfg = policy.packed_config(base)
-    want = jax.eval_shape(lambda k: policy.init(cfg, k), jax.random.key(0))
     got = policy.pack_projections(params)
-    assert jax.tree.structure(got) == jax.tree.structure(want)
-    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+    _assert_layout_of(got, cfg)
     dec = got["backbone"]["llm"]["layers_0" if unstack else "layers"]
     sep = params["backbone"]["llm"]["layers_0" if unstack else "layers"]
     ax = 0 if unstack else 1
@@ -361,6 +363,5 @@ def test_adapt_layout_follows_the_config(live):
     assert "blocks_0" in got["head"] and "layers" in got["backbone"]["llm"]
     cfg = policy.packed_config(policy.unstacked_config(CFG))
     got = policy.adapt_layout(live, cfg)
-    want = jax.eval_shape(lambda k: policy.init(cfg, k), jax.random.key(0))
-    assert jax.tree.structure(got) == jax.tree.structure(want)
+    _assert_layout_of(got, cfg)
     assert jax.tree.structure(policy.adapt_layout(got, cfg)) == jax.tree.structure(got)
