@@ -234,8 +234,8 @@ def main(argv=None) -> int:
                 r["layout"] = layout
             rows += new_rows
             if a.profile:
-                profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w,
-                                                         f"infer_b{batches[0]}_{layout.replace('+', '_')}_{vname or 'default'}")
+                hlo_tag = f"infer_b{batches[0]}_{layout.replace('+', '_')}_{vname or 'default'}"
+                profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w, hlo_tag)
             del pol  # its device buffers go before the next variant's
         os.remove(path)
 
@@ -244,8 +244,8 @@ def main(argv=None) -> int:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'layout':<16} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | {'fn p50 ms':>9} | "
-          f"{'pre p50 ms':>10} | {'first call s':>12} | peer")
+    print(f"{'layout':<16} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | "
+          f"{'fn p50 ms':>9} | {'pre p50 ms':>10} | {'first call s':>12} | peer")
     print("-" * 136)
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"

@@ -53,7 +53,7 @@ def test_encode_matches_transformers(tiny_ckpt, scan, packed):
     cfg, params = hf.load_paligemma(path, dtype="float32", remat_policy="none", scan_layers=scan)
     cfg = dataclasses.replace(cfg, dtype="float32")
     if not scan:  # unscanned layers: split the stacked arrays into per-layer entries
-        params = _unstack(params, cfg)
+        params = policy.unstack_layers({"backbone": params})["backbone"]
     if packed:  # q|k|v and gate|up kernels as one leaf each, as an inference export holds them
         cfg = dataclasses.replace(cfg, packed_projections=True)
         params = policy.pack_projections({"backbone": params})["backbone"]
@@ -68,15 +68,6 @@ def test_encode_matches_transformers(tiny_ckpt, scan, packed):
     tok2 = np.where(mask, tok, 17)
     ours2 = np.asarray(paligemma.encode(params, cfg, pix, tok2, mask))
     np.testing.assert_allclose(ours2[valid], ours[valid], atol=1e-5)
-
-
-def _unstack(params, cfg):
-    out = jax.tree.map(lambda x: x, params)
-    for part, name, depth in (("img", "blocks", cfg.vision_depth), ("llm", "layers", cfg.depth)):
-        stacked = out[part].pop(name)
-        for i in range(depth):
-            out[part][f"{name}_{i}"] = jax.tree.map(lambda x: x[i], stacked)
-    return out
 
 
 def test_vision_tower_matches_transformers(tiny_ckpt):

@@ -45,7 +45,8 @@ from wh0_jax.policy_config import DiffusionConfig, DiTConfig, PolicyConfig
 
 __all__ = ["PolicyConfig", "DiTConfig", "DiffusionConfig", "init", "loss", "sample", "example_batch",
            "encode", "cognition", "head_eps", "sample_head", "trainable_mask", "cast_compute", "unstack_layers",
-           "unstacked_config", "pack_projections", "packed_config", "adapt_layout", "load", "obs_from_vitra", "BATCH_KEYS", "OBS_KEYS"]
+           "unstacked_config", "pack_projections", "packed_config", "adapt_layout", "load", "obs_from_vitra",
+           "BATCH_KEYS", "OBS_KEYS"]
 
 OBS_KEYS = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask", "source")
 BATCH_KEYS = OBS_KEYS + ("actions",)
@@ -142,18 +143,18 @@ def unstacked_config(cfg: PolicyConfig) -> PolicyConfig:
 def unstack_layers(params: dict, parts=("backbone", "head")) -> dict:
     """Params of scanned stacks -> the same numbers in the layout of `unstacked_config`: each stack's [L, ...]
     leaves become L subtrees `name_0` ... `name_{L-1}` (each layer its own arrays, so nothing is sliced out of a
-    stack when a layer runs). Only the stacks under `parts` (top-level keys); those already unstacked are left as
-    they are."""
+    stack when a layer runs). Only the stacks under `parts` (top-level keys) that the tree has; those already
+    unstacked are left as they are."""
     out = dict(params)
     for path, name in _STACKS:
-        if path[0] not in parts:
-            continue
-        parent, node = out, None
+        node = out
         for key in path:  # copy the dicts on the way down: the caller's tree is not changed
-            node = dict(parent[key])
-            parent[key] = node
-            parent = node
-        if name not in node:
+            if path[0] not in parts or key not in node:
+                node = None
+                break
+            node[key] = dict(node[key])
+            node = node[key]
+        if node is None or name not in node:
             continue
         stacked = node.pop(name)
         depth = {int(x.shape[0]) for x in jax.tree.leaves(stacked)}
