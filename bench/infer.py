@@ -3,7 +3,7 @@
     python bench/infer.py [--config paligemma2_3b_224] [--run RUN_DIR] [--batch 1,4] [--iters 30]
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
                           [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
-                          [--layout stacked,unstacked]
+                          [--layout stacked,unstacked,unstacked+packed]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -211,8 +211,8 @@ def main(argv=None) -> int:
             m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack)
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
-        print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {layout}) in {export_s:.1f} s",
-              flush=True)
+        print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {layout}) in "
+              f"{export_s:.1f} s", flush=True)
         exports[layout] = {"export_s": export_s, "artifact_mib": size_mb}
         load_s = None
         for vname, opts in variants:
@@ -250,8 +250,8 @@ def main(argv=None) -> int:
     for r in rows:
         peer = "; ".join(f"{args or 'default'}: p50 {p50:.1f} ms ({p50 / r['p50_ms']:.2f}x ours)"
                          for args, p50, _ in peer_p50.get(r["batch"], []))
-        print(f"{r['layout']:<16} | {(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | {r['p50_ms']:>11.2f} | "
-              f"{r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | {r['pre_p50_ms']:>10.2f} | "
+        print(f"{r['layout']:<16} | {(r['xla_opts'] or 'default')[:24]:<24} | {r['batch']:>5} | "
+              f"{r['p50_ms']:>11.2f} | {r['p90_ms']:>11.2f} | {r['fn_p50_ms']:>9.2f} | {r['pre_p50_ms']:>10.2f} | "
               f"{r['first_call_s']:>12.1f} | {peer or '-'}")
     for pr in peers:
         if "error" in pr:

@@ -7,7 +7,6 @@ Multi-host: `jax.distributed.initialize()` runs first when the environment names
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import math
 import os

@@ -15,7 +15,8 @@ guidance); the caller passes which rows as a bool vector, so dropout and guidanc
 
 A sampler knows its timesteps up front, so it runs the model in two parts: `DiT.prepare` once (the condition and
 state tokens, and the adaLN modulations of every block and the final layer at every step, one batched matmul over
-the stacked blocks, one per block when unscanned) and `DiT.denoise` per step (action tokens, blocks, output). Together they are `DiT.__call__`.
+the stacked blocks, one per block when unscanned) and `DiT.denoise` per step (action tokens, blocks, output).
+Together they are `DiT.__call__`.
 """
 from __future__ import annotations
 
