@@ -248,6 +248,9 @@ def main(argv=None) -> int:
                 profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w, hlo_tag)
             del pol  # its device buffers go before the next variant's
         os.remove(path)
+        if a.json_out:  # the exports so far (a temp file, then a rename): a run stopped from outside keeps them
+            write_json(a.json_out, {"bench": "infer", "partial": True, "device": device(), "results": rows,
+                                    "exports": exports, "profiles": profiles, "peer": peers})
 
     peer_p50 = {}
     for pr in peers:
