@@ -4,7 +4,7 @@
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
                           [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
                           [--layout unstacked+packed,stacked,unstacked,stacked+packed]
-                          [--config-variant "policy.dit.attn_impl=reduce" ...]
+                          [--config-variant "policy.dit.attn_impl=einsum" ...]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -16,7 +16,8 @@ device (before JAX takes the card), once per --peer-args, and the table gives ou
 Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
 (`load(..., compiler_options=...)`) and times it again: one row per variant and batch size. Each --layout is one
 export (the param layout of `export_policy(..., unstack=..., pack=...)`), timed with every variant; each
---config-variant is one more export per layout, of the same random params under those config overrides.
+--config-variant is one more export per layout, of the same random params under those config overrides (the DiT's
+attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl).
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`) and prints its GPU
 kernel time by kind and its top kernels; with WH0_BENCH_HLO_DIR set, its optimised HLO is written there (gzip).
 """
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
                         "with '+packed' (q|k|v and gate|up kernels packed: export's pack); default: the export's")
     p.add_argument("--config-variant", action="append", default=[], metavar="'KEY=VALUE [KEY=VALUE ...]'",
                    help="(repeat) one more export per layout with these config overrides on top of --set (random "
-                        "init only: the same params), e.g. 'policy.dit.attn_impl=reduce'; timed like the others")
+                        "init only: the same params), e.g. 'policy.dit.attn_impl=einsum'; timed like the others")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     if a.config_variant and a.run:
@@ -218,12 +219,14 @@ def main(argv=None) -> int:
 
             sets = dict(kv.split("=", 1) for kv in a.set + cv.split())
             cfg = configs.override(configs.get(a.config), sets)
-            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack)
+            # a variant that names the DiT's attention gets it; the others get the export's default
+            dit = {"dit_attn": None} if "policy.dit.attn_impl" in sets else {}
+            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack, **dit)
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {name}) in "
               f"{export_s:.1f} s", flush=True)
-        exports[name] = {"export_s": export_s, "artifact_mib": size_mb}
+        exports[name] = {"export_s": export_s, "artifact_mib": size_mb, "dit_attention": m["dit_attention"]}
         load_s = None
         for vname, opts in variants:
             t0 = time.perf_counter()

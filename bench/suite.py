@@ -57,15 +57,11 @@ TILES = ("64,64,32,32,4,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "64,64,32,32
 # name -> (train_step.py arguments, extra XLA_FLAGS).
 # (Timed on an H200 on 2026-12-19 and dropped from this list, bench/RESULTS.md: fuse_projections 0.97x,
 # dynamic-slice fusion 1.00x, scan_unroll=2 0.96x at +24 GiB; the cuDNN vision attention, 1.01x, is in the base.
-# On 2026-12-20: packed_projections 0.986x.)
+# On 2026-12-20: packed_projections 0.986x; no_scan, `policy.backbone.scan_layers=false` with each layer
+# rematerialised, did not finish compiling in 318 s, past the 2-minute compile goal.)
 VARIANTS = {
-    # The decoder and tower stacks unrolled, each layer still rematerialised under the base's policy: no stacked
-    # weights sliced per layer and no saved residuals copied into stacked buffers (the step's `memcpy128`
-    # kernels); a longer compile. (Timed 1.036x on 2026-12-20 when unscanned layers lost their remat policy, at
-    # 95.9 GiB: that was the cost of saving everything, not of the scan.)
-    "no_scan": (["--set", "policy.backbone.scan_layers=false"], ""),
-    # AdamW's first moment in bf16 (optim.mu_dtype): 5 GiB less state for the 3B policy (an H100 has 74.5 GiB;
-    # the base used 73.2 GiB on an H200) and fewer bytes through the optimiser update.
+    # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x and 1.006x in two runs, at 68.1 GiB instead
+    # of 73.2; kept here for an H100, whose ~75 GiB the base nearly fills.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
     # The step without CUDA-graph command buffers (XLA's default puts most kernels in them).
     "command_buffers_off": ([], "--xla_gpu_enable_command_buffer="),

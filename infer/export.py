@@ -64,7 +64,14 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
     return policy.cast_compute(params, cfg.policy)
 
 
-def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False) -> configs.Config:
+# The exported DiT's attention: "reduce" (`dit.causal_attention`), the same function as training's einsum path to
+# float rounding. On an H200 (bench/RESULTS.md, 2026-12-20) the exported function took 14.68 ms at batch 1 against
+# 15.22 with "einsum" (one run each, same params), and its first compile 55 s against 73.
+DIT_ATTN = "reduce"
+
+
+def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False,
+                     dit_attn: str | None = None) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
@@ -76,6 +83,7 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     so a GEMM library call (cuBLAS) reads them in place, for 12 times the param leaves to pass per call.
     pack: the backbone's q|k|v and gate|up kernels packed into one leaf each (`policy.packed_config`; params of
     `policy.pack_projections`): one wider matmul each, nothing concatenated per call.
+    dit_attn: the DiT blocks' attention (`DiTConfig.attn_impl`) in place of the config's (None: the config's).
     """
     p = cfg.policy
     if unstack:
@@ -84,7 +92,8 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
         p = policy.packed_config(p)
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
                              remat_policy="none")
-    dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none")
+    dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none",
+                              attn_impl=dit_attn or p.dit.attn_impl)
     diff = dataclasses.replace(p.diffusion, sample_unroll=True)
     return dataclasses.replace(cfg, policy=dataclasses.replace(p, backbone=bb, dit=dit, diffusion=diff))
 
@@ -105,7 +114,7 @@ def portable_config(cfg: configs.Config) -> configs.Config:
 
 
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = True,
-          pack: bool = True):
+          pack: bool = True, dit_attn: str | None = DIT_ATTN):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`;
     with unstack and pack too, the leaves are those of `policy.unstack_layers` and `policy.pack_projections`)."""
     if unroll and unstack:
@@ -113,7 +122,8 @@ def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: 
     if unroll and pack:
         params = policy.pack_projections(params)
     leaves, treedef = jax.tree.flatten(params)
-    fn = jax.jit(sample_function(portable_config(inference_config(cfg, unstack, pack) if unroll else cfg), treedef))
+    run_cfg = inference_config(cfg, unstack, pack, dit_attn) if unroll else cfg
+    fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
     exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves
@@ -167,7 +177,7 @@ def _aval_json(a) -> dict:
 def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
                   origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
-                  unstack: bool = True, pack: bool = True) -> dict:
+                  unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
@@ -176,6 +186,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     pack: the backbone's q|k|v and gate|up kernels stored packed, one matmul each (`inference_config`).
     Both are the default: the full 3B call at batch 1 took 16.12 / 15.29 ms (two runs) against 16.82 ms stacked
     with separate projections, and its first compile about a minute against two (H200, bench/RESULTS.md).
+    dit_attn: the DiT's attention in the export (default `DIT_ATTN`; None: the config's `policy.dit.attn_impl`).
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -183,7 +194,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         params = cast_for_inference(params, cfg)
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
-    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack)
+    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})
@@ -199,6 +210,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
+        "dit_attention": dit_attn or p.dit.attn_impl,
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order

@@ -28,6 +28,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--projections", default="packed", choices=["separate", "packed"],
                    help="packed (default): the backbone's q|k|v and gate|up kernels stored as one leaf each (one "
                         "matmul); separate: as trained")
+    p.add_argument("--dit-attention", default="reduce", choices=["reduce", "einsum", "config"],
+                   help="the DiT blocks' attention: reduce (default; fused reductions, the same function), einsum "
+                        "(two batched matmuls, as trained), config (the run's policy.dit.attn_impl)")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
@@ -36,7 +39,8 @@ def main(argv: list[str]) -> int:
     plats = tuple(x.strip() for x in a.platforms.split(",") if x.strip())
     prior = dict(ex.DEFAULT_PRIOR, enabled=not a.no_prior)
     kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior,
-              unstack=a.layers == "unstacked", pack=a.projections == "packed")
+              unstack=a.layers == "unstacked", pack=a.projections == "packed",
+              dit_attn=None if a.dit_attention == "config" else a.dit_attention)
     t0 = time.perf_counter()
     try:
         if a.run:
@@ -55,6 +59,6 @@ def main(argv: list[str]) -> int:
     size = os.path.getsize(a.out) / 2 ** 20
     print(f"wrote {a.out} ({size:.1f} MiB) in {time.perf_counter() - t0:.1f} s: config {m['config']}, step "
           f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}, {m['layers']} layers, "
-          f"{m['projections']} projections), platforms {m['platforms']}, "
+          f"{m['projections']} projections, {m['dit_attention']} DiT attention), platforms {m['platforms']}, "
           f"sha256 {m['hash'][:16]}")
     return 0

@@ -31,17 +31,20 @@ def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
     """--layout and --config-variant: one export each (layouts x [base, variants]), each timed and named."""
     out = tmp_path / "infer.json"
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1", "--iters", "2",
-                        "--warmup", "1", "--layout", "stacked", "--config-variant", "policy.dit.attn_impl=reduce",
+                        "--warmup", "1", "--layout", "stacked", "--config-variant", "policy.dit.attn_impl=einsum",
                         "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert [(row["layout"], row["config_variant"]) for row in res["results"]] == [
-        ("stacked", ""), ("stacked", "policy.dit.attn_impl=reduce")]
+        ("stacked", ""), ("stacked", "policy.dit.attn_impl=einsum")]
     assert all(row["finite"] and row["p50_ms"] > 0 for row in res["results"])
-    assert set(res["exports"]) == {"stacked", "stacked policy.dit.attn_impl=reduce"}
-    assert res["exports"]["stacked"]["param_leaves"] == res["exports"]["stacked policy.dit.attn_impl=reduce"][
+    assert set(res["exports"]) == {"stacked", "stacked policy.dit.attn_impl=einsum"}
+    assert res["exports"]["stacked"]["param_leaves"] == res["exports"]["stacked policy.dit.attn_impl=einsum"][
         "param_leaves"]  # the same params
-    assert "stacked policy.dit.attn_impl=reduce" in r.stdout
+    assert "stacked policy.dit.attn_impl=einsum" in r.stdout
+    # the export's default DiT attention, unless the variant names one
+    assert res["exports"]["stacked"]["dit_attention"] == "reduce"
+    assert res["exports"]["stacked policy.dit.attn_impl=einsum"]["dit_attention"] == "einsum"
     bad = subprocess.run([sys.executable, "bench/infer.py", "--run", str(tmp_path), "--config-variant", "a=b"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode == 2 and "only with a random init" in bad.stderr
@@ -124,7 +127,7 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--batch", "2",
                         "--stages", "attention,train_pallas,peer_step,variants", "--tiles", "16,16,16,16,4,2",
-                        "--variant", "no_scan", "--variant", "command_buffers_off",
+                        "--variant", "mu_bf16", "--variant", "command_buffers_off",
                         "--attention-args", "--batch 2 --seq 40 --heads 4 --kv-heads 2 --head-dim 32 --iters 2",
                         "--train-args", "--steps 1 --warmup 1", "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -140,13 +143,13 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     # The variants stage: each option alone on the base that ran (pallas, the same tiles).
     var = st["variants"]
     assert var["base"] == "pallas" and var["base_samples_per_s"] == row["samples_per_s"]
-    ns, cb = var["runs"]["no_scan"]["row"], var["runs"]["command_buffers_off"]["row"]
-    assert ns["set"]["policy.backbone.scan_layers"] is False
+    ns, cb = var["runs"]["mu_bf16"]["row"], var["runs"]["command_buffers_off"]["row"]
+    assert ns["set"]["optim.mu_dtype"] == "bfloat16"
     assert ns["attn"] == "pallas" and ns["samples_per_s"] > 0
     assert ns["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
     assert ns["set"]["policy.backbone.vision_attn_impl"] == "cudnn"
     # A variant of XLA flags reaches the step's process (the row records its XLA_FLAGS); the base's options stay.
     assert "--xla_gpu_enable_command_buffer=" in cb["xla_flags"]
-    assert "policy.backbone.scan_layers" not in cb["set"]
+    assert "optim.mu_dtype" not in cb["set"]
     assert cb["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
-    assert "  no_scan              | ok" in r.stdout
+    assert "  mu_bf16              | ok" in r.stdout

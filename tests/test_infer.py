@@ -388,26 +388,32 @@ def test_unstacked_export_gives_the_same_actions(tmp_path, pack):
 
 
 def test_reduce_attention_export_gives_the_same_actions(tmp_path):
-    """An export whose DiT attends through fused reductions (dit.attn_impl="reduce") samples the actions of the
-    einsum export from the same params (float32, to rounding): the option can be timed on the exported call."""
+    """The export's default DiT attention, fused reductions (`export.DIT_ATTN` = "reduce"), samples the actions of
+    an export with training's einsum attention from the same params (float32, to rounding); the manifest names
+    each; dit_attn=None takes the config's."""
     cfg = configs.get("tiny")
-    red = configs.override(cfg, {"policy.dit.attn_impl": "reduce"})
     params = policy.init(cfg.policy, jax.random.key(0))
     params = {**params, "head": jax.tree.map(lambda x: x + 0.02 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
                                              params["head"])}  # adaLN-Zero starts at eps = 0: make the head live
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
-    for c, name in ((cfg, "e.wh0"), (red, "r.wh0")):
-        ex.export_policy(c, params, str(tmp_path / name), tokenizer_dir=tok, platforms=("cpu",))
+    me = ex.export_policy(cfg, params, str(tmp_path / "e.wh0"), tokenizer_dir=tok, platforms=("cpu",),
+                          dit_attn="einsum")
+    mr = ex.export_policy(cfg, params, str(tmp_path / "r.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    assert (me["dit_attention"], mr["dit_attention"], ex.DIT_ATTN) == ("einsum", "reduce", "reduce")
+    assert cfg.policy.dit.attn_impl == "einsum"  # training's; the stored config stays the run's
+    stored = json.loads(art.Reader(str(tmp_path / "r.wh0")).read(art.CONFIG).decode())
+    assert stored["policy"]["dit"]["attn_impl"] == "einsum"
     pe, pr = load(str(tmp_path / "e.wh0")), load(str(tmp_path / "r.wh0"))
-    for name, impl in (("e.wh0", "einsum"), ("r.wh0", "reduce")):
-        stored = json.loads(art.Reader(str(tmp_path / name)).read(art.CONFIG).decode())
-        assert stored["policy"]["dit"]["attn_impl"] == impl
     obs = pe.preprocess(*_inputs(2))
     key = np.array([5, 6], np.uint32)
     want = np.asarray(pe.sample_normalized(obs, key))
     assert np.abs(want).max() > 0
     np.testing.assert_allclose(np.asarray(pr.sample_normalized(obs, key)), want, rtol=1e-5,
                                atol=1e-5 * np.abs(want).max())
+    red = configs.override(cfg, {"policy.dit.attn_impl": "reduce"})
+    assert ex.inference_config(red, dit_attn=None).policy.dit.attn_impl == "reduce"
+    assert ex.inference_config(red, dit_attn="einsum").policy.dit.attn_impl == "einsum"
+    assert ex.inference_config(cfg, dit_attn=None).policy.dit.attn_impl == "einsum"
 
 
 def test_export_cli(run, tmp_path, capsys):
