@@ -219,9 +219,10 @@ def main(argv=None) -> int:
 
             sets = dict(kv.split("=", 1) for kv in a.set + cv.split())
             cfg = configs.override(configs.get(a.config), sets)
-            # a variant that names the DiT's attention gets it; the others get the export's default
-            dit = {"dit_attn": None} if "policy.dit.attn_impl" in sets else {}
-            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack, **dit)
+            # a variant that names the DiT's attention gets it (None: the config's); the others the export's default
+            dit_attn = None if "policy.dit.attn_impl" in sets else ex.DIT_ATTN
+            m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack,
+                                 dit_attn=dit_attn)
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {name}) in "

@@ -194,6 +194,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         params = cast_for_inference(params, cfg)
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
+    dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
     exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
@@ -210,7 +211,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
-        "dit_attention": dit_attn or p.dit.attn_impl,
+        "dit_attention": dit_attn,
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order

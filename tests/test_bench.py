@@ -143,11 +143,11 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     # The variants stage: each option alone on the base that ran (pallas, the same tiles).
     var = st["variants"]
     assert var["base"] == "pallas" and var["base_samples_per_s"] == row["samples_per_s"]
-    ns, cb = var["runs"]["mu_bf16"]["row"], var["runs"]["command_buffers_off"]["row"]
-    assert ns["set"]["optim.mu_dtype"] == "bfloat16"
-    assert ns["attn"] == "pallas" and ns["samples_per_s"] > 0
-    assert ns["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
-    assert ns["set"]["policy.backbone.vision_attn_impl"] == "cudnn"
+    mu, cb = var["runs"]["mu_bf16"]["row"], var["runs"]["command_buffers_off"]["row"]
+    assert mu["set"]["optim.mu_dtype"] == "bfloat16"
+    assert mu["attn"] == "pallas" and mu["samples_per_s"] > 0
+    assert mu["set"]["policy.backbone.attn_blocks"] == [16, 16, 16, 16, 4, 2]
+    assert mu["set"]["policy.backbone.vision_attn_impl"] == "cudnn"
     # A variant of XLA flags reaches the step's process (the row records its XLA_FLAGS); the base's options stay.
     assert "--xla_gpu_enable_command_buffer=" in cb["xla_flags"]
     assert "optim.mu_dtype" not in cb["set"]
