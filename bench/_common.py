@@ -95,6 +95,24 @@ def save_hlo(hlo_text: str, tag: str) -> str | None:
     return path
 
 
+def _save_events(events: list, steps: int, tag: str) -> None:
+    """The kernels of the last of `steps` traced calls -> TAG.kernels.json.gz under WH0_BENCH_HLO_DIR (if set)."""
+    import gzip
+
+    d = os.environ.get("WH0_BENCH_HLO_DIR")
+    if not d or not events:
+        return
+    events = sorted(events)
+    last = events[-(len(events) // steps):]
+    t0 = last[0][0]
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, re.sub(r"[^\w.\-]", "_", tag) + ".kernels.json.gz")
+    with gzip.open(path + ".tmp", "wt") as f:
+        json.dump([(a - t0, dur, n[:160], op) for a, dur, n, op in last], f)
+    os.replace(path + ".tmp", path)
+    print(f"kernels of the last traced call written to {path}", flush=True)
+
+
 def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | None = None,
                     tag: str = "profile") -> dict:
     """Trace `steps` calls of `run_once()` (each blocks) and break the GPU kernel time down.
@@ -103,7 +121,9 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
     fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata and
     the top (kernel, HLO instruction, scope) triples (one kernel name, e.g. a memcpy, can serve many instructions).
-    The HLO text is also written by `save_hlo(hlo_text, tag)`.
+    The HLO text is also written by `save_hlo(hlo_text, tag)`, and with WH0_BENCH_HLO_DIR set every kernel of the
+    last traced call (start and duration in ns from the call's first kernel, kernel name, HLO instruction) to
+    TAG.kernels.json.gz beside it, for reading the gaps between kernels offline.
     """
     import collections
     import glob
@@ -128,7 +148,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     names = hlo_op_names(hlo_text) if hlo_text else {}
     per, scopes, ops = collections.Counter(), collections.Counter(), collections.Counter()
     scope_n = collections.Counter()
-    intervals, count = [], 0
+    intervals, count, events = [], 0, []
     for plane in prof.planes:
         if not plane.name.startswith("/device:GPU"):
             continue
@@ -139,6 +159,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
                 per[ev.name] += ev.duration_ns
                 count += 1
                 intervals.append((ev.start_ns, ev.end_ns))
+                events.append((ev.start_ns, ev.duration_ns, ev.name, str(dict(ev.stats).get("hlo_op") or "")))
                 if names:
                     st = dict(ev.stats)
                     op = str(st.get("hlo_op") or ev.name)
@@ -154,6 +175,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
         elif b > end:
             busy += b - end
             end = b
+    _save_events(events, steps, tag)
     kinds = collections.Counter()
     for n, t in per.items():
         kinds[_kernel_kind(n)] += t
