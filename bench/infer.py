@@ -18,8 +18,9 @@ Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the ar
 export (the param layout of `export_policy(..., unstack=..., pack=...)`), timed with every variant; each
 --config-variant is one more export per layout, of the same random params under those config overrides (the DiT's
 attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl).
---profile traces the exported function of each variant at the first batch size (`jax.profiler`) and prints its GPU
-kernel time by kind and its top kernels; with WH0_BENCH_HLO_DIR set, its optimised HLO is written there (gzip).
+--profile traces the exported function of each variant at the first batch size (`jax.profiler`), then the whole call,
+and prints their GPU kernel time by kind and their top kernels; with WH0_BENCH_HLO_DIR set, the optimised HLO and
+the kernels of one traced call are written there (gzip).
 """
 from __future__ import annotations
 
@@ -135,6 +136,13 @@ def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
                          tag=tag)
     pr["hlo_read_back_s"] = hlo_s
     print_profile(pr, f"exported sample, batch {b} (HLO read back in {hlo_s:.1f} s)")
+    # The whole call too (preprocessing, the resize and the copies to and from the device, the prior): what it
+    # adds to the function on the device, and the wall time the device waits on the host.
+    images, instr, fov, state = _inputs(b, h, w)
+    call = ((lambda: pol(images[0], instr[0], fov[0], state[0], "right")) if b == 1 else
+            (lambda: pol.batch(images, instr, fov, state, "right")))
+    pr["call"] = profile_kernels(call, steps=5, hlo_text=hlo, tag=tag + "_call")
+    print_profile(pr["call"], f"whole call, batch {b}")
     return pr
 
 

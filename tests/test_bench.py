@@ -70,6 +70,7 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     # --profile traces each variant's exported function (no GPU kernels on the CPU, but the trace is read back)
     assert set(res["profiles"]) == {"default", "xla_gpu_graph_min_graph_size=1"}
     assert all(p["wall_ms"] > 0 and "by_kind_ms" in p for p in res["profiles"].values())
+    assert all(p["call"]["wall_ms"] > 0 for p in res["profiles"].values())  # the whole call traced too
     # its optimised HLO comes back from the compilation cache, not from a second compile
     first = {row["xla_opts"] or "default": row["first_call_s"] for row in res["results"] if row["batch"] == 1}
     assert all(p["hlo_read_back_s"] < 0.5 * first[k] for k, p in res["profiles"].items()), (res["profiles"], first)
