@@ -48,9 +48,18 @@ def sample_function(cfg: configs.Config, treedef):
     return fn
 
 
+def max_batch(cfg: configs.Config) -> int | None:
+    """The most observations one call of cfg's export serves: the DiT's fused attention kernel ("pallas") is
+    compiled for `attn_max_rows` rows (2 x batch); None (any batch) otherwise."""
+    d = cfg.policy.dit
+    return d.attn_max_rows // 2 if d.attn_impl == "pallas" else None
+
+
 def obs_spec(cfg: configs.Config, batch="b") -> dict:
-    """ShapeDtypeStructs of the exported obs (batch symbolic when `batch` is a str)."""
-    (b,) = export.symbolic_shape(batch) if isinstance(batch, str) else (batch,)
+    """ShapeDtypeStructs of the exported obs (batch symbolic when `batch` is a str, bounded by `max_batch`)."""
+    bound = max_batch(cfg)
+    cons = () if bound is None else (f"{batch} <= {bound}",)
+    (b,) = export.symbolic_shape(batch, constraints=cons) if isinstance(batch, str) else (batch,)
     p, s, l = cfg.policy, cfg.policy.backbone.image_size, cfg.data.prompt_len
     shapes = {"image": ((b, s, s, 3), jnp.uint8), "tokens": ((b, l), jnp.int32), "token_mask": ((b, l), jnp.bool_),
               "fov": ((b, types.FOV_DIM), jnp.float32), "state": ((b, p.state_dim), jnp.float32),
@@ -125,8 +134,20 @@ def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: 
     run_cfg = inference_config(cfg, unstack, pack, dit_attn) if unroll else cfg
     fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-    exp = export.export(fn, platforms=tuple(platforms))(spec, obs_spec(cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
+    # The DiT's fused attention is a Triton kernel on CUDA: jax.export does not promise that Triton's IR
+    # deserializes under another jax, so the runtime loads such an artifact only with the jax that wrote it.
+    checks = [export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if uses_triton(run_cfg) else []
+    exp = export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
+        spec, obs_spec(run_cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves
+
+
+TRITON_CALL = "__gpu$xla.gpu.triton"
+
+
+def uses_triton(cfg: configs.Config) -> bool:
+    """Whether cfg's export holds a Triton kernel (the DiT's fused attention, "pallas")."""
+    return cfg.policy.dit.attn_impl == "pallas"
 
 
 def _tokenizer_members(tok_dir: str | None, cfg: configs.Config, probes) -> tuple[dict, dict]:
@@ -196,6 +217,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
     exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn)
+    kernel_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(
+        cfg.policy, dit=dataclasses.replace(cfg.policy.dit, attn_impl=dit_attn)))
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})
@@ -211,7 +234,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
-        "dit_attention": dit_attn,
+        "dit_attention": dit_attn, "max_batch": max_batch(kernel_cfg),
+        "kernels": ["triton"] if uses_triton(kernel_cfg) else [],
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order

@@ -28,9 +28,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--projections", default="packed", choices=["separate", "packed"],
                    help="packed (default): the backbone's q|k|v and gate|up kernels stored as one leaf each (one "
                         "matmul); separate: as trained")
-    p.add_argument("--dit-attention", default="reduce", choices=["reduce", "einsum", "config"],
+    p.add_argument("--dit-attention", default="reduce", choices=["reduce", "einsum", "pallas", "config"],
                    help="the DiT blocks' attention: reduce (default; fused reductions, the same function), einsum "
-                        "(two batched matmuls, as trained), config (the run's policy.dit.attn_impl)")
+                        "(two batched matmuls, as trained), pallas (QK norm and attention in one Triton kernel on "
+                        "CUDA, reduce on other platforms; at most policy.dit.attn_max_rows / 2 observations a "
+                        "call, and loaded only by the jax that exported it), config (the run's policy.dit.attn_impl)")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex

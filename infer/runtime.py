@@ -376,7 +376,21 @@ class Policy:
 
     # -- calls ----------------------------------------------------------------------------------------------
     def sample_normalized(self, obs: dict, key) -> np.ndarray:
-        """The exported sample on a preprocessed obs dict -> normalised actions [b, 16, 192] (float32)."""
+        """The exported sample on a preprocessed obs dict -> normalised actions [b, 16, 192] (float32).
+
+        An artifact that serves at most `max_batch` observations a call (manifest "max_batch") takes a larger
+        batch in chunks of that size; chunk j > 0 draws its noise from key data mixed with j.
+        """
+        b, mb = len(obs["tokens"]), self.manifest.get("max_batch")
+        if mb and b > mb:
+            parts, bad = [], []
+            for j, lo in enumerate(range(0, b, mb)):
+                k = key if j == 0 else np.random.SeedSequence([*np.asarray(key, np.uint32).tolist(), j]
+                                                              ).generate_state(2, np.uint32)
+                parts.append(self.sample_normalized({n: v[lo:lo + mb] for n, v in obs.items()}, k))
+                bad += self.last_info["nonfinite"]
+            self.last_info["nonfinite"] = bad
+            return np.concatenate(parts, axis=0)
         out = self._fn(self._params, {k: obs[k] for k in OBS_ORDER}, np.asarray(key, np.uint32))
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
@@ -467,6 +481,11 @@ def _check_platform(path: str, manifest: dict) -> None:
     if plat not in manifest.get("platforms", []):
         raise art.ArtifactError(f"{path}: exported for platforms {manifest.get('platforms')}, but this machine's "
                                 f"jax runs on {plat!r}; re-export with `wh0 export ... --platforms {plat}`")
+    made_by = manifest.get("versions", {}).get("jax")
+    if plat == "cuda" and "triton" in manifest.get("kernels", []) and made_by != jax.__version__:
+        raise art.ArtifactError(f"{path}: holds a Triton kernel (the DiT's fused attention) exported with jax "
+                                f"{made_by}; Triton's IR is only read back by the jax that wrote it, and this is "
+                                f"jax {jax.__version__}: re-export here, or with `--dit-attention reduce`")
 
 
 def use_compile_cache(path: str) -> None:

@@ -416,6 +416,40 @@ def test_reduce_attention_export_gives_the_same_actions(tmp_path):
     assert ex.inference_config(cfg, dit_attn=None).policy.dit.attn_impl == "einsum"
 
 
+def test_fused_attention_export(tmp_path, monkeypatch):
+    """dit_attn="pallas": one export for cpu and cuda with the DiT's Triton kernel in its CUDA branch; on the CPU it
+    samples the reduce export's actions; its batch is bounded (manifest max_batch) and the runtime takes a larger
+    one in chunks; on CUDA only the jax that wrote it loads it."""
+    cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4})
+    params = policy.init(cfg.policy, jax.random.key(0))
+    params = {**params, "head": jax.tree.map(lambda x: x + 0.02 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
+                                             params["head"])}
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    mp = ex.export_policy(cfg, params, str(tmp_path / "p.wh0"), tokenizer_dir=tok, dit_attn="pallas")
+    mr = ex.export_policy(cfg, params, str(tmp_path / "r.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    assert (mp["dit_attention"], mp["max_batch"], mp["kernels"]) == ("pallas", 2, ["triton"])
+    assert (mr["max_batch"], mr["kernels"]) == (None, [])
+    assert mp["platforms"] == ["cpu", "cuda"]
+    fn = art.Reader(str(tmp_path / "p.wh0")).read(art.FUNCTION)
+    assert b"xla.gpu.triton" in fn and b"xla.gpu.triton" not in art.Reader(str(tmp_path / "r.wh0")).read(art.FUNCTION)
+    pp, pr = load(str(tmp_path / "p.wh0")), load(str(tmp_path / "r.wh0"))
+    obs = pr.preprocess(*_inputs(3))
+    key = np.array([5, 6], np.uint32)
+    want = np.asarray(pr.sample_normalized({k: v[:2] for k, v in obs.items()}, key))
+    assert np.abs(want).max() > 0
+    got = pp.sample_normalized(obs, key)  # 3 > max_batch 2: two calls
+    assert got.shape == (3, 16, cfg.policy.action_dim) and len(pp.last_info["nonfinite"]) == 3
+    np.testing.assert_allclose(got[:2], want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    np.testing.assert_allclose(got[2:], pp.sample_normalized({k: v[2:] for k, v in obs.items()}, np.array(
+        np.random.SeedSequence([5, 6, 1]).generate_state(2, np.uint32))), rtol=1e-6)
+    assert pp.batch(*_inputs(3)).shape == (3, 16, types.ACTIVE_ACTION_DIM)
+    monkeypatch.setattr(runtime, "platform_name", lambda: "cuda")
+    runtime._check_platform("p.wh0", mp)  # the jax that wrote it
+    with pytest.raises(ArtifactError, match="Triton"):
+        runtime._check_platform("p.wh0", {**mp, "versions": {**mp["versions"], "jax": "0.0.1"}})
+    runtime._check_platform("r.wh0", {**mr, "platforms": ["cuda"], "versions": {"jax": "0.0.1"}})
+
+
 def test_export_cli(run, tmp_path, capsys):
     from wh0_jax import cli
 

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from wh0_jax import dit_attention
 from wh0_jax.paligemma import remat_block, rms_normalize, stack_layers
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
@@ -126,8 +127,12 @@ class DiTBlock(nn.Module):
         y = modulate(_layer_norm(cfg, "norm1")(x), sh1, sc1)
         qkv = _dense(cfg, 3 * d, "qkv")(y)
         qkv = qkv.reshape(qkv.shape[:2] + (3, n_heads, h))  # timm layout: [3, heads, head_dim] on the output
-        q, k = qk_norm(qkv[:, :, :2], NormScale(h, name="q_norm")(), NormScale(h, name="k_norm")())
-        a = causal_attention(q, k, qkv[:, :, 2], cfg.attn_impl).reshape(x.shape[:2] + (d,))
+        w_q, w_k = NormScale(h, name="q_norm")(), NormScale(h, name="k_norm")()
+        if cfg.attn_impl == "pallas":  # QK norm and attention in one kernel on CUDA (inference only)
+            a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows)
+        else:
+            q, k = qk_norm(qkv[:, :, :2], w_q, w_k)
+            a = causal_attention(q, k, qkv[:, :, 2], cfg.attn_impl).reshape(x.shape[:2] + (d,))
         x = x + g1[:, None, :] * _dense(cfg, d, "proj")(a)
 
         y = modulate(_layer_norm(cfg, "norm2")(x), sh2, sc2)

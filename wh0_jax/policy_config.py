@@ -28,7 +28,12 @@ class DiTConfig:
     # same sums as broadcast multiplies reduced over head_dim and over the keys: XLA fuses each, with the QK norm
     # and the softmax's scaling, into one reduction kernel; at inference a block's attention is a few microsecond
     # kernels either way, so fewer of them is the point). The same function to float rounding.
-    attn_impl: Literal["einsum", "reduce"] = "einsum"
+    # "pallas" (inference only, `dit_attention`): the QK norm and the attention as one fused kernel on CUDA, XLA's
+    # "reduce" path on other platforms; no gradient.
+    attn_impl: Literal["einsum", "reduce", "pallas"] = "einsum"
+    # "pallas" with a symbolic batch (an export): the kernel is compiled for this many rows (2 x batch, cond and
+    # uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime splits more).
+    attn_max_rows: int = 16
     # LayerNorm variance as E[(x - E[x])^2] (two passes, as PyTorch's) instead of E[x^2] - E[x]^2 (flax's fast
     # default, one pass with two sums). The two-pass form is a chain of two row reductions each followed by
     # elementwise work, the pattern XLA's GPU compiler fuses, with the modulation after it, into one normalisation

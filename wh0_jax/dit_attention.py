@@ -1,0 +1,135 @@
+"""The DiT blocks' QK-norm + causal attention as one fused kernel on CUDA, for inference; XLA's path elsewhere.
+
+`attention(qkv, w_q, w_k)` is a primitive with one lowering per platform:
+- CUDA: one Pallas (Triton) kernel, one program per (row, head): the RMSNorm of q and k over head_dim, the causal
+  softmax in float32 and the product with v, where XLA's path is about five kernels of a few microseconds each
+  (the DiT's 10 steps x 12 blocks at batch 1 are launch-bound: bench/RESULTS.md);
+- every other platform: `dit.qk_norm` then `dit.causal_attention(..., "reduce")`, the same function.
+So a multi-platform `jax.export` holds both, and each platform runs its own.
+
+Triton kernels take static shapes: the tokens are padded to a power of two, and a symbolic row count (an export's
+2 x batch) to `max_rows`, so such an export's batch is bounded (`export.symbolic_shape(..., constraints=...)`).
+Padded rows are skipped. Forward only: training uses "einsum" or "reduce".
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jaxtyping import Array, Float
+
+try:  # jax's extension API for a primitive of our own
+    from jax.extend.core import Primitive
+except ImportError:  # older jax
+    from jax.core import Primitive
+from jax.interpreters import ad, mlir
+
+EPS = 1e-6
+
+
+def reference(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
+              eps: float = EPS) -> Float[Array, "n s d"]:
+    """XLA's path: `dit.qk_norm` of q and k, then `dit.causal_attention(..., "reduce")` -> [n, s, H * h]."""
+    from wh0_jax.dit import causal_attention, qk_norm
+
+    q, k = qk_norm(qkv[:, :, :2], w_q, w_k, eps)
+    n, s, _, heads, h = qkv.shape
+    return causal_attention(q, k, qkv[:, :, 2], "reduce").reshape(n, s, heads * h)
+
+
+def _pow2(n: int) -> int:
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float):
+    """Program (row r, head i): q, k, v [S, h] of the padded block -> o [S, h] (rows past n_ref[0] skipped)."""
+    r = pl.program_id(0)
+
+    @pl.when(r < n_ref[0])
+    def _():
+        f32 = jnp.float32
+        v = qkv_ref[0, :, 2, 0, :]
+        h = v.shape[-1]
+
+        def norm(x, w):  # dit.qk_norm: RMSNorm in float32, weighted, back to the input dtype
+            x = x.astype(f32)
+            y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
+            return (y * w.astype(f32)[None, :]).astype(v.dtype)
+
+        q = norm(qkv_ref[0, :, 0, 0, :], wq_ref[...])
+        k = norm(qkv_ref[0, :, 1, 0, :], wk_ref[...])
+        logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32) * (h ** -0.5)
+        rows = jax.lax.broadcasted_iota(jnp.int32, logits.shape, 0)
+        cols = jax.lax.broadcasted_iota(jnp.int32, logits.shape, 1)
+        logits = jnp.where((cols <= rows) & (cols < s), logits, jnp.finfo(f32).min)
+        e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+        p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(v.dtype)
+        o_ref[0, :, 0, :] = jnp.dot(p, v, preferred_element_type=f32).astype(o_ref.dtype)
+
+
+def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
+                     eps: float = EPS, max_rows: int | None = None, interpret: bool = False,
+                     num_warps: int = 4) -> Float[Array, "n s d"]:
+    """The kernel on qkv -> [n, s, H * h] (interpret: Pallas' interpreter, any platform).
+
+    A symbolic n is padded to max_rows (required then); the kernel skips the rows past n.
+    """
+    from jax.experimental.pallas import triton as pltriton
+
+    n, s, three, heads, h = qkv.shape
+    if three != 3:
+        raise ValueError(f"dit_attention: qkv must be [n, s, 3, heads, head_dim], got {qkv.shape}")
+    if h & (h - 1):
+        raise ValueError(f"dit_attention: head_dim {h} must be a power of two for the kernel")
+    rows = n if isinstance(n, int) else max_rows
+    if rows is None:
+        raise ValueError("dit_attention: the row count is symbolic (an export); the kernel needs max_rows, the "
+                         "most rows (2 x batch) the export serves")
+    sp = _pow2(s)
+    padded = jax.lax.pad(qkv, jnp.zeros((), qkv.dtype), ((0, rows - n, 0), (0, sp - s, 0)) + ((0, 0, 0),) * 3)
+    count = jnp.asarray(n, jnp.int32).reshape(1)
+    out = pl.pallas_call(
+        functools.partial(_kernel, s=s, eps=eps),
+        out_shape=jax.ShapeDtypeStruct((rows, sp, heads, h), qkv.dtype),
+        grid=(rows, heads),
+        in_specs=[pl.BlockSpec((1,), lambda r, i: (0,)),
+                  pl.BlockSpec((1, sp, 3, 1, h), lambda r, i: (r, 0, 0, i, 0)),
+                  pl.BlockSpec((h,), lambda r, i: (0,)), pl.BlockSpec((h,), lambda r, i: (0,))],
+        out_specs=pl.BlockSpec((1, sp, 1, h), lambda r, i: (r, 0, i, 0)),
+        compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
+        interpret=interpret, name="dit_attention")(count, padded, w_q, w_k)
+    return jax.lax.slice_in_dim(jax.lax.slice_in_dim(out, 0, n, axis=0), 0, s, axis=1).reshape(n, s, heads * h)
+
+
+# ---- the primitive: the kernel on CUDA, XLA's path on every other platform -------------------------------------
+
+attention_p = Primitive("dit_attention")
+
+
+def _abstract(qkv, w_q, w_k, *, eps, max_rows):
+    n, s, _, heads, h = qkv.shape
+    return jax.core.ShapedArray((n, s, heads * h), qkv.dtype)
+
+
+def _no_grad(primals, tangents, **_):
+    raise NotImplementedError("DiT attn_impl 'pallas' is forward-only (inference); train with 'einsum' or "
+                              "'reduce', the same function")
+
+
+attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps))
+attention_p.def_abstract_eval(_abstract)
+ad.primitive_jvps[attention_p] = _no_grad
+mlir.register_lowering(attention_p, mlir.lower_fun(
+    lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps), multiple_results=False))
+mlir.register_lowering(attention_p, mlir.lower_fun(
+    lambda qkv, w_q, w_k, *, eps, max_rows: pallas_attention(qkv, w_q, w_k, eps, max_rows),
+    multiple_results=False), platform="cuda")
+
+
+def attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"], eps: float = EPS,
+              max_rows: int | None = None) -> Float[Array, "n s d"]:
+    """QK-norm + causal attention of qkv ([n, s, 3, heads, head_dim], the timm layout) -> [n, s, heads * head_dim]:
+    the fused kernel on CUDA (a symbolic n padded to max_rows), `reference` elsewhere."""
+    return attention_p.bind(qkv, w_q, w_k, eps=float(eps), max_rows=None if max_rows is None else int(max_rows))
