@@ -61,5 +61,5 @@ def test_primitive_lowers_per_platform():
     qkv, wq, wk = _inputs(n=4, heads=12, h=64, dtype=jnp.bfloat16)
     want = np.asarray(jax.jit(da.reference)(qkv, wq, wk), np.float32)
     np.testing.assert_array_equal(np.asarray(exp.call(qkv, wq, wk), np.float32), want)
-    with pytest.raises(NotImplementedError, match="forward-only"):
+    with pytest.raises(NotImplementedError, match="dit_attention"):
         jax.grad(lambda x: da.attention(x, wq, wk).astype(jnp.float32).sum())(qkv)

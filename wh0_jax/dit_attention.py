@@ -24,7 +24,12 @@ try:  # jax's extension API for a primitive of our own
     from jax.extend.core import Primitive
 except ImportError:  # older jax
     from jax.core import Primitive
-from jax.interpreters import ad, mlir
+from jax.interpreters import mlir
+
+try:
+    from jax.core import ShapedArray
+except ImportError:  # where jax.core no longer names it
+    from jax._src.core import ShapedArray
 
 EPS = 1e-6
 
@@ -110,17 +115,13 @@ attention_p = Primitive("dit_attention")
 
 def _abstract(qkv, w_q, w_k, *, eps, max_rows):
     n, s, _, heads, h = qkv.shape
-    return jax.core.ShapedArray((n, s, heads * h), qkv.dtype)
+    return ShapedArray((n, s, heads * h), qkv.dtype)
 
 
-def _no_grad(primals, tangents, **_):
-    raise NotImplementedError("DiT attn_impl 'pallas' is forward-only (inference); train with 'einsum' or "
-                              "'reduce', the same function")
-
-
+# No differentiation rule: jax.grad through it raises "Differentiation rule for 'dit_attention' not implemented"
+# (training uses "einsum" or "reduce", the same function).
 attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps))
 attention_p.def_abstract_eval(_abstract)
-ad.primitive_jvps[attention_p] = _no_grad
 mlir.register_lowering(attention_p, mlir.lower_fun(
     lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps), multiple_results=False))
 mlir.register_lowering(attention_p, mlir.lower_fun(
