@@ -1,0 +1,102 @@
+"""The DiT's guided DDIM alone (`policy.sample_head`: 10 steps, CFG, cond and uncond in one batch), as the export
+runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per DiT attention implementation.
+
+    python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,einsum,pallas]
+                               [--iters 50] [--json-out FILE]
+
+Random head params and a random cognition feature already on the device; per batch size and attention: the first
+call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
+The DiT is the launch-bound part of the exported function at batch 1 (about 2,500 of its 3,436 kernels), so this
+times an attention kernel where it matters without exporting the 3B model.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import commit, device, percentile, write_json  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paligemma2_3b_224")
+    p.add_argument("--batch", default="1,4")
+    p.add_argument("--attn", default="reduce,einsum,pallas", help="comma list of policy.dit.attn_impl values")
+    p.add_argument("--iters", type=int, default=50)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--json-out", default=None)
+    a = p.parse_args(argv)
+    import jax
+    import jax.numpy as jnp
+
+    from wh0_jax import configs, policy
+    from wh0_jax.infer import export as ex
+
+    impls = [x.strip() for x in a.attn.split(",") if x.strip()]
+    batches = [int(b) for b in a.batch.split(",") if b.strip()]
+    cfg = configs.get(a.config)
+    pcfg = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impls[0]).policy
+    head = policy._head(pcfg)
+    d, w = pcfg.backbone.width, pcfg.dit
+    zeros = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    v = jax.jit(head.init)(jax.random.key(0), zeros(1, pcfg.chunk, pcfg.action_dim), jnp.zeros((1,), jnp.int32),
+                           zeros(1, d), zeros(1, pcfg.state_dim), zeros(1, pcfg.state_dim),
+                           jnp.ones((1, pcfg.chunk, pcfg.action_dim)), jnp.zeros((1,), bool))
+    # adaLN-Zero starts at zero: perturb the head so the actions depend on every block
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda x: (x + 0.02 * rng.standard_normal(x.shape)).astype(
+        jnp.bfloat16 if x.ndim >= 2 else x.dtype), v["params"])
+    params = {"head": params}
+    print(f"DiT: width {w.width}, depth {w.depth}, heads {w.heads}, {pcfg.diffusion.sample_steps} DDIM steps, "
+          f"CFG {pcfg.diffusion.cfg_scale}; {sum(x.size for x in jax.tree.leaves(params)):,} params", flush=True)
+    rows, first = [], {}
+    for b in batches:
+        r = np.random.default_rng(b)
+        cog = jnp.asarray(r.normal(size=(b, d)), jnp.float32)
+        st = jnp.asarray(r.normal(0, 0.3, (b, pcfg.state_dim)), jnp.float32)
+        sm = jnp.ones((b, pcfg.state_dim), jnp.float32)
+        am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
+        x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
+        for impl in impls:
+            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impl).policy
+            f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
+            t0 = time.perf_counter()
+            out = np.asarray(f(params, cog, st, sm, am, x))
+            first_s = time.perf_counter() - t0
+            for _ in range(a.warmup):
+                f(params, cog, st, sm, am, x).block_until_ready()
+            ts = []
+            for _ in range(a.iters):
+                t0 = time.perf_counter()
+                f(params, cog, st, sm, am, x).block_until_ready()
+                ts.append(time.perf_counter() - t0)
+            ref = first.setdefault(b, out)
+            rows.append({"batch": b, "attn": impl, "p50_ms": 1e3 * percentile(ts, 0.5),
+                         "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s,
+                         "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max()),
+                         "finite": bool(np.isfinite(out).all())})
+            q = rows[-1]
+            print(f"batch {b} {impl}: p50 {q['p50_ms']:.3f} ms, p90 {q['p90_ms']:.3f}, first call {first_s:.1f} s, "
+                  f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g}", flush=True)
+    print(f"\n{'batch':>5} | {'attention':<9} | {'p50 ms':>8} | {'p90 ms':>8} | {'first s':>7} | {'vs first':>8}")
+    for q in rows:
+        base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"])
+        print(f"{q['batch']:>5} | {q['attn']:<9} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
+              f"{q['first_call_s']:>7.1f} | {base / q['p50_ms']:>7.2f}x")
+    res = {"bench": "dit_sample", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
+           "jax": jax.__version__, "config": cfg.name, "iters": a.iters, "results": rows,
+           "command": "python bench/dit_sample.py " + " ".join(argv or sys.argv[1:])}
+    if a.json_out:
+        write_json(a.json_out, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
