@@ -55,6 +55,14 @@ def max_batch(cfg: configs.Config) -> int | None:
     return d.attn_max_rows // 2 if d.attn_impl == "pallas" else None
 
 
+TRITON_CALL = "__gpu$xla.gpu.triton"
+
+
+def uses_triton(cfg: configs.Config) -> bool:
+    """Whether cfg's export holds a Triton kernel (the DiT's fused attention, "pallas")."""
+    return cfg.policy.dit.attn_impl == "pallas"
+
+
 def obs_spec(cfg: configs.Config, batch="b") -> dict:
     """ShapeDtypeStructs of the exported obs (batch symbolic when `batch` is a str, bounded by `max_batch`)."""
     bound = max_batch(cfg)
@@ -140,14 +148,6 @@ def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: 
     exp = export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
         spec, obs_spec(run_cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
     return exp, leaves
-
-
-TRITON_CALL = "__gpu$xla.gpu.triton"
-
-
-def uses_triton(cfg: configs.Config) -> bool:
-    """Whether cfg's export holds a Triton kernel (the DiT's fused attention, "pallas")."""
-    return cfg.policy.dit.attn_impl == "pallas"
 
 
 def _tokenizer_members(tok_dir: str | None, cfg: configs.Config, probes) -> tuple[dict, dict]:
