@@ -15,6 +15,8 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
   infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults), --profile,
                 PEER_DIR/peer_torch_infer.py first
+  dit           bench/dit_sample.py at batch 1 and 4: the DiT's guided DDIM alone, as exported, with each DiT
+                attention (reduce, einsum, and the fused Triton kernel "pallas")
   variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
                 per --variant: one option on top of it each (default: every entry of VARIANTS, in order)
 A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
@@ -39,11 +41,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "variants")
-DEFAULT_STAGES = STAGES[:5]
+STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "dit", "variants")
+DEFAULT_STAGES = STAGES[:6]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
-USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 300, "variants": 100}
+USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 300, "dit": 120,
+           "variants": 100}
 # The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field is the grouped-kv-head mode (Blocks.gqa).
 # Backward tiles of 64 (q_bwd: the dk/dv loop's rows and the dq programs'; k_bwd: the dk/dv programs' rows) have
 # not been timed before: their float32 accumulators [64, 256] want 8 warps.
@@ -231,6 +234,14 @@ def main(argv=None) -> int:
                              peak_mem_gib=_find(rec, "peak_mem_gib"))
                 if not r.get("samples_per_s"):
                     r.setdefault("error", _failed(r, "samples/s"))
+            elif name == "dit":
+                out = os.path.join(tmp, "dit.json")
+                r = _run([sys.executable, str(HERE / "dit_sample.py"), "--config", a.config, "--batch", "1,4",
+                          "--attn", "reduce,einsum,pallas", "--json-out", out], left())
+                if os.path.exists(out):
+                    r["results"] = json.loads(Path(out).read_text())["results"]
+                elif "error" not in r:
+                    r["error"] = _failed(r, "JSON")
             else:  # infer
                 out = os.path.join(tmp, "infer.json")
                 cmd = [sys.executable, str(HERE / "infer.py"), "--config", a.config, "--batch", "1", "--iters", "30",
@@ -290,6 +301,8 @@ def print_table(res: dict) -> None:
         elif status == "ok" and name == "infer":
             fig = "; ".join(f"{x['xla_opts'][:20] or 'default'} b{x['batch']}: call p50 {x['p50_ms']:.2f} ms, "
                             f"fn {x['fn_p50_ms']:.2f}" for x in r["results"])
+        elif status == "ok" and name == "dit":
+            fig = "; ".join(f"b{x['batch']} {x['attn']} {x['p50_ms']:.2f} ms" for x in r["results"])
         elif status == "ok" and name == "variants":
             base = r["base_samples_per_s"]
             fig = f"base {r['base']}" + (f" ({base:.1f} samples/s in this run)" if base else "")
