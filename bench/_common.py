@@ -114,14 +114,14 @@ def _save_events(events: list, steps: int, tag: str) -> None:
 
 
 def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | None = None,
-                    tag: str = "profile") -> dict:
+                    tag: str = "profile", write_hlo: bool = True) -> dict:
     """Trace `steps` calls of `run_once()` (each blocks) and break the GPU kernel time down.
 
     Returns per call: device kernel time, the wall time, the busy time (union of kernel intervals: wall - busy is
     time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
     fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata and
     the top (kernel, HLO instruction, scope) triples (one kernel name, e.g. a memcpy, can serve many instructions).
-    The HLO text is also written by `save_hlo(hlo_text, tag)`, and with WH0_BENCH_HLO_DIR set every kernel of the
+    The HLO text is also written by `save_hlo(hlo_text, tag)` (unless write_hlo is False), and with WH0_BENCH_HLO_DIR set every kernel of the
     last traced call (start and duration in ns from the call's first kernel, kernel name, HLO instruction) to
     TAG.kernels.json.gz beside it, for reading the gaps between kernels offline.
     """
@@ -133,7 +133,7 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     import jax
     from jax.profiler import ProfileData
 
-    saved = save_hlo(hlo_text, tag)
+    saved = save_hlo(hlo_text, tag) if write_hlo else None
     if saved:
         print(f"optimised HLO written to {saved}", flush=True)
     run_once()

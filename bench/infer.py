@@ -141,7 +141,7 @@ def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
     images, instr, fov, state = _inputs(b, h, w)
     call = ((lambda: pol(images[0], instr[0], fov[0], state[0], "right")) if b == 1 else
             (lambda: pol.batch(images, instr, fov, state, "right")))
-    pr["call"] = profile_kernels(call, steps=5, hlo_text=hlo, tag=tag + "_call")
+    pr["call"] = profile_kernels(call, steps=5, hlo_text=hlo, tag=tag + "_call", write_hlo=False)
     print_profile(pr["call"], f"whole call, batch {b}")
     return pr
 

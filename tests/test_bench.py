@@ -56,9 +56,14 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1,2", "--iters", "3",
                         "--warmup", "1", "--set", "policy.backbone.fuse_projections=true", "--host-resize",
                         "--xla-opts", "", "--xla-opts", "xla_gpu_graph_min_graph_size=1",
-                        "--profile", "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                        "--profile", "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT,
+                       env={**os.environ, "WH0_BENCH_HLO_DIR": str(tmp_path / "hlo")})
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
+    # one optimised HLO per traced variant (the whole call's trace reads it, without writing it again)
+    assert sorted(os.listdir(tmp_path / "hlo")) == [
+        "infer_b1_unstacked_packed_default.hlo.txt.gz",
+        "infer_b1_unstacked_packed_xla_gpu_graph_min_graph_size_1.hlo.txt.gz"]
     assert [(row["xla_opts"], row["batch"]) for row in res["results"]] == [
         ("", 1), ("", 2), ("xla_gpu_graph_min_graph_size=1", 1), ("xla_gpu_graph_min_graph_size=1", 2)]
     assert {(row["layout"], row["config_variant"]) for row in res["results"]} == {("unstacked+packed", "")}
