@@ -25,6 +25,18 @@ def write_json(path, obj, indent: int = 1) -> None:
     os.replace(tmp, path)
 
 
+def times(f, n: int) -> list[float]:
+    """Wall seconds of n calls of f, one after another (f blocks until its result is ready)."""
+    import time
+
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
 def percentile(xs, q: float) -> float:
     """The q-quantile (0..1) of xs, nearest rank."""
     xs = sorted(xs)
@@ -159,10 +171,10 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
                 per[ev.name] += ev.duration_ns
                 count += 1
                 intervals.append((ev.start_ns, ev.end_ns))
-                events.append((ev.start_ns, ev.duration_ns, ev.name, str(dict(ev.stats).get("hlo_op") or "")))
+                hlo_op = str(dict(ev.stats).get("hlo_op") or "")
+                events.append((ev.start_ns, ev.duration_ns, ev.name, hlo_op))
                 if names:
-                    st = dict(ev.stats)
-                    op = str(st.get("hlo_op") or ev.name)
+                    op = hlo_op or ev.name
                     scope = scope_of(names.get(op, names.get(ev.name, op)))
                     scopes[scope] += ev.duration_ns
                     scope_n[scope] += 1

@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile, write_json  # noqa: E402
+from _common import commit, device, percentile, times, write_json  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -72,11 +72,7 @@ def main(argv=None) -> int:
             first_s = time.perf_counter() - t0
             for _ in range(a.warmup):
                 f(params, cog, st, sm, am, x).block_until_ready()
-            ts = []
-            for _ in range(a.iters):
-                t0 = time.perf_counter()
-                f(params, cog, st, sm, am, x).block_until_ready()
-                ts.append(time.perf_counter() - t0)
+            ts = times(lambda: f(params, cog, st, sm, am, x).block_until_ready(), a.iters)
             ref = first.setdefault(b, out)
             rows.append({"batch": b, "attn": impl, "p50_ms": 1e3 * percentile(ts, 0.5),
                          "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s,

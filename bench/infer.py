@@ -38,22 +38,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile, write_json  # noqa: E402
+from _common import commit, device, percentile, times, write_json  # noqa: E402
 
 
 def _pct(ts, q) -> float:
     """The q-quantile of wall seconds ts, in ms."""
     return 1000 * percentile(ts, q)
-
-
-def _times(f, n: int) -> list[float]:
-    """Wall seconds of n calls of f, one after another."""
-    ts = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return ts
 
 
 def run_peer(path: str, batches: str, iters: int, extra: str, timeout: float) -> dict:
@@ -100,12 +90,12 @@ def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant
         first_s = time.perf_counter() - t0
         for _ in range(warmup):
             call()
-        ts = _times(call, iters)
+        ts = times(call, iters)
         obs = pol.preprocess(images, instr, fov, state, "right")
-        ps = _times(lambda: pol.preprocess(images, instr, fov, state, "right"), iters)
+        ps = times(lambda: pol.preprocess(images, instr, fov, state, "right"), iters)
         key = np.array([0, 1], np.uint32)
         pol.sample_normalized(obs, key)
-        fs = _times(lambda: pol.sample_normalized(obs, key), iters)
+        fs = times(lambda: pol.sample_normalized(obs, key), iters)
         rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
                      "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
                      "finite": bool(np.isfinite(out).all()), "xla_opts": variant,

@@ -217,8 +217,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
     exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn)
-    kernel_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(
-        cfg.policy, dit=dataclasses.replace(cfg.policy.dit, attn_impl=dit_attn)))
+    kernel_cfg = inference_config(cfg, dit_attn=dit_attn)  # what max_batch and uses_triton read: the DiT's attention
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})

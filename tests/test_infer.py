@@ -387,14 +387,18 @@ def test_unstacked_export_gives_the_same_actions(tmp_path, pack):
     np.testing.assert_allclose(pb.sample_normalized(obs, key), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
 
 
+def _live_head(params: dict) -> dict:
+    """params with the head moved off adaLN-Zero's start (where eps = 0), so its actions depend on every block."""
+    return {**params, "head": jax.tree.map(lambda x: x + 0.02 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
+                                           params["head"])}
+
+
 def test_reduce_attention_export_gives_the_same_actions(tmp_path):
     """The export's default DiT attention, fused reductions (`export.DIT_ATTN` = "reduce"), samples the actions of
     an export with training's einsum attention from the same params (float32, to rounding); the manifest names
     each; dit_attn=None takes the config's."""
     cfg = configs.get("tiny")
-    params = policy.init(cfg.policy, jax.random.key(0))
-    params = {**params, "head": jax.tree.map(lambda x: x + 0.02 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
-                                             params["head"])}  # adaLN-Zero starts at eps = 0: make the head live
+    params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
     me = ex.export_policy(cfg, params, str(tmp_path / "e.wh0"), tokenizer_dir=tok, platforms=("cpu",),
                           dit_attn="einsum")
@@ -421,9 +425,7 @@ def test_fused_attention_export(tmp_path, monkeypatch):
     samples the reduce export's actions; its batch is bounded (manifest max_batch) and the runtime takes a larger
     one in chunks; on CUDA only the jax that wrote it loads it."""
     cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4})
-    params = policy.init(cfg.policy, jax.random.key(0))
-    params = {**params, "head": jax.tree.map(lambda x: x + 0.02 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
-                                             params["head"])}
+    params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
     mp = ex.export_policy(cfg, params, str(tmp_path / "p.wh0"), tokenizer_dir=tok, dit_attn="pallas")
     mr = ex.export_policy(cfg, params, str(tmp_path / "r.wh0"), tokenizer_dir=tok, platforms=("cpu",))
