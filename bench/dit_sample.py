@@ -1,7 +1,7 @@
 """The DiT's guided DDIM alone (`policy.sample_head`: 10 steps, CFG, cond and uncond in one batch), as the export
 runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per DiT attention implementation.
 
-    python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,einsum,pallas]
+    python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
                                [--iters 50] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", default="1,4")
-    p.add_argument("--attn", default="reduce,einsum,pallas", help="comma list of policy.dit.attn_impl values")
+    p.add_argument("--attn", default="reduce,pallas,block", help="comma list of policy.dit.attn_impl values")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--json-out", default=None)
@@ -68,7 +68,12 @@ def main(argv=None) -> int:
             c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impl).policy
             f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
             t0 = time.perf_counter()
-            out = np.asarray(f(params, cog, st, sm, am, x))
+            try:
+                out = np.asarray(f(params, cog, st, sm, am, x))
+            except Exception as e:  # a kernel that fails to compile on this card: say so, time the others
+                rows.append({"batch": b, "attn": impl, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+                print(f"batch {b} {impl}: FAILED {rows[-1]['error']}", flush=True)
+                continue
             first_s = time.perf_counter() - t0
             for _ in range(a.warmup):
                 f(params, cog, st, sm, am, x).block_until_ready()
@@ -83,7 +88,10 @@ def main(argv=None) -> int:
                   f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g}", flush=True)
     print(f"\n{'batch':>5} | {'attention':<9} | {'p50 ms':>8} | {'p90 ms':>8} | {'first s':>7} | {'vs first':>8}")
     for q in rows:
-        base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"])
+        if "error" in q:
+            print(f"{q['batch']:>5} | {q['attn']:<9} | failed: {q['error'][:80]}")
+            continue
+        base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"] and "error" not in r)
         print(f"{q['batch']:>5} | {q['attn']:<9} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
               f"{q['first_call_s']:>7.1f} | {base / q['p50_ms']:>7.2f}x")
     res = {"bench": "dit_sample", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),

@@ -16,7 +16,7 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
   infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults), --profile,
                 PEER_DIR/peer_torch_infer.py first
   dit           bench/dit_sample.py at batch 1 and 4: the DiT's guided DDIM alone, as exported, with each DiT
-                attention (reduce, einsum, and the fused Triton kernel "pallas")
+                attention (reduce; "pallas", the attention as one Triton kernel; "block", each block as four)
   variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
                 per --variant: one option on top of it each (default: every entry of VARIANTS, in order)
 A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
@@ -237,7 +237,7 @@ def main(argv=None) -> int:
             elif name == "dit":
                 out = os.path.join(tmp, "dit.json")
                 r = _run([sys.executable, str(HERE / "dit_sample.py"), "--config", a.config, "--batch", "1,4",
-                          "--attn", "reduce,einsum,pallas", "--json-out", out], left())
+                          "--attn", "reduce,pallas,block", "--json-out", out], left())
                 if os.path.exists(out):
                     r["results"] = json.loads(Path(out).read_text())["results"]
                 elif "error" not in r:

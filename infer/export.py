@@ -49,18 +49,18 @@ def sample_function(cfg: configs.Config, treedef):
 
 
 def max_batch(cfg: configs.Config) -> int | None:
-    """The most observations one call of cfg's export serves: the DiT's fused attention kernel ("pallas") is
+    """The most observations one call of cfg's export serves: the DiT's fused kernels ("pallas", "block") are
     compiled for `attn_max_rows` rows (2 x batch); None (any batch) otherwise."""
     d = cfg.policy.dit
-    return d.attn_max_rows // 2 if d.attn_impl == "pallas" else None
+    return d.attn_max_rows // 2 if d.attn_impl in ("pallas", "block") else None
 
 
 TRITON_CALL = "__gpu$xla.gpu.triton"
 
 
 def uses_triton(cfg: configs.Config) -> bool:
-    """Whether cfg's export holds a Triton kernel (the DiT's fused attention, "pallas")."""
-    return cfg.policy.dit.attn_impl == "pallas"
+    """Whether cfg's export holds Triton kernels (the DiT's fused attention "pallas" or blocks "block")."""
+    return cfg.policy.dit.attn_impl in ("pallas", "block")
 
 
 def obs_spec(cfg: configs.Config, batch="b") -> dict:

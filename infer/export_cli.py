@@ -28,11 +28,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--projections", default="packed", choices=["separate", "packed"],
                    help="packed (default): the backbone's q|k|v and gate|up kernels stored as one leaf each (one "
                         "matmul); separate: as trained")
-    p.add_argument("--dit-attention", default="reduce", choices=["reduce", "einsum", "pallas", "config"],
+    p.add_argument("--dit-attention", default="reduce", choices=["reduce", "einsum", "pallas", "block", "config"],
                    help="the DiT blocks' attention: reduce (default; fused reductions, the same function), einsum "
                         "(two batched matmuls, as trained), pallas (QK norm and attention in one Triton kernel on "
                         "CUDA, reduce on other platforms; at most policy.dit.attn_max_rows / 2 observations a "
-                        "call, and loaded only by the jax that exported it), config (the run's policy.dit.attn_impl)")
+                        "call, and loaded only by the jax that exported it), block (each whole block as four "
+                        "fused Triton kernels at sampling on CUDA, reduce elsewhere; the same bounds), config (the "
+                        "run's policy.dit.attn_impl)")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex

@@ -163,15 +163,15 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
 
 def test_dit_sample_bench_times_each_attention(tmp_path):
     """bench/dit_sample.py, through the suite's dit stage: one row per batch size (1, 4) and DiT attention, the same
-    actions from each (off CUDA the fused attention is the reduce path, so exactly those)."""
+    actions from each (off CUDA the fused kernels are the reduce path, so exactly those)."""
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "dit", "--json-out",
                         str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     st = json.loads(out.read_text())["stages"]["dit"]
     assert [(q["batch"], q["attn"]) for q in st["results"]] == [
-        (b, a) for b in (1, 4) for a in ("reduce", "einsum", "pallas")]
+        (b, a) for b in (1, 4) for a in ("reduce", "pallas", "block")]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
-        assert q["max_abs_diff"] <= (0 if q["attn"] == "pallas" else 1e-4 * q["max_abs"]), q
+        assert q["max_abs_diff"] == 0, q
     assert "dit           | ok       | b1 reduce" in r.stdout

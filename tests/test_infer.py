@@ -420,6 +420,33 @@ def test_reduce_attention_export_gives_the_same_actions(tmp_path):
     assert ex.inference_config(cfg, dit_attn=None).policy.dit.attn_impl == "einsum"
 
 
+def test_fused_block_export(tmp_path, monkeypatch):
+    """dit_attn="block": each DiT block as four Triton kernels in the CUDA branch; the kernels themselves, run in
+    Pallas' interpreter inside a CPU export (symbolic batch, rows padded to attn_max_rows), sample the reduce
+    export's actions (float32, to rounding)."""
+    from wh0_jax import dit_block
+
+    cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4})
+    params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    mb = ex.export_policy(cfg, params, str(tmp_path / "b.wh0"), tokenizer_dir=tok, dit_attn="block")
+    assert (mb["dit_attention"], mb["max_batch"], mb["kernels"], mb["platforms"]) == ("block", 2, ["triton"],
+                                                                                     ["cpu", "cuda"])
+    module = jax.export.deserialize(art.Reader(str(tmp_path / "b.wh0")).read(art.FUNCTION)).mlir_module()
+    assert module.count("__gpu$xla.gpu.triton") == 4 * cfg.policy.dit.depth  # one step's, a function called per step
+    monkeypatch.setattr(dit_block, "INTERPRET", True)
+    mi = ex.export_policy(cfg, params, str(tmp_path / "i.wh0"), tokenizer_dir=tok, platforms=("cpu",),
+                          dit_attn="block")
+    mr = ex.export_policy(cfg, params, str(tmp_path / "r.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    pi, pr = load(str(tmp_path / "i.wh0")), load(str(tmp_path / "r.wh0"))
+    obs = pr.preprocess(*_inputs(2))
+    key = np.array([5, 6], np.uint32)
+    want = np.asarray(pr.sample_normalized(obs, key))
+    assert np.abs(want).max() > 0 and mi["max_batch"] == 2
+    np.testing.assert_allclose(np.asarray(pi.sample_normalized(obs, key)), want, rtol=1e-5,
+                               atol=1e-5 * np.abs(want).max())
+
+
 def test_fused_attention_export(tmp_path, monkeypatch):
     """dit_attn="pallas": one export for cpu and cuda with the DiT's Triton kernel in its CUDA branch; on the CPU it
     samples the reduce export's actions; its batch is bounded (manifest max_batch) and the runtime takes a larger

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import dit_attention
+from wh0_jax import dit_attention, dit_block
 from wh0_jax.paligemma import remat_block, rms_normalize, stack_layers
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
@@ -132,7 +132,8 @@ class DiTBlock(nn.Module):
             a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows)
         else:
             q, k = qk_norm(qkv[:, :, :2], w_q, w_k)
-            a = causal_attention(q, k, qkv[:, :, 2], cfg.attn_impl).reshape(x.shape[:2] + (d,))
+            impl = "reduce" if cfg.attn_impl == "block" else cfg.attn_impl  # "block": fused at sampling only
+            a = causal_attention(q, k, qkv[:, :, 2], impl).reshape(x.shape[:2] + (d,))
         x = x + g1[:, None, :] * _dense(cfg, d, "proj")(a)
 
         y = modulate(_layer_norm(cfg, "norm2")(x), sh2, sc2)
@@ -232,7 +233,17 @@ class DiT(nn.Module):
 
     def run_blocks(self, h: Float[Array, "n s d"], c: Float[Array, "n d"] | None,
                    mod: Float[Array, "L n 6d"] | None = None) -> Float[Array, "n s d"]:
-        """The DiT blocks on the tokens h, conditioned on c or on their precomputed adaLN outputs `mod`."""
+        """The DiT blocks on the tokens h, conditioned on c or on their precomputed adaLN outputs `mod`.
+
+        attn_impl "block" with `mod` (the sampler): all blocks as one `dit_block.blocks` call (fused kernels on CUDA).
+        """
+        if self.cfg.attn_impl == "block" and mod is not None:
+            p = self.variables["params"]
+            if self.cfg.scan_layers:
+                layers = [jax.tree.map(lambda a, i=i: a[i], p["blocks"]) for i in range(self.cfg.depth)]
+            else:
+                layers = [p[f"blocks_{i}"] for i in range(self.cfg.depth)]
+            return dit_block.blocks(h, mod, layers, self.cfg, max_rows=self.cfg.attn_max_rows)
         if self.cfg.scan_layers:
             h, _ = self.blocks(h, c, mod)
         else:

@@ -30,9 +30,13 @@ class DiTConfig:
     # kernels either way, so fewer of them is the point). The same function to float rounding.
     # "pallas" (inference only, `dit_attention`): the QK norm and the attention as one fused kernel on CUDA, XLA's
     # "reduce" path on other platforms; no gradient.
-    attn_impl: Literal["einsum", "reduce", "pallas"] = "einsum"
-    # "pallas" with a symbolic batch (an export): the kernel is compiled for this many rows (2 x batch, cond and
-    # uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime splits more).
+    # "block" (inference only, `dit_block`): at sampling (`DiT.denoise`) each whole block as four fused kernels on
+    # CUDA (LayerNorm + modulation + qkv; QK norm + attention + projection + gated residual; LayerNorm + modulation
+    # + fc1 + GELU; fc2 + gated residual), XLA's "reduce" path on other platforms and in the one-step model.
+    attn_impl: Literal["einsum", "reduce", "pallas", "block"] = "einsum"
+    # "pallas" / "block" with a symbolic batch (an export): the kernels are compiled for this many rows (2 x batch,
+    # cond and uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime
+    # splits more).
     attn_max_rows: int = 16
     # LayerNorm variance as E[(x - E[x])^2] (two passes, as PyTorch's) instead of E[x^2] - E[x]^2 (flax's fast
     # default, one pass with two sums). The two-pass form is a chain of two row reductions each followed by

@@ -1,0 +1,328 @@
+"""The DiT's blocks at sampling time as four fused kernels each on CUDA (Pallas / Triton); XLA's path elsewhere.
+
+At batch 1 a DDIM step's 12 blocks run on 2 x 18 tokens (cond and uncond): every matmul is a few MB of weights
+against a few dozen rows, and XLA's path is about 20 kernels of a few microseconds a block (bench/RESULTS.md: the
+DiT is about 2,500 of the exported function's 3,436 kernels). `blocks(h, mod, layers, cfg)` runs all of one step's
+blocks as one primitive with one lowering per platform:
+- CUDA: the hidden state is padded once per step to [max_rows, 32, width] (rows: 2 x batch; tokens: 18 -> 32, kept
+  zero), and each block is four kernels, one program per (row, column tile), rows past the real count skipped:
+  1. LayerNorm + shift/scale modulation + the qkv matmul (+ bias);
+  2. for every head the QK RMSNorm, the causal softmax in float32 and the product with v, straight into the output
+     projection (+ bias), the gate and the residual;
+  3. LayerNorm + modulation + fc1 (+ bias) + tanh-GELU;
+  4. fc2 (+ bias), the gate and the residual.
+- every other platform: `dit.DiTBlock` with the "reduce" attention, block by block: the same function.
+So a multi-platform `jax.export` holds both, and each platform runs its own. Forward only (no differentiation
+rule): the one-step model that training runs is not this path.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jaxtyping import Array, Float
+
+try:  # jax's extension API for a primitive of our own
+    from jax.extend.core import Primitive
+except ImportError:  # older jax
+    from jax.core import Primitive
+from jax.interpreters import mlir
+
+try:
+    from jax.core import ShapedArray
+except ImportError:  # where jax.core no longer names it
+    from jax._src.core import ShapedArray
+
+from wh0_jax.policy_config import DiTConfig
+
+LN_EPS = 1e-6   # dit._layer_norm
+QK_EPS = 1e-6   # dit.qk_norm
+# One block's parameters as the primitive takes them, in this order (the DiTBlock param tree's leaves; adaLN is
+# computed beforehand by `DiT.prepare`).
+LEAVES = (("qkv", "kernel"), ("qkv", "bias"), ("q_norm", "scale"), ("k_norm", "scale"), ("proj", "kernel"),
+          ("proj", "bias"), ("fc1", "kernel"), ("fc1", "bias"), ("fc2", "kernel"), ("fc2", "bias"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Tiles:
+    """Column tile (output features per program) of each kernel and its K step; num_warps / num_stages of all.
+    Each is cut to the largest power of two that divides its dimension."""
+    qkv: int = 64
+    proj: int = 32
+    fc1: int = 64
+    fc2: int = 32
+    k_step: int = 128
+    num_warps: int = 4
+    num_stages: int = 2
+
+
+TILES = Tiles()
+# Tests set this to run the kernels in Pallas' interpreter on every platform (the CPU included).
+INTERPRET = False
+
+
+def _pow2(n: int) -> int:
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+# ---- XLA's path: the flax block ------------------------------------------------------------------------------
+
+
+def block_tree(leaves) -> dict:
+    """One block's leaves (in `LEAVES` order) -> the DiTBlock param tree (without adaLN)."""
+    tree: dict = {}
+    for (mod, name), a in zip(LEAVES, leaves):
+        tree.setdefault(mod, {})[name] = a
+    return tree
+
+
+def _reference_cfg(cfg: DiTConfig) -> DiTConfig:
+    return dataclasses.replace(cfg, attn_impl="reduce", scan_layers=False, remat_policy="none")
+
+
+def reference(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves, cfg: DiTConfig):
+    """XLA's path: `dit.DiTBlock` (attention "reduce") with each layer's leaves and mod[l], layer by layer."""
+    from wh0_jax.dit import DiTBlock
+
+    rcfg, per = _reference_cfg(cfg), len(LEAVES)
+    for layer in range(mod.shape[0]):
+        tree = block_tree(leaves[layer * per:(layer + 1) * per])
+        h, _ = DiTBlock(rcfg).apply({"params": tree}, h, None, mod[layer])
+    return h
+
+
+# ---- the kernels ---------------------------------------------------------------------------------------------
+
+
+def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
+    return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
+
+
+def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_step, shift_col, scale_col,
+                      two_pass, gelu, s_valid, eps):
+    """Program (row r, column tile j): LayerNorm(x[r]) modulated by mod[r] -> @ w[:, tile] + b (-> GELU)."""
+    f32 = jnp.float32
+    r = pl.program_id(0)
+
+    @pl.when(r < n_ref[0])
+    def _():
+        dt = x_ref.dtype
+        nk = width // k_step
+        tokens = x_ref.shape[1]
+
+        def chunk(k):
+            return x_ref[0, :, pl.ds(k * k_step, k_step)].astype(f32)
+
+        def sums(k, c):
+            xk = chunk(k)
+            return c[0] + jnp.sum(xk, axis=-1), c[1] + jnp.sum(xk * xk, axis=-1)
+
+        zero = jnp.zeros((tokens,), f32)
+        s1, s2 = jax.lax.fori_loop(0, nk, sums, (zero, zero))
+        mean = s1 / width
+        if two_pass:
+            var = jax.lax.fori_loop(0, nk, lambda k, c: c + jnp.sum(jnp.square(chunk(k) - mean[:, None]), axis=-1),
+                                    zero) / width
+        else:  # flax's fast variance E[x^2] - E[x]^2
+            var = jnp.maximum(s2 / width - mean * mean, 0.0)
+        rstd = jax.lax.rsqrt(var + eps)
+
+        def matmul(k, acc):
+            y = ((chunk(k) - mean[:, None]) * rstd[:, None]).astype(dt)           # the LayerNorm's output dtype
+            shift = mod_ref[0, 0, pl.ds(shift_col + k * k_step, k_step)].astype(f32)
+            scale = mod_ref[0, 0, pl.ds(scale_col + k * k_step, k_step)].astype(f32)
+            y = (y.astype(f32) * (1.0 + scale[None, :]) + shift[None, :]).astype(dt)
+            w = w_ref[pl.ds(k * k_step, k_step), :].astype(dt)
+            return acc + jnp.dot(y, w, preferred_element_type=f32)
+
+        acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((tokens, o_ref.shape[-1]), f32))
+        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        if gelu:
+            y = _gelu_tanh(y)
+        o_ref[0] = y.astype(o_ref.dtype)
+
+
+def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, heads, head_dim,
+                      gate_col, s_valid, eps):
+    """Program (row r, column tile j): every head's QK-norm + causal attention of qkv[r], through the output
+    projection's column tile, gated, onto the residual x[r][:, tile]; tokens past s_valid stay zero."""
+    f32 = jnp.float32
+    r, j = pl.program_id(0), pl.program_id(1)
+
+    @pl.when(r < n_ref[0])
+    def _():
+        dt = qkv_ref.dtype
+        tokens, bn = x_ref.shape[1], o_ref.shape[-1]
+        width = heads * head_dim
+        rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
+        cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
+        causal = (cols <= rows) & (cols < s_valid)
+        wq, wk = wq_ref[...].astype(f32)[None, :], wk_ref[...].astype(f32)[None, :]
+
+        def norm(x, w):  # dit.qk_norm: RMSNorm over head_dim in float32, weighted, back to the input dtype
+            x = x.astype(f32)
+            return (x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps) * w).astype(dt)
+
+        acc = jnp.zeros((tokens, bn), f32)
+        for i in range(heads):
+            q = norm(qkv_ref[0, :, pl.ds(i * head_dim, head_dim)], wq)
+            k = norm(qkv_ref[0, :, pl.ds(width + i * head_dim, head_dim)], wk)
+            v = qkv_ref[0, :, pl.ds(2 * width + i * head_dim, head_dim)]
+            logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
+            logits = jnp.where(causal, logits * (head_dim ** -0.5), jnp.finfo(f32).min)
+            e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+            p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
+            o = jnp.dot(p, v, preferred_element_type=f32).astype(dt)               # the attention's output dtype
+            acc = acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
+        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        gate = mod_ref[0, 0, pl.ds(gate_col + j * bn, bn)].astype(f32)
+        out = x_ref[0].astype(f32) + gate[None, :] * y
+        valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
+        o_ref[0] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+
+
+def _linear_residual_kernel(n_ref, a_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, k_step, gate_col, s_valid):
+    """Program (row r, column tile j): x[r][:, tile] + gate * (a[r] @ w[:, tile] + b); tokens past s_valid zero."""
+    f32 = jnp.float32
+    r, j = pl.program_id(0), pl.program_id(1)
+
+    @pl.when(r < n_ref[0])
+    def _():
+        dt = a_ref.dtype
+        tokens, bn = x_ref.shape[1], o_ref.shape[-1]
+
+        def matmul(k, acc):
+            a = a_ref[0, :, pl.ds(k * k_step, k_step)]
+            w = w_ref[pl.ds(k * k_step, k_step), :].astype(dt)
+            return acc + jnp.dot(a, w, preferred_element_type=f32)
+
+        acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul, jnp.zeros((tokens, bn), f32))
+        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        gate = mod_ref[0, 0, pl.ds(gate_col + j * bn, bn)].astype(f32)
+        out = x_ref[0].astype(f32) + gate[None, :] * y
+        valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
+        o_ref[0] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+
+
+def _fit(n: int, tile: int, what: str) -> int:
+    """The largest power of two <= tile that divides n (a tile of the kernels: Triton's blocks are powers of two)."""
+    t = 1 << (int(tile).bit_length() - 1)
+    while n % t:
+        t //= 2
+    if t < 16:
+        raise ValueError(f"dit_block: the {what} {n} has no power-of-two tile >= 16 (Triton's dot needs 16)")
+    return t
+
+
+def _fit_tiles(cfg: DiTConfig, tiles: Tiles) -> Tiles:
+    d, hidden = cfg.width, int(cfg.width * cfg.mlp_ratio)
+    head_dim = d // cfg.heads
+    if head_dim & (head_dim - 1) or head_dim < 16:
+        raise ValueError(f"dit_block: head_dim {head_dim} must be a power of two >= 16 for the kernels")
+    return dataclasses.replace(tiles, qkv=_fit(3 * d, tiles.qkv, "qkv width"), proj=_fit(d, tiles.proj, "width"),
+                               fc1=_fit(hidden, tiles.fc1, "mlp width"), fc2=_fit(d, tiles.fc2, "width"),
+                               k_step=min(_fit(d, tiles.k_step, "width"), _fit(hidden, tiles.k_step, "mlp width")))
+
+
+def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves, cfg: DiTConfig,
+                  max_rows: int | None = None, tiles: Tiles | None = None, interpret: bool = False):
+    """The blocks as kernels on h -> [n, s, d] (interpret: Pallas' interpreter, any platform).
+
+    A symbolic n (an export's 2 x batch) is padded to max_rows (required then); the kernels skip the rows past n.
+    """
+    from jax.experimental.pallas import triton as pltriton
+
+    tiles = _fit_tiles(cfg, tiles or TILES)
+    n, s, d = h.shape
+    depth, per = mod.shape[0], len(LEAVES)
+    if len(leaves) != depth * per:
+        raise ValueError(f"dit_block: {len(leaves)} parameter arrays for {depth} blocks, expected {depth * per}")
+    rows = n if isinstance(n, int) else max_rows
+    if rows is None:
+        raise ValueError("dit_block: the row count is symbolic (an export); the kernels need max_rows, the most "
+                         "rows (2 x batch) the export serves")
+    heads, hidden = cfg.heads, int(d * cfg.mlp_ratio)
+    head_dim = d // heads
+    dt = jnp.dtype(cfg.dtype)
+    sp = _pow2(s)
+    zero = jnp.zeros((), dt)
+    x = jax.lax.pad(h.astype(dt), zero, ((0, rows - n, 0), (0, sp - s, 0), (0, 0, 0)))
+    modp = jax.lax.pad(mod.astype(dt), zero, ((0, 0, 0), (0, rows - n, 0), (0, 0, 0)))
+    count = jnp.asarray(n, jnp.int32).reshape(1)
+    params = pltriton.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
+    one = pl.BlockSpec((1,), lambda r, j: (0,))
+
+    def call(kernel, name, n_out, bn, in_specs, *args):
+        return pl.pallas_call(
+            kernel, out_shape=jax.ShapeDtypeStruct((rows, sp, n_out), dt), grid=(rows, n_out // bn),
+            in_specs=[one] + in_specs, out_specs=pl.BlockSpec((1, sp, bn), lambda r, j: (r, 0, j)),
+            compiler_params=params, interpret=interpret, name=name)(count, *args)
+
+    for layer in range(depth):
+        qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
+        mod_spec = pl.BlockSpec((1, 1, 6 * d), lambda r, j, _l=layer: (_l, r, 0))
+        rows_of = lambda width: pl.BlockSpec((1, sp, width), lambda r, j: (r, 0, 0))  # noqa: E731
+        col = lambda k, bn: pl.BlockSpec((k, bn), lambda r, j: (0, j))  # noqa: E731
+        bias = lambda bn: pl.BlockSpec((bn,), lambda r, j: (j,))  # noqa: E731
+        ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
+                               s_valid=s, eps=LN_EPS)
+        qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
+                   [rows_of(d), mod_spec, col(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
+        x = call(functools.partial(_attn_proj_kernel, heads=heads, head_dim=head_dim, gate_col=2 * d, s_valid=s,
+                                   eps=QK_EPS), "dit_block_attn", d, tiles.proj,
+                 [rows_of(3 * d), pl.BlockSpec((head_dim,), lambda r, j: (0,)),
+                  pl.BlockSpec((head_dim,), lambda r, j: (0,)), col(d, tiles.proj), bias(tiles.proj),
+                  pl.BlockSpec((1, sp, tiles.proj), lambda r, j: (r, 0, j)), mod_spec],
+                 qkv, wq, wk, proj_w, proj_b, x, modp)
+        y = call(functools.partial(ln, shift_col=3 * d, scale_col=4 * d, gelu=True), "dit_block_fc1", hidden,
+                 tiles.fc1, [rows_of(d), mod_spec, col(d, tiles.fc1), bias(tiles.fc1)], x, modp, fc1_w, fc1_b)
+        x = call(functools.partial(_linear_residual_kernel, k_step=tiles.k_step, gate_col=5 * d, s_valid=s),
+                 "dit_block_fc2", d, tiles.fc2,
+                 [rows_of(hidden), col(hidden, tiles.fc2), bias(tiles.fc2),
+                  pl.BlockSpec((1, sp, tiles.fc2), lambda r, j: (r, 0, j)), mod_spec],
+                 y, fc2_w, fc2_b, x, modp)
+    out = jax.lax.slice_in_dim(jax.lax.slice_in_dim(x, 0, n, axis=0), 0, s, axis=1)
+    return out.astype(h.dtype)
+
+
+# ---- the primitive: the kernels on CUDA, XLA's path on every other platform ------------------------------------
+
+blocks_p = Primitive("dit_blocks")
+
+
+def _abstract(h, mod, *leaves, cfg, max_rows, interpret):
+    return ShapedArray(h.shape, h.dtype)
+
+
+def _xla(h, mod, *leaves, cfg, max_rows, interpret):
+    if interpret:
+        return pallas_blocks(h, mod, *leaves, cfg=cfg, max_rows=max_rows, interpret=True)
+    return reference(h, mod, *leaves, cfg=cfg)
+
+
+def _cuda(h, mod, *leaves, cfg, max_rows, interpret):
+    return pallas_blocks(h, mod, *leaves, cfg=cfg, max_rows=max_rows, interpret=interpret)
+
+
+# No differentiation rule: jax.grad through it raises "Differentiation rule for 'dit_blocks' not implemented".
+blocks_p.def_impl(_xla)
+blocks_p.def_abstract_eval(_abstract)
+mlir.register_lowering(blocks_p, mlir.lower_fun(_xla, multiple_results=False))
+mlir.register_lowering(blocks_p, mlir.lower_fun(_cuda, multiple_results=False), platform="cuda")
+
+
+def blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], layers: list[dict], cfg: DiTConfig,
+           max_rows: int | None = None) -> Float[Array, "n s d"]:
+    """All L DiT blocks of one sampler step on the tokens h, given each block's adaLN output mod[l] and param tree
+    layers[l] (a DiTBlock's params; adaLN not read): the fused kernels on CUDA (a symbolic n padded to max_rows),
+    `reference` elsewhere."""
+    if len(layers) != mod.shape[0]:
+        raise ValueError(f"dit_block: {len(layers)} param trees for {mod.shape[0]} blocks of adaLN outputs")
+    leaves = [tree[m][k] for tree in layers for m, k in LEAVES]
+    cfg = dataclasses.replace(cfg, scan_layers=False, scan_unroll=1, remat_policy="none")  # what the kernels read
+    return blocks_p.bind(h, mod, *leaves, cfg=cfg, max_rows=None if max_rows is None else int(max_rows),
+                         interpret=bool(INTERPRET))
