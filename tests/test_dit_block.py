@@ -40,9 +40,12 @@ def _leaves(layers):
     return [t[m][k] for t in layers for m, k in db.LEAVES]
 
 
-@pytest.mark.parametrize("dtype,tol,two_pass", [("float32", 1e-5, False), ("float32", 1e-5, True),
-                                                ("bfloat16", 2e-2, False)])
-def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass):
+@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse", [
+    ("float32", 1e-5, False, True, True), ("float32", 1e-5, True, True, False), ("float32", 1e-5, False, False, True),
+    ("float32", 1e-5, False, False, False), ("bfloat16", 2e-2, False, True, True)])
+def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse):
+    """Each way of running the rows (a loop in each program, or a grid axis) and the attention (in the projection's
+    kernel, or its own) computes the flax blocks."""
     cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass)
     h, mod, layers = _layers(cfg, 2, 3)
     want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=cfg), np.float32)
@@ -51,19 +54,22 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass):
     for i, p in enumerate(layers):
         x, _ = DiTBlock(dataclasses.replace(cfg, attn_impl="reduce")).apply({"params": p}, x, None, mod[i])
     np.testing.assert_array_equal(np.asarray(x, np.float32), want)
-    got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, tiles=SMALL, interpret=True))(h, mod, *_leaves(layers))
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse)
+    got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, tiles=tiles, interpret=True))(h, mod, *_leaves(layers))
     got = np.asarray(got, np.float32)
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
 
 
-def test_symbolic_rows_are_padded_and_skipped():
+@pytest.mark.parametrize("row_loop", [True, False])
+def test_symbolic_rows_are_padded_and_skipped(row_loop):
     """A symbolic row count (an export's 2 x batch) runs as max_rows padded rows, skipped and cut off; each call
     size gives the flax blocks' output for that many rows."""
     (b,) = export.symbolic_shape("b", constraints=("b <= 3",))
     h, mod, layers = _layers(CFG, 2, 6)
     leaves = _leaves(layers)
-    f = jax.jit(lambda x, m: db.pallas_blocks(x, m, *leaves, cfg=CFG, max_rows=6, tiles=SMALL, interpret=True))
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop)
+    f = jax.jit(lambda x, m: db.pallas_blocks(x, m, *leaves, cfg=CFG, max_rows=6, tiles=tiles, interpret=True))
     exp = export.export(f, platforms=["cpu"])(jax.ShapeDtypeStruct((2 * b, 18, 128), jnp.float32),
                                               jax.ShapeDtypeStruct((2, 2 * b, 768), jnp.float32))
     for n in (2, 6):
@@ -91,8 +97,9 @@ def test_bad_shapes_are_named():
         db.blocks(h, mod, layers[:1], CFG)
 
 
-def test_primitive_lowers_per_platform():
-    """One export for cpu and cuda: four Triton kernels a block in the CUDA branch, XLA's path run on the CPU."""
+def test_primitive_lowers_per_platform(monkeypatch):
+    """One export for cpu and cuda: four Triton kernels a block in the CUDA branch (five with the attention a
+    kernel of its own; each way lowers), XLA's path run on the CPU."""
     (b,) = export.symbolic_shape("b", constraints=("b <= 4",))
     cfg = DiTConfig(width=768, depth=2, heads=12, dtype="bfloat16", scan_layers=False)
     _, _, layers = _layers(cfg, 2, 2)
@@ -104,6 +111,11 @@ def test_primitive_lowers_per_platform():
     assert exp.platforms == ("cpu", "cuda")
     assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 4 * 2
     assert "triton" not in export.export(f, platforms=["cpu"])(*spec).mlir_module()
+    for row_loop in (True, False):
+        monkeypatch.setattr(db, "TILES", db.Tiles(row_loop=row_loop, fuse_attention=False))
+        f = jax.jit(lambda x, m, ls: db.blocks(x, m, ls, cfg, max_rows=8))
+        exp = export.export(f, platforms=["cuda"], disabled_checks=CHECKS)(*spec)
+        assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 5 * 2
 
 
 def test_no_gradient():

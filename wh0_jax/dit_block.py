@@ -58,6 +58,12 @@ class Tiles:
     k_step: int = 128
     num_warps: int = 4
     num_stages: int = 2
+    # The rows (2 x batch) as a loop inside each program, the grid the column tiles alone (else a grid axis of
+    # max_rows in an export, the programs past the real rows exiting at once).
+    row_loop: bool = True
+    # The attention inside the projection's kernel (each program computes every head of its rows, the 18 tokens'
+    # attention being cheap next to a launch) instead of a kernel of its own (one program per head).
+    fuse_attention: bool = True
 
 
 TILES = Tiles()
@@ -102,20 +108,25 @@ def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
     return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
 
 
+def _rows(n_ref, body, row_loop: bool):
+    """Run body(r) for the program's rows: every real row in a loop (row_loop: the grid is the column tiles alone),
+    or the grid's row (its first axis), skipped past the real count."""
+    if row_loop:
+        jax.lax.fori_loop(0, n_ref[0], lambda r, c: (body(r), c)[1], jnp.int32(0))
+    else:
+        r = pl.program_id(0)
+        pl.when(r < n_ref[0])(lambda: body(r))
+
+
 def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_step, shift_col, scale_col,
-                      two_pass, gelu, s_valid, eps):
-    """Program (row r, column tile j): LayerNorm(x[r]) modulated by mod[r] -> @ w[:, tile] + b (-> GELU)."""
+                      two_pass, gelu, eps, row_loop):
+    """Column tile j: for each row r, LayerNorm(x[r]) modulated by mod[r] -> @ w[:, tile] + b (-> tanh-GELU)."""
     f32 = jnp.float32
-    r = pl.program_id(0)
+    dt, tokens, nk = x_ref.dtype, x_ref.shape[1], width // k_step
 
-    @pl.when(r < n_ref[0])
-    def _():
-        dt = x_ref.dtype
-        nk = width // k_step
-        tokens = x_ref.shape[1]
-
+    def body(r):
         def chunk(k):
-            return x_ref[0, :, pl.ds(k * k_step, k_step)].astype(f32)
+            return x_ref[r, :, pl.ds(k * k_step, k_step)].astype(f32)
 
         def sums(k, c):
             xk = chunk(k)
@@ -133,79 +144,103 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
 
         def matmul(k, acc):
             y = ((chunk(k) - mean[:, None]) * rstd[:, None]).astype(dt)           # the LayerNorm's output dtype
-            shift = mod_ref[0, 0, pl.ds(shift_col + k * k_step, k_step)].astype(f32)
-            scale = mod_ref[0, 0, pl.ds(scale_col + k * k_step, k_step)].astype(f32)
+            shift = mod_ref[0, r, pl.ds(shift_col + k * k_step, k_step)].astype(f32)
+            scale = mod_ref[0, r, pl.ds(scale_col + k * k_step, k_step)].astype(f32)
             y = (y.astype(f32) * (1.0 + scale[None, :]) + shift[None, :]).astype(dt)
-            w = w_ref[pl.ds(k * k_step, k_step), :].astype(dt)
-            return acc + jnp.dot(y, w, preferred_element_type=f32)
+            return acc + jnp.dot(y, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
         acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((tokens, o_ref.shape[-1]), f32))
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        if gelu:
-            y = _gelu_tanh(y)
-        o_ref[0] = y.astype(o_ref.dtype)
+        o_ref[r] = (_gelu_tanh(y) if gelu else y).astype(o_ref.dtype)
+
+    _rows(n_ref, body, row_loop)
+
+
+def _head_attention(qkv_ref, wq_ref, wk_ref, r, i, *, heads, head_dim, s_valid, eps):
+    """Head i of row r: the QK RMSNorm (float32, weighted, back to qkv's dtype), the causal softmax in float32 and
+    the product with v -> [tokens, head_dim] in qkv's dtype (what `dit.qk_norm` + `dit.causal_attention` give)."""
+    f32, dt = jnp.float32, qkv_ref.dtype
+    tokens, width = qkv_ref.shape[1], heads * head_dim
+
+    def norm(x, w_ref):
+        x = x.astype(f32)
+        y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
+        return (y * w_ref[...].astype(f32)[None, :]).astype(dt)
+
+    q = norm(qkv_ref[r, :, pl.ds(i * head_dim, head_dim)], wq_ref)
+    k = norm(qkv_ref[r, :, pl.ds(width + i * head_dim, head_dim)], wk_ref)
+    v = qkv_ref[r, :, pl.ds(2 * width + i * head_dim, head_dim)]
+    logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
+    rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
+    cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
+    logits = jnp.where((cols <= rows) & (cols < s_valid), logits * (head_dim ** -0.5), jnp.finfo(f32).min)
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
+    return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
+
+
+def _col(row_loop: bool):
+    """The program's column tile (or head): the grid's only axis with row_loop, else its second."""
+    return pl.program_id(0 if row_loop else 1)
+
+
+def _gated_residual(x_ref, mod_ref, o_ref, r, col, y, *, gate_col, s_valid):
+    """o[r][:, tile] = x[r][:, tile] + gate * y (y: the layer's output tile, float32); padded tokens zero."""
+    f32 = jnp.float32
+    tokens, bn = x_ref.shape[1], o_ref.shape[-1]
+    gate = mod_ref[0, r, pl.ds(gate_col + col * bn, bn)].astype(f32)
+    out = x_ref[r].astype(f32) + gate[None, :] * y
+    valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
+    o_ref[r] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+
+
+def _attention_kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, heads, head_dim, s_valid, eps, row_loop):
+    """Head i (the last grid axis): each row's attention of head i -> o[r][:, head i's columns]."""
+    i = _col(row_loop)
+
+    def body(r):
+        o_ref[r] = _head_attention(qkv_ref, wq_ref, wk_ref, r, i, heads=heads, head_dim=head_dim, s_valid=s_valid,
+                                   eps=eps).astype(o_ref.dtype)
+
+    _rows(n_ref, body, row_loop)
 
 
 def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, heads, head_dim,
-                      gate_col, s_valid, eps):
-    """Program (row r, column tile j): every head's QK-norm + causal attention of qkv[r], through the output
-    projection's column tile, gated, onto the residual x[r][:, tile]; tokens past s_valid stay zero."""
+                      gate_col, s_valid, eps, row_loop):
+    """Column tile j: for each row r, every head's attention of qkv[r] through the output projection's column
+    tile, gated, onto the residual x[r][:, tile]."""
     f32 = jnp.float32
-    r, j = pl.program_id(0), pl.program_id(1)
+    dt, col = qkv_ref.dtype, _col(row_loop)  # (program ids outside the row loop: Pallas' interpreter needs that)
 
-    @pl.when(r < n_ref[0])
-    def _():
-        dt = qkv_ref.dtype
-        tokens, bn = x_ref.shape[1], o_ref.shape[-1]
-        width = heads * head_dim
-        rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
-        cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
-        causal = (cols <= rows) & (cols < s_valid)
-        wq, wk = wq_ref[...].astype(f32)[None, :], wk_ref[...].astype(f32)[None, :]
-
-        def norm(x, w):  # dit.qk_norm: RMSNorm over head_dim in float32, weighted, back to the input dtype
-            x = x.astype(f32)
-            return (x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps) * w).astype(dt)
-
-        acc = jnp.zeros((tokens, bn), f32)
+    def body(r):
+        acc = jnp.zeros((x_ref.shape[1], o_ref.shape[-1]), f32)
         for i in range(heads):
-            q = norm(qkv_ref[0, :, pl.ds(i * head_dim, head_dim)], wq)
-            k = norm(qkv_ref[0, :, pl.ds(width + i * head_dim, head_dim)], wk)
-            v = qkv_ref[0, :, pl.ds(2 * width + i * head_dim, head_dim)]
-            logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
-            logits = jnp.where(causal, logits * (head_dim ** -0.5), jnp.finfo(f32).min)
-            e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-            p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
-            o = jnp.dot(p, v, preferred_element_type=f32).astype(dt)               # the attention's output dtype
+            o = _head_attention(qkv_ref, wq_ref, wk_ref, r, i, heads=heads, head_dim=head_dim, s_valid=s_valid,
+                                eps=eps)
             acc = acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        gate = mod_ref[0, 0, pl.ds(gate_col + j * bn, bn)].astype(f32)
-        out = x_ref[0].astype(f32) + gate[None, :] * y
-        valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
-        o_ref[0] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+        _gated_residual(x_ref, mod_ref, o_ref, r, col, y, gate_col=gate_col, s_valid=s_valid)
+
+    _rows(n_ref, body, row_loop)
 
 
-def _linear_residual_kernel(n_ref, a_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, k_step, gate_col, s_valid):
-    """Program (row r, column tile j): x[r][:, tile] + gate * (a[r] @ w[:, tile] + b); tokens past s_valid zero."""
+def _linear_residual_kernel(n_ref, a_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, k_step, gate_col, s_valid,
+                            row_loop):
+    """Column tile j: for each row r, x[r][:, tile] + gate * (a[r] @ w[:, tile] + b)."""
     f32 = jnp.float32
-    r, j = pl.program_id(0), pl.program_id(1)
+    dt, col = a_ref.dtype, _col(row_loop)
 
-    @pl.when(r < n_ref[0])
-    def _():
-        dt = a_ref.dtype
-        tokens, bn = x_ref.shape[1], o_ref.shape[-1]
-
+    def body(r):
         def matmul(k, acc):
-            a = a_ref[0, :, pl.ds(k * k_step, k_step)]
-            w = w_ref[pl.ds(k * k_step, k_step), :].astype(dt)
-            return acc + jnp.dot(a, w, preferred_element_type=f32)
+            a = a_ref[r, :, pl.ds(k * k_step, k_step)]
+            return acc + jnp.dot(a, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
-        acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul, jnp.zeros((tokens, bn), f32))
+        acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul,
+                                jnp.zeros((x_ref.shape[1], o_ref.shape[-1]), f32))
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        gate = mod_ref[0, 0, pl.ds(gate_col + j * bn, bn)].astype(f32)
-        out = x_ref[0].astype(f32) + gate[None, :] * y
-        valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
-        o_ref[0] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+        _gated_residual(x_ref, mod_ref, o_ref, r, col, y, gate_col=gate_col, s_valid=s_valid)
+
+    _rows(n_ref, body, row_loop)
 
 
 def _fit(n: int, tile: int, what: str) -> int:
@@ -254,36 +289,48 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     modp = jax.lax.pad(mod.astype(dt), zero, ((0, 0, 0), (0, rows - n, 0), (0, 0, 0)))
     count = jnp.asarray(n, jnp.int32).reshape(1)
     params = pltriton.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
-    one = pl.BlockSpec((1,), lambda r, j: (0,))
+    loop = tiles.row_loop
+    # Every block holds all rows; a program indexes its row (or loops over them). g: the grid's indices, the last
+    # one the column tile (or head).
+    spec = lambda shape, at: pl.BlockSpec(shape, lambda *g: at(g[-1]))  # noqa: E731
+    full = lambda width: spec((rows, sp, width), lambda j: (0, 0, 0))  # noqa: E731
+    tile = lambda bn: spec((rows, sp, bn), lambda j: (0, 0, j))  # noqa: E731
+    cols = lambda k, bn: spec((k, bn), lambda j: (0, j))  # noqa: E731
+    bias = lambda bn: spec((bn,), lambda j: (j,))  # noqa: E731
+    vec = spec((head_dim,), lambda j: (0,))
+    common = dict(row_loop=loop)
 
     def call(kernel, name, n_out, bn, in_specs, *args):
+        grid = (n_out // bn,) if loop else (rows, n_out // bn)
         return pl.pallas_call(
-            kernel, out_shape=jax.ShapeDtypeStruct((rows, sp, n_out), dt), grid=(rows, n_out // bn),
-            in_specs=[one] + in_specs, out_specs=pl.BlockSpec((1, sp, bn), lambda r, j: (r, 0, j)),
+            kernel, out_shape=jax.ShapeDtypeStruct((rows, sp, n_out), dt), grid=grid,
+            in_specs=[spec((1,), lambda j: (0,))] + in_specs, out_specs=tile(bn),
             compiler_params=params, interpret=interpret, name=name)(count, *args)
 
     for layer in range(depth):
         qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
-        mod_spec = pl.BlockSpec((1, 1, 6 * d), lambda r, j, _l=layer: (_l, r, 0))
-        rows_of = lambda width: pl.BlockSpec((1, sp, width), lambda r, j: (r, 0, 0))  # noqa: E731
-        col = lambda k, bn: pl.BlockSpec((k, bn), lambda r, j: (0, j))  # noqa: E731
-        bias = lambda bn: pl.BlockSpec((bn,), lambda r, j: (j,))  # noqa: E731
+        mods = spec((1, rows, 6 * d), lambda j, _l=layer: (_l, 0, 0))
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
-                               s_valid=s, eps=LN_EPS)
+                               eps=LN_EPS, **common)
+        att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, **common)
         qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
-                   [rows_of(d), mod_spec, col(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
-        x = call(functools.partial(_attn_proj_kernel, heads=heads, head_dim=head_dim, gate_col=2 * d, s_valid=s,
-                                   eps=QK_EPS), "dit_block_attn", d, tiles.proj,
-                 [rows_of(3 * d), pl.BlockSpec((head_dim,), lambda r, j: (0,)),
-                  pl.BlockSpec((head_dim,), lambda r, j: (0,)), col(d, tiles.proj), bias(tiles.proj),
-                  pl.BlockSpec((1, sp, tiles.proj), lambda r, j: (r, 0, j)), mod_spec],
-                 qkv, wq, wk, proj_w, proj_b, x, modp)
+                   [full(d), mods, cols(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
+        if tiles.fuse_attention:
+            x = call(functools.partial(_attn_proj_kernel, gate_col=2 * d, **att), "dit_block_attn_proj", d,
+                     tiles.proj, [full(3 * d), vec, vec, cols(d, tiles.proj), bias(tiles.proj), tile(tiles.proj),
+                                  mods], qkv, wq, wk, proj_w, proj_b, x, modp)
+        else:
+            a = call(functools.partial(_attention_kernel, **att), "dit_block_attn", d, head_dim,
+                     [full(3 * d), vec, vec], qkv, wq, wk)
+            x = call(functools.partial(_linear_residual_kernel, k_step=_fit(d, tiles.k_step, "width"),
+                                       gate_col=2 * d, s_valid=s, **common), "dit_block_proj", d, tiles.proj,
+                     [full(d), cols(d, tiles.proj), bias(tiles.proj), tile(tiles.proj), mods],
+                     a, proj_w, proj_b, x, modp)
         y = call(functools.partial(ln, shift_col=3 * d, scale_col=4 * d, gelu=True), "dit_block_fc1", hidden,
-                 tiles.fc1, [rows_of(d), mod_spec, col(d, tiles.fc1), bias(tiles.fc1)], x, modp, fc1_w, fc1_b)
-        x = call(functools.partial(_linear_residual_kernel, k_step=tiles.k_step, gate_col=5 * d, s_valid=s),
-                 "dit_block_fc2", d, tiles.fc2,
-                 [rows_of(hidden), col(hidden, tiles.fc2), bias(tiles.fc2),
-                  pl.BlockSpec((1, sp, tiles.fc2), lambda r, j: (r, 0, j)), mod_spec],
+                 tiles.fc1, [full(d), mods, cols(d, tiles.fc1), bias(tiles.fc1)], x, modp, fc1_w, fc1_b)
+        x = call(functools.partial(_linear_residual_kernel, k_step=tiles.k_step, gate_col=5 * d, s_valid=s,
+                                   **common), "dit_block_fc2", d, tiles.fc2,
+                 [full(hidden), cols(hidden, tiles.fc2), bias(tiles.fc2), tile(tiles.fc2), mods],
                  y, fc2_w, fc2_b, x, modp)
     out = jax.lax.slice_in_dim(jax.lax.slice_in_dim(x, 0, n, axis=0), 0, s, axis=1)
     return out.astype(h.dtype)
