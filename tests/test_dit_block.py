@@ -40,12 +40,14 @@ def _leaves(layers):
     return [t[m][k] for t in layers for m, k in db.LEAVES]
 
 
-@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse", [
-    ("float32", 1e-5, False, True, True), ("float32", 1e-5, True, True, False), ("float32", 1e-5, False, False, True),
-    ("float32", 1e-5, False, False, False), ("bfloat16", 2e-2, False, True, True)])
-def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse):
-    """Each way of running the rows (a loop in each program, or a grid axis) and the attention (in the projection's
-    kernel, or its own) computes the flax blocks."""
+@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group", [
+    ("float32", 1e-5, False, True, True, 2), ("float32", 1e-5, True, True, False, 1),
+    ("float32", 1e-5, False, False, True, 4), ("float32", 1e-5, False, False, False, 2),
+    ("float32", 1e-5, False, True, True, 1), ("bfloat16", 2e-2, False, True, True, 2)])
+def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group):
+    """Each way of running the rows (a loop in each program, or a grid axis; 1, 2 or 4 rows a matmul tile, the
+    3 rows padded to whole groups) and the attention (in the projection's kernel, or its own) computes the flax
+    blocks."""
     cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass)
     h, mod, layers = _layers(cfg, 2, 3)
     want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=cfg), np.float32)
@@ -54,21 +56,21 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse):
     for i, p in enumerate(layers):
         x, _ = DiTBlock(dataclasses.replace(cfg, attn_impl="reduce")).apply({"params": p}, x, None, mod[i])
     np.testing.assert_array_equal(np.asarray(x, np.float32), want)
-    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse)
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse, group=group)
     got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, tiles=tiles, interpret=True))(h, mod, *_leaves(layers))
     got = np.asarray(got, np.float32)
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
 
 
-@pytest.mark.parametrize("row_loop", [True, False])
-def test_symbolic_rows_are_padded_and_skipped(row_loop):
+@pytest.mark.parametrize("row_loop,group", [(True, 2), (False, 4)])
+def test_symbolic_rows_are_padded_and_skipped(row_loop, group):
     """A symbolic row count (an export's 2 x batch) runs as max_rows padded rows, skipped and cut off; each call
     size gives the flax blocks' output for that many rows."""
     (b,) = export.symbolic_shape("b", constraints=("b <= 3",))
     h, mod, layers = _layers(CFG, 2, 6)
     leaves = _leaves(layers)
-    tiles = dataclasses.replace(SMALL, row_loop=row_loop)
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop, group=group)
     f = jax.jit(lambda x, m: db.pallas_blocks(x, m, *leaves, cfg=CFG, max_rows=6, tiles=tiles, interpret=True))
     exp = export.export(f, platforms=["cpu"])(jax.ShapeDtypeStruct((2 * b, 18, 128), jnp.float32),
                                               jax.ShapeDtypeStruct((2, 2 * b, 768), jnp.float32))
@@ -89,6 +91,8 @@ def test_bad_shapes_are_named():
         db.pallas_blocks(h, mod, *_leaves(layers), cfg=odd, interpret=True)
     with pytest.raises(ValueError, match="mlp width 516 has no power-of-two tile"):
         db.pallas_blocks(h, mod, *_leaves(layers), cfg=dataclasses.replace(CFG, mlp_ratio=4.03125), interpret=True)
+    with pytest.raises(ValueError, match="group 3"):
+        db.pallas_blocks(h, mod, *_leaves(layers), cfg=CFG, tiles=db.Tiles(group=3), interpret=True)
     assert db._fit_tiles(CFG, db.Tiles()) == db.Tiles(qkv=64, proj=32, fc1=64, fc2=32, k_step=128)
     assert db._fit_tiles(dataclasses.replace(CFG, width=64, heads=2), db.Tiles()).k_step == 64
     with pytest.raises(ValueError, match="parameter arrays"):

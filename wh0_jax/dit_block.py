@@ -59,8 +59,10 @@ class Tiles:
     num_warps: int = 4
     num_stages: int = 2
     # The rows (2 x batch) as a loop inside each program, the grid the column tiles alone (else a grid axis of
-    # max_rows in an export, the programs past the real rows exiting at once).
+    # max_rows / group in an export, the programs past the real rows exiting at once).
     row_loop: bool = True
+    # Rows per matmul tile (a power of two): 2 puts cond and uncond of batch 1 in one [64, k] tile, one pass.
+    group: int = 2
     # The attention inside the projection's kernel (each program computes every head of its rows, the 18 tokens'
     # attention being cheap next to a launch) instead of a kernel of its own (one program per head).
     fuse_attention: bool = True
@@ -108,31 +110,64 @@ def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
     return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
 
 
-def _rows(n_ref, body, row_loop: bool):
-    """Run body(r) for the program's rows: every real row in a loop (row_loop: the grid is the column tiles alone),
-    or the grid's row (its first axis), skipped past the real count."""
-    if row_loop:
-        jax.lax.fori_loop(0, n_ref[0], lambda r, c: (body(r), c)[1], jnp.int32(0))
-    else:
-        r = pl.program_id(0)
-        pl.when(r < n_ref[0])(lambda: body(r))
+class _Rows:
+    """Where a program's rows are. The tokens are a 2-D [rows * tokens, features] view, so a group of `group` rows
+    is `group * tokens` consecutive lines: one tile of M lines for every matmul. With `loop` every group of real
+    rows runs in a loop inside the program (the grid is the column tiles alone); otherwise the grid's first axis is
+    the group, the groups past the real rows exiting at once."""
+
+    def __init__(self, n_ref, *, group: int, tokens: int, loop: bool):
+        self.n_ref, self.group, self.tokens, self.loop = n_ref, group, tokens, loop
+        self.col = pl.program_id(0 if loop else 1)        # (read outside any loop: Pallas' interpreter needs that)
+        self.grid_group = None if loop else pl.program_id(0)
+
+    @property
+    def lines(self) -> int:
+        return self.group * self.tokens
+
+    def run(self, body):
+        """body(g) for each of the program's groups g of real rows."""
+        n_groups = (self.n_ref[0] + self.group - 1) // self.group
+        if self.loop:
+            jax.lax.fori_loop(0, n_groups, lambda g, c: (body(g), c)[1], jnp.int32(0))
+        else:
+            g = self.grid_group
+            pl.when(g < n_groups)(lambda: body(g))
+
+    def per_line(self, mod_ref, g, start, width):
+        """mod[row, start:start + width] of each line's row -> [lines, width] float32."""
+        f32 = jnp.float32
+        if self.group == 1:
+            return jnp.broadcast_to(mod_ref[0, g, pl.ds(start, width)].astype(f32)[None, :], (self.lines, width))
+        row = jax.lax.broadcasted_iota(jnp.int32, (self.lines, width), 0) // self.tokens
+        out = jnp.zeros((self.lines, width), f32)
+        for i in range(self.group):
+            out = jnp.where(row == i, mod_ref[0, g * self.group + i, pl.ds(start, width)].astype(f32)[None, :], out)
+        return out
+
+    def valid(self, width, s_valid):
+        """[lines, width]: the line is one of its row's s_valid real tokens (the rest is padding, kept zero)."""
+        return jax.lax.broadcasted_iota(jnp.int32, (self.lines, width), 0) % self.tokens < s_valid
 
 
 def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_step, shift_col, scale_col,
-                      two_pass, gelu, eps, row_loop):
-    """Column tile j: for each row r, LayerNorm(x[r]) modulated by mod[r] -> @ w[:, tile] + b (-> tanh-GELU)."""
+                      two_pass, gelu, eps, rows):
+    """Column tile j: for each group of rows, LayerNorm(x) modulated by mod -> @ w[:, tile] + b (-> tanh-GELU)."""
     f32 = jnp.float32
-    dt, tokens, nk = x_ref.dtype, x_ref.shape[1], width // k_step
+    rows = _Rows(n_ref, **rows)
+    dt, m, nk = x_ref.dtype, rows.lines, width // k_step
 
-    def body(r):
+    def body(g):
+        lines = pl.ds(g * m, m)
+
         def chunk(k):
-            return x_ref[r, :, pl.ds(k * k_step, k_step)].astype(f32)
+            return x_ref[lines, pl.ds(k * k_step, k_step)].astype(f32)
 
         def sums(k, c):
             xk = chunk(k)
             return c[0] + jnp.sum(xk, axis=-1), c[1] + jnp.sum(xk * xk, axis=-1)
 
-        zero = jnp.zeros((tokens,), f32)
+        zero = jnp.zeros((m,), f32)
         s1, s2 = jax.lax.fori_loop(0, nk, sums, (zero, zero))
         mean = s1 / width
         if two_pass:
@@ -144,103 +179,101 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
 
         def matmul(k, acc):
             y = ((chunk(k) - mean[:, None]) * rstd[:, None]).astype(dt)           # the LayerNorm's output dtype
-            shift = mod_ref[0, r, pl.ds(shift_col + k * k_step, k_step)].astype(f32)
-            scale = mod_ref[0, r, pl.ds(scale_col + k * k_step, k_step)].astype(f32)
-            y = (y.astype(f32) * (1.0 + scale[None, :]) + shift[None, :]).astype(dt)
+            shift = rows.per_line(mod_ref, g, shift_col + k * k_step, k_step)
+            scale = rows.per_line(mod_ref, g, scale_col + k * k_step, k_step)
+            y = (y.astype(f32) * (1.0 + scale) + shift).astype(dt)
             return acc + jnp.dot(y, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
-        acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((tokens, o_ref.shape[-1]), f32))
+        acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((m, o_ref.shape[-1]), f32))
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        o_ref[r] = (_gelu_tanh(y) if gelu else y).astype(o_ref.dtype)
+        o_ref[lines, :] = (_gelu_tanh(y) if gelu else y).astype(o_ref.dtype)
 
-    _rows(n_ref, body, row_loop)
+    rows.run(body)
 
 
-def _head_attention(qkv_ref, wq_ref, wk_ref, r, i, *, heads, head_dim, s_valid, eps):
-    """Head i of row r: the QK RMSNorm (float32, weighted, back to qkv's dtype), the causal softmax in float32 and
-    the product with v -> [tokens, head_dim] in qkv's dtype (what `dit.qk_norm` + `dit.causal_attention` give)."""
+def _head_attention(qkv_ref, wq_ref, wk_ref, rows: _Rows, g, i, *, heads, head_dim, s_valid, eps):
+    """Head i of the rows of group g: the QK RMSNorm (float32, weighted, back to qkv's dtype), the causal softmax
+    in float32 over each row's own tokens, the product with v -> [lines, head_dim] in qkv's dtype (what
+    `dit.qk_norm` + `dit.causal_attention` give each row)."""
     f32, dt = jnp.float32, qkv_ref.dtype
-    tokens, width = qkv_ref.shape[1], heads * head_dim
+    m, width, tokens = rows.lines, heads * head_dim, rows.tokens
+    lines = pl.ds(g * m, m)
 
     def norm(x, w_ref):
         x = x.astype(f32)
         y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
         return (y * w_ref[...].astype(f32)[None, :]).astype(dt)
 
-    q = norm(qkv_ref[r, :, pl.ds(i * head_dim, head_dim)], wq_ref)
-    k = norm(qkv_ref[r, :, pl.ds(width + i * head_dim, head_dim)], wk_ref)
-    v = qkv_ref[r, :, pl.ds(2 * width + i * head_dim, head_dim)]
+    q = norm(qkv_ref[lines, pl.ds(i * head_dim, head_dim)], wq_ref)
+    k = norm(qkv_ref[lines, pl.ds(width + i * head_dim, head_dim)], wk_ref)
+    v = qkv_ref[lines, pl.ds(2 * width + i * head_dim, head_dim)]
     logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
-    rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
-    cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
-    logits = jnp.where((cols <= rows) & (cols < s_valid), logits * (head_dim ** -0.5), jnp.finfo(f32).min)
+    a = jax.lax.broadcasted_iota(jnp.int32, (m, m), 0)
+    b = jax.lax.broadcasted_iota(jnp.int32, (m, m), 1)
+    keep = (b <= a) & (a // tokens == b // tokens) & (b % tokens < s_valid)  # causal, within the row, real keys
+    logits = jnp.where(keep, logits * (head_dim ** -0.5), jnp.finfo(f32).min)
     e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
     return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
 
 
-def _col(row_loop: bool):
-    """The program's column tile (or head): the grid's only axis with row_loop, else its second."""
-    return pl.program_id(0 if row_loop else 1)
+def _gated_residual(x_ref, mod_ref, o_ref, rows: _Rows, g, y, *, gate_col, s_valid):
+    """o[group g][:, tile] = x[group g][:, tile] + gate * y (y: the layer's output tile, float32); padding zero."""
+    m, bn = rows.lines, o_ref.shape[-1]
+    lines = pl.ds(g * m, m)
+    out = x_ref[lines, :].astype(jnp.float32) + rows.per_line(mod_ref, g, gate_col + rows.col * bn, bn) * y
+    o_ref[lines, :] = jnp.where(rows.valid(bn, s_valid), out, 0.0).astype(o_ref.dtype)
 
 
-def _gated_residual(x_ref, mod_ref, o_ref, r, col, y, *, gate_col, s_valid):
-    """o[r][:, tile] = x[r][:, tile] + gate * y (y: the layer's output tile, float32); padded tokens zero."""
-    f32 = jnp.float32
-    tokens, bn = x_ref.shape[1], o_ref.shape[-1]
-    gate = mod_ref[0, r, pl.ds(gate_col + col * bn, bn)].astype(f32)
-    out = x_ref[r].astype(f32) + gate[None, :] * y
-    valid = jax.lax.broadcasted_iota(jnp.int32, (tokens, bn), 0) < s_valid
-    o_ref[r] = jnp.where(valid, out, 0.0).astype(o_ref.dtype)
+def _attention_kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, heads, head_dim, s_valid, eps, rows):
+    """Head i (the column axis of the grid): each group's attention of head i -> o[group][:, head i's columns]."""
+    rows = _Rows(n_ref, **rows)
 
+    def body(g):
+        o_ref[pl.ds(g * rows.lines, rows.lines), :] = _head_attention(
+            qkv_ref, wq_ref, wk_ref, rows, g, rows.col, heads=heads, head_dim=head_dim, s_valid=s_valid,
+            eps=eps).astype(o_ref.dtype)
 
-def _attention_kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, heads, head_dim, s_valid, eps, row_loop):
-    """Head i (the last grid axis): each row's attention of head i -> o[r][:, head i's columns]."""
-    i = _col(row_loop)
-
-    def body(r):
-        o_ref[r] = _head_attention(qkv_ref, wq_ref, wk_ref, r, i, heads=heads, head_dim=head_dim, s_valid=s_valid,
-                                   eps=eps).astype(o_ref.dtype)
-
-    _rows(n_ref, body, row_loop)
+    rows.run(body)
 
 
 def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, heads, head_dim,
-                      gate_col, s_valid, eps, row_loop):
-    """Column tile j: for each row r, every head's attention of qkv[r] through the output projection's column
-    tile, gated, onto the residual x[r][:, tile]."""
+                      gate_col, s_valid, eps, rows):
+    """Column tile j: for each group of rows, every head's attention through the output projection's column tile,
+    gated, onto the residual x[:, tile]."""
     f32 = jnp.float32
-    dt, col = qkv_ref.dtype, _col(row_loop)  # (program ids outside the row loop: Pallas' interpreter needs that)
+    rows = _Rows(n_ref, **rows)
+    dt = qkv_ref.dtype
 
-    def body(r):
-        acc = jnp.zeros((x_ref.shape[1], o_ref.shape[-1]), f32)
+    def body(g):
+        acc = jnp.zeros((rows.lines, o_ref.shape[-1]), f32)
         for i in range(heads):
-            o = _head_attention(qkv_ref, wq_ref, wk_ref, r, i, heads=heads, head_dim=head_dim, s_valid=s_valid,
-                                eps=eps)
+            o = _head_attention(qkv_ref, wq_ref, wk_ref, rows, g, i, heads=heads, head_dim=head_dim,
+                                s_valid=s_valid, eps=eps)
             acc = acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        _gated_residual(x_ref, mod_ref, o_ref, r, col, y, gate_col=gate_col, s_valid=s_valid)
+        _gated_residual(x_ref, mod_ref, o_ref, rows, g, y, gate_col=gate_col, s_valid=s_valid)
 
-    _rows(n_ref, body, row_loop)
+    rows.run(body)
 
 
 def _linear_residual_kernel(n_ref, a_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, k_step, gate_col, s_valid,
-                            row_loop):
-    """Column tile j: for each row r, x[r][:, tile] + gate * (a[r] @ w[:, tile] + b)."""
+                            rows):
+    """Column tile j: for each group of rows, x[:, tile] + gate * (a @ w[:, tile] + b)."""
     f32 = jnp.float32
-    dt, col = a_ref.dtype, _col(row_loop)
+    rows = _Rows(n_ref, **rows)
+    dt, m = a_ref.dtype, rows.lines
 
-    def body(r):
+    def body(g):
         def matmul(k, acc):
-            a = a_ref[r, :, pl.ds(k * k_step, k_step)]
+            a = a_ref[pl.ds(g * m, m), pl.ds(k * k_step, k_step)]
             return acc + jnp.dot(a, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
-        acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul,
-                                jnp.zeros((x_ref.shape[1], o_ref.shape[-1]), f32))
+        acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul, jnp.zeros((m, o_ref.shape[-1]), f32))
         y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
-        _gated_residual(x_ref, mod_ref, o_ref, r, col, y, gate_col=gate_col, s_valid=s_valid)
+        _gated_residual(x_ref, mod_ref, o_ref, rows, g, y, gate_col=gate_col, s_valid=s_valid)
 
-    _rows(n_ref, body, row_loop)
+    rows.run(body)
 
 
 def _fit(n: int, tile: int, what: str) -> int:
@@ -258,6 +291,8 @@ def _fit_tiles(cfg: DiTConfig, tiles: Tiles) -> Tiles:
     head_dim = d // cfg.heads
     if head_dim & (head_dim - 1) or head_dim < 16:
         raise ValueError(f"dit_block: head_dim {head_dim} must be a power of two >= 16 for the kernels")
+    if tiles.group < 1 or tiles.group & (tiles.group - 1):
+        raise ValueError(f"dit_block: Tiles.group {tiles.group} must be a power of two (rows per matmul tile)")
     return dataclasses.replace(tiles, qkv=_fit(3 * d, tiles.qkv, "qkv width"), proj=_fit(d, tiles.proj, "width"),
                                fc1=_fit(hidden, tiles.fc1, "mlp width"), fc2=_fit(d, tiles.fc2, "width"),
                                k_step=min(_fit(d, tiles.k_step, "width"), _fit(hidden, tiles.k_step, "mlp width")))
@@ -283,27 +318,30 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     heads, hidden = cfg.heads, int(d * cfg.mlp_ratio)
     head_dim = d // heads
     dt = jnp.dtype(cfg.dtype)
-    sp = _pow2(s)
+    sp, group = _pow2(s), tiles.group
+    rows = -(-rows // group) * group  # whole groups
+    m = group * sp
     zero = jnp.zeros((), dt)
-    x = jax.lax.pad(h.astype(dt), zero, ((0, rows - n, 0), (0, sp - s, 0), (0, 0, 0)))
+    # The tokens as a 2-D view [rows * sp, width]: a group of rows is m consecutive lines.
+    x = jax.lax.pad(h.astype(dt), zero, ((0, rows - n, 0), (0, sp - s, 0), (0, 0, 0))).reshape(rows * sp, d)
     modp = jax.lax.pad(mod.astype(dt), zero, ((0, 0, 0), (0, rows - n, 0), (0, 0, 0)))
     count = jnp.asarray(n, jnp.int32).reshape(1)
     params = pltriton.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
     loop = tiles.row_loop
-    # Every block holds all rows; a program indexes its row (or loops over them). g: the grid's indices, the last
-    # one the column tile (or head).
+    where = dict(rows=dict(group=group, tokens=sp, loop=loop))
+    # Every block holds all lines; a program indexes its group's (or loops over them). g: the grid's indices, the
+    # last one the column tile (or head).
     spec = lambda shape, at: pl.BlockSpec(shape, lambda *g: at(g[-1]))  # noqa: E731
-    full = lambda width: spec((rows, sp, width), lambda j: (0, 0, 0))  # noqa: E731
-    tile = lambda bn: spec((rows, sp, bn), lambda j: (0, 0, j))  # noqa: E731
+    full = lambda width: spec((rows * sp, width), lambda j: (0, 0))  # noqa: E731
+    tile = lambda bn: spec((rows * sp, bn), lambda j: (0, j))  # noqa: E731
     cols = lambda k, bn: spec((k, bn), lambda j: (0, j))  # noqa: E731
     bias = lambda bn: spec((bn,), lambda j: (j,))  # noqa: E731
     vec = spec((head_dim,), lambda j: (0,))
-    common = dict(row_loop=loop)
 
     def call(kernel, name, n_out, bn, in_specs, *args):
-        grid = (n_out // bn,) if loop else (rows, n_out // bn)
+        grid = (n_out // bn,) if loop else (rows // group, n_out // bn)
         return pl.pallas_call(
-            kernel, out_shape=jax.ShapeDtypeStruct((rows, sp, n_out), dt), grid=grid,
+            kernel, out_shape=jax.ShapeDtypeStruct((rows * sp, n_out), dt), grid=grid,
             in_specs=[spec((1,), lambda j: (0,))] + in_specs, out_specs=tile(bn),
             compiler_params=params, interpret=interpret, name=name)(count, *args)
 
@@ -311,8 +349,8 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
         qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
         mods = spec((1, rows, 6 * d), lambda j, _l=layer: (_l, 0, 0))
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
-                               eps=LN_EPS, **common)
-        att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, **common)
+                               eps=LN_EPS, **where)
+        att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, **where)
         qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
                    [full(d), mods, cols(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
         if tiles.fuse_attention:
@@ -323,16 +361,16 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
             a = call(functools.partial(_attention_kernel, **att), "dit_block_attn", d, head_dim,
                      [full(3 * d), vec, vec], qkv, wq, wk)
             x = call(functools.partial(_linear_residual_kernel, k_step=_fit(d, tiles.k_step, "width"),
-                                       gate_col=2 * d, s_valid=s, **common), "dit_block_proj", d, tiles.proj,
+                                       gate_col=2 * d, s_valid=s, **where), "dit_block_proj", d, tiles.proj,
                      [full(d), cols(d, tiles.proj), bias(tiles.proj), tile(tiles.proj), mods],
                      a, proj_w, proj_b, x, modp)
         y = call(functools.partial(ln, shift_col=3 * d, scale_col=4 * d, gelu=True), "dit_block_fc1", hidden,
                  tiles.fc1, [full(d), mods, cols(d, tiles.fc1), bias(tiles.fc1)], x, modp, fc1_w, fc1_b)
         x = call(functools.partial(_linear_residual_kernel, k_step=tiles.k_step, gate_col=5 * d, s_valid=s,
-                                   **common), "dit_block_fc2", d, tiles.fc2,
+                                   **where), "dit_block_fc2", d, tiles.fc2,
                  [full(hidden), cols(hidden, tiles.fc2), bias(tiles.fc2), tile(tiles.fc2), mods],
                  y, fc2_w, fc2_b, x, modp)
-    out = jax.lax.slice_in_dim(jax.lax.slice_in_dim(x, 0, n, axis=0), 0, s, axis=1)
+    out = jax.lax.slice_in_dim(jax.lax.slice_in_dim(x.reshape(rows, sp, d), 0, n, axis=0), 0, s, axis=1)
     return out.astype(h.dtype)
 
 
