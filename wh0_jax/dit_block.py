@@ -117,7 +117,10 @@ class _Rows:
     the group, the groups past the real rows exiting at once."""
 
     def __init__(self, n_ref, *, group: int, tokens: int, loop: bool):
+        # n_ref: [the real row count, the block's layer] (data, not constants: so every layer's kernel is the same
+        # kernel, compiled once)
         self.n_ref, self.group, self.tokens, self.loop = n_ref, group, tokens, loop
+        self.layer = n_ref[1]
         self.col = pl.program_id(0 if loop else 1)        # (read outside any loop: Pallas' interpreter needs that)
         self.grid_group = None if loop else pl.program_id(0)
 
@@ -138,11 +141,13 @@ class _Rows:
         """mod[row, start:start + width] of each line's row -> [lines, width] float32."""
         f32 = jnp.float32
         if self.group == 1:
-            return jnp.broadcast_to(mod_ref[0, g, pl.ds(start, width)].astype(f32)[None, :], (self.lines, width))
+            return jnp.broadcast_to(mod_ref[self.layer, g, pl.ds(start, width)].astype(f32)[None, :],
+                                    (self.lines, width))
         row = jax.lax.broadcasted_iota(jnp.int32, (self.lines, width), 0) // self.tokens
         out = jnp.zeros((self.lines, width), f32)
         for i in range(self.group):
-            out = jnp.where(row == i, mod_ref[0, g * self.group + i, pl.ds(start, width)].astype(f32)[None, :], out)
+            v = mod_ref[self.layer, g * self.group + i, pl.ds(start, width)].astype(f32)
+            out = jnp.where(row == i, v[None, :], out)
         return out
 
     def valid(self, width, s_valid):
@@ -325,7 +330,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     # The tokens as a 2-D view [rows * sp, width]: a group of rows is m consecutive lines.
     x = jax.lax.pad(h.astype(dt), zero, ((0, rows - n, 0), (0, sp - s, 0), (0, 0, 0))).reshape(rows * sp, d)
     modp = jax.lax.pad(mod.astype(dt), zero, ((0, 0, 0), (0, rows - n, 0), (0, 0, 0)))
-    count = jnp.asarray(n, jnp.int32).reshape(1)
+    n32 = jnp.asarray(n, jnp.int32)
     params = pltriton.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
     loop = tiles.row_loop
     where = dict(rows=dict(group=group, tokens=sp, loop=loop))
@@ -338,16 +343,18 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     bias = lambda bn: spec((bn,), lambda j: (j,))  # noqa: E731
     vec = spec((head_dim,), lambda j: (0,))
 
+    mods = spec((depth, rows, 6 * d), lambda j: (0, 0, 0))
+
     def call(kernel, name, n_out, bn, in_specs, *args):
         grid = (n_out // bn,) if loop else (rows // group, n_out // bn)
         return pl.pallas_call(
             kernel, out_shape=jax.ShapeDtypeStruct((rows * sp, n_out), dt), grid=grid,
-            in_specs=[spec((1,), lambda j: (0,))] + in_specs, out_specs=tile(bn),
-            compiler_params=params, interpret=interpret, name=name)(count, *args)
+            in_specs=[spec((2,), lambda j: (0,))] + in_specs, out_specs=tile(bn),
+            compiler_params=params, interpret=interpret, name=name)(info, *args)
 
     for layer in range(depth):
         qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
-        mods = spec((1, rows, 6 * d), lambda j, _l=layer: (_l, 0, 0))
+        info = jnp.stack([n32, jnp.int32(layer)])
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
                                eps=LN_EPS, **where)
         att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, **where)
