@@ -4,6 +4,7 @@ multi-platform export; the sampler with attn_impl="block" samples what "reduce" 
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -113,7 +114,11 @@ def test_primitive_lowers_per_platform(monkeypatch):
             jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, jnp.bfloat16), layers))
     exp = export.export(f, platforms=["cpu", "cuda"], disabled_checks=CHECKS)(*spec)
     assert exp.platforms == ("cpu", "cuda")
-    assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 4 * 2
+    module = exp.mlir_module()
+    assert module.count("__gpu$xla.gpu.triton") == 4 * 2
+    # the layer index is an operand, not a constant of the kernel: the two layers' kernels are the same four
+    kernels = re.findall(r'custom_call @__gpu\$xla\.gpu\.triton\(.*?ir = "([^"]*)"', module)
+    assert len(kernels) == 8 and len(set(kernels)) == 4
     assert "triton" not in export.export(f, platforms=["cpu"])(*spec).mlir_module()
     for row_loop in (True, False):
         monkeypatch.setattr(db, "TILES", db.Tiles(row_loop=row_loop, fuse_attention=False))
