@@ -5,7 +5,9 @@ against a few dozen rows, and XLA's path is about 20 kernels of a few microsecon
 DiT is about 2,500 of the exported function's 3,436 kernels). `blocks(h, mod, layers, cfg)` runs all of one step's
 blocks as one primitive with one lowering per platform:
 - CUDA: the hidden state is padded once per step to [max_rows, 32, width] (rows: 2 x batch; tokens: 18 -> 32, kept
-  zero), and each block is four kernels, one program per (row, column tile), rows past the real count skipped:
+  zero) and seen as [max_rows * 32, width] lines; each block is four kernels, one program per column tile, each
+  looping over the groups of real rows (`Tiles.group` rows, cond and uncond of batch 1 by default, as one matmul
+  tile; the padded rows are never touched):
   1. LayerNorm + shift/scale modulation + the qkv matmul (+ bias);
   2. for every head the QK RMSNorm, the causal softmax in float32 and the product with v, straight into the output
      projection (+ bias), the gate and the residual;
