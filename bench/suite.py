@@ -13,10 +13,11 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
   train_einsum  bench/train_step.py: the fastest configuration measured before the kernels (einsum, bf16 attention
                 logits saved through remat, weights cast once): the baseline of the same run
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
-  infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults), --profile,
-                PEER_DIR/peer_torch_infer.py first
   dit           bench/dit_sample.py at batch 1 and 4: the DiT's guided DDIM alone, as exported, with each DiT
                 attention (reduce; "pallas", the attention as one Triton kernel; "block", each block as four)
+  infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults), --profile,
+                PEER_DIR/peer_torch_infer.py first; after the dit stage, with its fastest DiT attention at batch 1
+                among those whose actions match reduce's (`pick_dit`)
   variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
                 per --variant: one option on top of it each (default: every entry of VARIANTS, in order)
 A stage starts only while its usual length fits in what is left of --budget-s, and runs with what is left as its
@@ -41,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "infer", "dit", "variants")
+STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "dit", "infer", "variants")
 DEFAULT_STAGES = STAGES[:6]
 # Seconds each stage usually takes on one H100 with a cold compilation cache (their first runs): a stage starts only
 # when this much is left.
@@ -83,6 +84,14 @@ def base_args(impl: str, tiles: str = "") -> list[str]:
                 "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true",
                 "--set", "policy.backbone.vision_attn_impl=einsum"]
     raise ValueError(f"base {impl!r}: expected 'pallas' or 'einsum'")
+
+
+def pick_dit(rows: list[dict], max_rel_diff: float = 0.05) -> str | None:
+    """The dit stage's fastest DiT attention at batch 1 among those that ran and whose actions are finite and
+    within max_rel_diff (of the largest action) of the first attention's (reduce); None if none."""
+    ok = [r for r in rows if r.get("batch") == 1 and "error" not in r and r.get("finite")
+          and r["max_abs_diff"] <= max_rel_diff * r["max_abs"]]
+    return min(ok, key=lambda r: r["p50_ms"])["attn"] if ok else None
 
 
 def pick_tiles(rows: list[dict], max_rel_err: float) -> str | None:
@@ -190,6 +199,7 @@ def main(argv=None) -> int:
            "command": "python bench/suite.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
            "stages": {}}
     tiles = None  # the attention stage's pick
+    dit_attn = None  # the dit stage's pick
     pallas_tiles = lambda: tiles or (a.tiles or TILES)[0]
     peer = Path(a.peer_dir).resolve() if a.peer_dir else None
     with tempfile.TemporaryDirectory() as tmp:
@@ -240,6 +250,7 @@ def main(argv=None) -> int:
                           "--attn", "reduce,pallas,block", "--json-out", out], left())
                 if os.path.exists(out):
                     r["results"] = json.loads(Path(out).read_text())["results"]
+                    dit_attn = r["picked"] = pick_dit(r["results"])
                 elif "error" not in r:
                     r["error"] = _failed(r, "JSON")
             else:  # infer
@@ -248,7 +259,10 @@ def main(argv=None) -> int:
                        "--profile", "--json-out", out]
                 if peer is not None:
                     cmd += ["--peer", str(peer / "peer_torch_infer.py")]
+                if dit_attn is not None:
+                    cmd += ["--set", f"policy.dit.attn_impl={dit_attn}"]
                 r = _run(cmd, left())
+                r["dit_attention"] = dit_attn or "export default"
                 if os.path.exists(out):
                     inf = json.loads(Path(out).read_text())
                     r.update(results=inf["results"], peer=inf["peer"], export_s=inf["export_s"], load_s=inf["load_s"],
@@ -299,10 +313,12 @@ def print_table(res: dict) -> None:
         elif status == "ok" and name == "peer_step":
             fig = f"{r['samples_per_s']:.1f} samples/s, step {r['median_step_s']:.4f} s"
         elif status == "ok" and name == "infer":
-            fig = "; ".join(f"{x['xla_opts'][:20] or 'default'} b{x['batch']}: call p50 {x['p50_ms']:.2f} ms, "
-                            f"fn {x['fn_p50_ms']:.2f}" for x in r["results"])
+            fig = f"DiT {r.get('dit_attention', 'export default')}: " + "; ".join(
+                f"{x['xla_opts'][:20] or 'default'} b{x['batch']}: call p50 {x['p50_ms']:.2f} ms, "
+                f"fn {x['fn_p50_ms']:.2f}" for x in r["results"])
         elif status == "ok" and name == "dit":
-            fig = "; ".join(f"b{x['batch']} {x['attn']} {x['p50_ms']:.2f} ms" for x in r["results"])
+            fig = "; ".join(f"b{x['batch']} {x['attn']} " + (f"{x['p50_ms']:.2f} ms" if "error" not in x else "failed")
+                            for x in r["results"]) + f"; picked {r.get('picked')}"
         elif status == "ok" and name == "variants":
             base = r["base_samples_per_s"]
             fig = f"base {r['base']}" + (f" ({base:.1f} samples/s in this run)" if base else "")

@@ -116,14 +116,19 @@ def test_serve_bench_runs_and_writes_json(tmp_path):
     assert "replies/s" in r.stdout
 
 
-def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
-    """bench/suite.py at a tiny config: the attention stage's fastest matching tiles go to the Pallas step; a
-    stage without its inputs is skipped, not failed."""
+def _suite():
     sys.path.insert(0, os.path.join(ROOT, "bench"))
     try:
         import suite
     finally:
         sys.path.pop(0)
+    return suite
+
+
+def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
+    """bench/suite.py at a tiny config: the attention stage's fastest matching tiles go to the Pallas step; a
+    stage without its inputs is skipped, not failed."""
+    suite = _suite()
     rows = [{"impl": "einsum logits float32", "ms": 1.0, "max_rel_err": 1e-3},
             {"impl": "pallas 64,64,32,32,4,2", "ms": 3.0, "max_rel_err": 1e-3},
             {"impl": "pallas 32,32,32,32,4,2", "ms": 2.0, "max_rel_err": 0.5},   # fast but wrong
@@ -163,15 +168,32 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
 
 def test_dit_sample_bench_times_each_attention(tmp_path):
     """bench/dit_sample.py, through the suite's dit stage: one row per batch size (1, 4) and DiT attention, the same
-    actions from each (off CUDA the fused kernels are the reduce path, so exactly those)."""
+    actions from each (off CUDA the fused kernels are the reduce path, so exactly those); the infer stage after it
+    exports with its pick."""
     out = tmp_path / "suite.json"
-    r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "dit", "--json-out",
+    r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--json-out",
                         str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
-    st = json.loads(out.read_text())["stages"]["dit"]
+    stages = json.loads(out.read_text())["stages"]
+    assert list(stages) == ["dit", "infer"]  # the dit stage first, whatever the order asked
+    st = stages["dit"]
+    assert st["picked"] == _suite().pick_dit(st["results"]) and stages["infer"]["dit_attention"] == st["picked"]
+    assert "error" not in stages["infer"] and stages["infer"]["results"][0]["p50_ms"] > 0
     assert [(q["batch"], q["attn"]) for q in st["results"]] == [
         (b, a) for b in (1, 4) for a in ("reduce", "pallas", "block")]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
         assert q["max_abs_diff"] == 0, q
     assert "dit           | ok       | b1 reduce" in r.stdout
+
+
+def test_pick_dit_takes_the_fastest_that_matches():
+    rows = [{"batch": 1, "attn": "reduce", "p50_ms": 5.0, "finite": True, "max_abs_diff": 0.0, "max_abs": 2.0},
+            {"batch": 1, "attn": "pallas", "p50_ms": 1.0, "finite": True, "max_abs_diff": 0.5, "max_abs": 2.0},
+            {"batch": 1, "attn": "block", "error": "CompileError: out of shared memory"},
+            {"batch": 1, "attn": "einsum", "p50_ms": 0.5, "finite": False, "max_abs_diff": 0.0, "max_abs": 2.0},
+            {"batch": 4, "attn": "block", "p50_ms": 0.1, "finite": True, "max_abs_diff": 0.0, "max_abs": 2.0},
+            {"batch": 1, "attn": "block2", "p50_ms": 4.0, "finite": True, "max_abs_diff": 0.05, "max_abs": 2.0}]
+    suite = _suite()
+    assert suite.pick_dit(rows) == "block2"  # pallas' actions differ, block failed, einsum is not finite
+    assert suite.pick_dit(rows[2:4]) is None
