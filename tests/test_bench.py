@@ -197,3 +197,15 @@ def test_pick_dit_takes_the_fastest_that_matches():
     suite = _suite()
     assert suite.pick_dit(rows) == "block2"  # pallas' actions differ, block failed, einsum is not finite
     assert suite.pick_dit(rows[2:4]) is None
+
+
+def test_dispatch_bench_counts_leaves_and_times_calls(tmp_path):
+    """bench/dispatch.py at the tiny config: the param leaves of each export layout (unstacking adds leaves), and
+    one timed row per argument count."""
+    out = tmp_path / "dispatch.json"
+    r = subprocess.run([sys.executable, "bench/dispatch.py", "--config", "tiny", "--args", "1,50", "--iters", "5",
+                        "--json-out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["param_leaves"]["unstacked+packed"] > res["param_leaves"]["stacked"] > 0
+    assert [x["args"] for x in res["results"]] == [1, 50] and all(x["p50_us"] > 0 for x in res["results"])
