@@ -15,7 +15,6 @@ import argparse
 import datetime
 import sys
 
-import numpy as np
 
 from _common import commit, device, percentile, times, write_json
 

@@ -327,7 +327,6 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     dt = jnp.dtype(cfg.dtype)
     sp, group = _pow2(s), tiles.group
     rows = -(-rows // group) * group  # whole groups
-    m = group * sp
     zero = jnp.zeros((), dt)
     # The tokens as a 2-D view [rows * sp, width]: a group of rows is m consecutive lines.
     x = jax.lax.pad(h.astype(dt), zero, ((0, rows - n, 0), (0, sp - s, 0), (0, 0, 0))).reshape(rows * sp, d)
@@ -347,7 +346,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
 
     mods = spec((depth, rows, 6 * d), lambda j: (0, 0, 0))
 
-    def call(kernel, name, n_out, bn, in_specs, *args):
+    def call(kernel, name, n_out, bn, in_specs, *args):  # (info: the current layer's, set in the loop below)
         grid = (n_out // bn,) if loop else (rows // group, n_out // bn)
         return pl.pallas_call(
             kernel, out_shape=jax.ShapeDtypeStruct((rows * sp, n_out), dt), grid=grid,
