@@ -15,7 +15,6 @@ import argparse
 import datetime
 import sys
 
-
 from _common import commit, device, percentile, times, write_json
 
 
