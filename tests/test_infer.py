@@ -438,6 +438,8 @@ def test_fused_block_export(tmp_path, monkeypatch):
     mi = ex.export_policy(cfg, params, str(tmp_path / "i.wh0"), tokenizer_dir=tok, platforms=("cpu",),
                           dit_attn="block")
     mr = ex.export_policy(cfg, params, str(tmp_path / "r.wh0"), tokenizer_dir=tok, platforms=("cpu",))
+    fn = lambda name: art.Reader(str(tmp_path / name)).read(art.FUNCTION)  # noqa: E731
+    assert fn("i.wh0") != fn("r.wh0")  # the interpreted kernels, not XLA's path
     pi, pr = load(str(tmp_path / "i.wh0")), load(str(tmp_path / "r.wh0"))
     obs = pr.preprocess(*_inputs(2))
     key = np.array([5, 6], np.uint32)
