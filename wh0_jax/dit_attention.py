@@ -44,8 +44,29 @@ def reference(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float
     return causal_attention(q, k, qkv[:, :, 2], "reduce").reshape(n, s, heads * h)
 
 
-def _pow2(n: int) -> int:
+def padded_tokens(n: int) -> int:
+    """The token count a kernel takes for n tokens: a power of two, at least 16 (Triton's dot)."""
     return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def attend(q, k, v, w_q, w_k, keep, eps: float):
+    """Inside a kernel: q, k, v [S, h] (qkv's dtype) -> the attention output [S, h] in v's dtype, as `reference`
+    computes it: the RMSNorm of q and k over h in float32, weighted by w_q / w_k and back to the input dtype; the
+    logits q.k / sqrt(h) in float32 where keep [S, S] holds, the softmax in float32, the probabilities in v's dtype
+    times v."""
+    f32, dt = jnp.float32, v.dtype
+
+    def norm(x, w):  # dit.qk_norm
+        x = x.astype(f32)
+        y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
+        return (y * w.astype(f32)[None, :]).astype(dt)
+
+    q, k = norm(q, w_q), norm(k, w_k)
+    logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
+    logits = jnp.where(keep, logits * (v.shape[-1] ** -0.5), jnp.finfo(f32).min)
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
+    return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
 
 
 def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float):
@@ -54,24 +75,12 @@ def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float):
 
     @pl.when(r < n_ref[0])
     def _():
-        f32 = jnp.float32
-        v = qkv_ref[0, :, 2, 0, :]
-        h = v.shape[-1]
-
-        def norm(x, w):  # dit.qk_norm: RMSNorm in float32, weighted, back to the input dtype
-            x = x.astype(f32)
-            y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
-            return (y * w.astype(f32)[None, :]).astype(v.dtype)
-
-        q = norm(qkv_ref[0, :, 0, 0, :], wq_ref[...])
-        k = norm(qkv_ref[0, :, 1, 0, :], wk_ref[...])
-        logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32) * (h ** -0.5)
-        rows = jax.lax.broadcasted_iota(jnp.int32, logits.shape, 0)
-        cols = jax.lax.broadcasted_iota(jnp.int32, logits.shape, 1)
-        logits = jnp.where((cols <= rows) & (cols < s), logits, jnp.finfo(f32).min)
-        e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-        p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(v.dtype)
-        o_ref[0, :, 0, :] = jnp.dot(p, v, preferred_element_type=f32).astype(o_ref.dtype)
+        tokens = qkv_ref.shape[1]
+        rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
+        cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
+        o = attend(qkv_ref[0, :, 0, 0, :], qkv_ref[0, :, 1, 0, :], qkv_ref[0, :, 2, 0, :], wq_ref[...],
+                   wk_ref[...], (cols <= rows) & (cols < s), eps)
+        o_ref[0, :, 0, :] = o.astype(o_ref.dtype)
 
 
 def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
@@ -92,7 +101,7 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
     if rows is None:
         raise ValueError("dit_attention: the row count is symbolic (an export); the kernel needs max_rows, the "
                          "most rows (2 x batch) the export serves")
-    sp = _pow2(s)
+    sp = padded_tokens(s)
     padded = jax.lax.pad(qkv, jnp.zeros((), qkv.dtype), ((0, rows - n, 0), (0, sp - s, 0)) + ((0, 0, 0),) * 3)
     count = jnp.asarray(n, jnp.int32).reshape(1)
     out = pl.pallas_call(

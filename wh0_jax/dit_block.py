@@ -26,19 +26,10 @@ import math
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.interpreters import mlir
 from jaxtyping import Array, Float
 
-try:  # jax's extension API for a primitive of our own
-    from jax.extend.core import Primitive
-except ImportError:  # older jax
-    from jax.core import Primitive
-from jax.interpreters import mlir
-
-try:
-    from jax.core import ShapedArray
-except ImportError:  # where jax.core no longer names it
-    from jax._src.core import ShapedArray
-
+from wh0_jax.dit_attention import Primitive, ShapedArray, attend, padded_tokens
 from wh0_jax.policy_config import DiTConfig
 
 LN_EPS = 1e-6   # dit._layer_norm
@@ -75,10 +66,6 @@ TILES = Tiles()
 INTERPRET = False
 
 
-def _pow2(n: int) -> int:
-    return max(16, 1 << (int(n) - 1).bit_length())
-
-
 # ---- XLA's path: the flax block ------------------------------------------------------------------------------
 
 
@@ -110,6 +97,11 @@ def reference(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves, cf
 
 def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
     return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
+
+
+def _plus_bias(acc, b_ref, dt):
+    """A matmul's float32 tile plus its bias, rounded to the layer's dtype as nn.Dense's output is -> float32."""
+    return (acc + b_ref[...].astype(jnp.float32)[None, :]).astype(dt).astype(jnp.float32)
 
 
 class _Rows:
@@ -192,36 +184,22 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
             return acc + jnp.dot(y, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
         acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((m, o_ref.shape[-1]), f32))
-        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        y = _plus_bias(acc, b_ref, dt)
         o_ref[lines, :] = (_gelu_tanh(y) if gelu else y).astype(o_ref.dtype)
 
     rows.run(body)
 
 
 def _head_attention(qkv_ref, wq_ref, wk_ref, rows: _Rows, g, i, *, heads, head_dim, s_valid, eps):
-    """Head i of the rows of group g: the QK RMSNorm (float32, weighted, back to qkv's dtype), the causal softmax
-    in float32 over each row's own tokens, the product with v -> [lines, head_dim] in qkv's dtype (what
-    `dit.qk_norm` + `dit.causal_attention` give each row)."""
-    f32, dt = jnp.float32, qkv_ref.dtype
+    """Head i of the rows of group g -> [lines, head_dim] in qkv's dtype (`dit_attention.attend`, each line
+    attending causally to the real tokens of its own row)."""
     m, width, tokens = rows.lines, heads * head_dim, rows.tokens
     lines = pl.ds(g * m, m)
-
-    def norm(x, w_ref):
-        x = x.astype(f32)
-        y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
-        return (y * w_ref[...].astype(f32)[None, :]).astype(dt)
-
-    q = norm(qkv_ref[lines, pl.ds(i * head_dim, head_dim)], wq_ref)
-    k = norm(qkv_ref[lines, pl.ds(width + i * head_dim, head_dim)], wk_ref)
-    v = qkv_ref[lines, pl.ds(2 * width + i * head_dim, head_dim)]
-    logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
     a = jax.lax.broadcasted_iota(jnp.int32, (m, m), 0)
     b = jax.lax.broadcasted_iota(jnp.int32, (m, m), 1)
     keep = (b <= a) & (a // tokens == b // tokens) & (b % tokens < s_valid)  # causal, within the row, real keys
-    logits = jnp.where(keep, logits * (head_dim ** -0.5), jnp.finfo(f32).min)
-    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-    p = (e / jnp.sum(e, axis=-1, keepdims=True)).astype(dt)
-    return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
+    return attend(qkv_ref[lines, pl.ds(i * head_dim, head_dim)], qkv_ref[lines, pl.ds(width + i * head_dim, head_dim)],
+                  qkv_ref[lines, pl.ds(2 * width + i * head_dim, head_dim)], wq_ref[...], wk_ref[...], keep, eps)
 
 
 def _gated_residual(x_ref, mod_ref, o_ref, rows: _Rows, g, y, *, gate_col, s_valid):
@@ -258,7 +236,7 @@ def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_r
             o = _head_attention(qkv_ref, wq_ref, wk_ref, rows, g, i, heads=heads, head_dim=head_dim,
                                 s_valid=s_valid, eps=eps)
             acc = acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
-        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        y = _plus_bias(acc, b_ref, dt)
         _gated_residual(x_ref, mod_ref, o_ref, rows, g, y, gate_col=gate_col, s_valid=s_valid)
 
     rows.run(body)
@@ -277,7 +255,7 @@ def _linear_residual_kernel(n_ref, a_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *
             return acc + jnp.dot(a, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
         acc = jax.lax.fori_loop(0, a_ref.shape[-1] // k_step, matmul, jnp.zeros((m, o_ref.shape[-1]), f32))
-        y = (acc + b_ref[...].astype(f32)[None, :]).astype(dt).astype(f32)
+        y = _plus_bias(acc, b_ref, dt)
         _gated_residual(x_ref, mod_ref, o_ref, rows, g, y, gate_col=gate_col, s_valid=s_valid)
 
     rows.run(body)
@@ -325,7 +303,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     heads, hidden = cfg.heads, int(d * cfg.mlp_ratio)
     head_dim = d // heads
     dt = jnp.dtype(cfg.dtype)
-    sp, group = _pow2(s), tiles.group
+    sp, group = padded_tokens(s), tiles.group
     rows = -(-rows // group) * group  # whole groups
     zero = jnp.zeros((), dt)
     # The tokens as a 2-D view [rows * sp, width]: a group of rows is m consecutive lines.
