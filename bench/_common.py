@@ -133,9 +133,10 @@ def profile_kernels(run_once, steps: int = 3, top: int = 30, hlo_text: str | Non
     time the GPU waited on the host), the kernel count, time by kind (matmul / attention / copy / reduce /
     fusion), the top kernels, and, given the optimised HLO text, time by model scope from its op_name metadata and
     the top (kernel, HLO instruction, scope) triples (one kernel name, e.g. a memcpy, can serve many instructions).
-    The HLO text is also written by `save_hlo(hlo_text, tag)` (unless write_hlo is False), and with WH0_BENCH_HLO_DIR set every kernel of the
-    last traced call (start and duration in ns from the call's first kernel, kernel name, HLO instruction) to
-    TAG.kernels.json.gz beside it, for reading the gaps between kernels offline.
+    The HLO text is also written by `save_hlo(hlo_text, tag)` (unless write_hlo is False), and with
+    WH0_BENCH_HLO_DIR set every kernel of the last traced call (start and duration in ns from the call's first
+    kernel, kernel name, HLO instruction) to TAG.kernels.json.gz beside it, for reading the gaps between kernels
+    offline.
     """
     import collections
     import glob

@@ -48,11 +48,15 @@ def sample_function(cfg: configs.Config, treedef):
     return fn
 
 
+# The DiT attention implementations that run as Triton kernels on CUDA, compiled for policy.dit.attn_max_rows rows.
+FUSED_DIT_ATTN = ("pallas", "block")
+
+
 def max_batch(cfg: configs.Config) -> int | None:
     """The most observations one call of cfg's export serves: the DiT's fused kernels ("pallas", "block") are
     compiled for `attn_max_rows` rows (2 x batch); None (any batch) otherwise."""
     d = cfg.policy.dit
-    return d.attn_max_rows // 2 if d.attn_impl in ("pallas", "block") else None
+    return d.attn_max_rows // 2 if d.attn_impl in FUSED_DIT_ATTN else None
 
 
 TRITON_CALL = "__gpu$xla.gpu.triton"
@@ -60,7 +64,7 @@ TRITON_CALL = "__gpu$xla.gpu.triton"
 
 def uses_triton(cfg: configs.Config) -> bool:
     """Whether cfg's export holds Triton kernels (the DiT's fused attention "pallas" or blocks "block")."""
-    return cfg.policy.dit.attn_impl in ("pallas", "block")
+    return cfg.policy.dit.attn_impl in FUSED_DIT_ATTN
 
 
 def obs_spec(cfg: configs.Config, batch="b") -> dict:
