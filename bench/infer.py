@@ -4,7 +4,7 @@
                           [--params-dtype compute] [--peer PATH [--peer-args "--compile"]...] [--json-out FILE]
                           [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
                           [--layout unstacked+packed,stacked,unstacked,stacked+packed]
-                          [--config-variant "policy.dit.attn_impl=einsum" ...]
+                          [--config-variant "policy.dit.attn_impl=einsum" ...] [--pack-inputs off|on|both]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
@@ -156,6 +156,9 @@ def main(argv=None) -> int:
     p.add_argument("--xla-opts", action="append", default=None, metavar="'K=V [K=V ...]'",
                    help="XLA compiler options of the loaded policy, e.g. xla_gpu_graph_min_graph_size=1; repeat "
                         "for variants, each timed in turn (\"\" for the defaults)")
+    p.add_argument("--pack-inputs", default="off", choices=("off", "on", "both"),
+                   help="load with `pack_inputs` (small param leaves and obs arrays packed: fewer arguments and "
+                        "copies a call); both: each XLA-option variant once without, once with")
     p.add_argument("--profile", action="store_true",
                    help="trace the exported function at the first batch size and print its kernel breakdown (by "
                         "model scope too: its optimised HLO is read back through the compilation cache)")
@@ -180,7 +183,9 @@ def main(argv=None) -> int:
         p.error(f"--layout {a.layout!r}: expected a comma list of {sorted(known)}")
     from wh0_jax.infer.runtime import parse_compiler_options
 
-    variants = [(v, parse_compiler_options(v.split())) for v in (a.xla_opts or [""])]
+    packs = {"off": [False], "on": [True], "both": [False, True]}[a.pack_inputs]
+    variants = [((v + " packed-inputs").strip() if pk else v, parse_compiler_options(v.split()), pk)
+                for v in (a.xla_opts or [""]) for pk in packs]
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     t_start = time.perf_counter()
 
@@ -227,23 +232,23 @@ def main(argv=None) -> int:
               f"{export_s:.1f} s", flush=True)
         exports[name] = {"export_s": export_s, "artifact_mib": size_mb, "dit_attention": m["dit_attention"]}
         load_s = None
-        for vname, opts in variants:
+        for vname, opts, pk in variants:
             t0 = time.perf_counter()
-            pol = load(path, compiler_options=opts, verify=load_s is None)  # the hash is checked once
+            pol = load(path, compiler_options=opts, verify=load_s is None, pack_inputs=pk)  # hash checked once
             jax.block_until_ready(pol._params)
             if load_s is None:
                 load_s = time.perf_counter() - t0
                 exports[name]["load_s"] = load_s
-                exports[name]["param_leaves"] = len(pol._params)
-                print(f"artifact load (hash check + device put) {load_s:.2f} s, {len(pol._params)} param leaves",
-                      flush=True)
+                exports[name]["param_leaves"] = len(pol._plan["leaves"]) if pk else len(pol._params)
+                print(f"artifact load (hash check + device put) {load_s:.2f} s, {exports[name]['param_leaves']} "
+                      f"param leaves", flush=True)
             if a.host_resize:
                 pol.resize_on_device = False
             resize_on_device = bool(pol.resize_on_device)
             tag = vname if len(layouts) == 1 and len(cvariants) == 1 else f"{name} {vname}".strip()
             new_rows = _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
             for r in new_rows:
-                r["layout"], r["config_variant"] = layout, cv
+                r["layout"], r["config_variant"], r["pack_inputs"], r["call_args"] = layout, cv, pk, len(pol._params)
             rows += new_rows
             if a.profile:
                 hlo_tag = f"infer_b{batches[0]}_{name}_{vname or 'default'}"  # a file name by `save_hlo`
@@ -259,7 +264,7 @@ def main(argv=None) -> int:
         for r in pr.get("results", []):
             peer_p50.setdefault(r["batch"], []).append((pr["args"], r["p50_ms"], r["p90_ms"]))
     print()
-    print(f"{'export':<16} | {'xla options':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | "
+    print(f"{'export':<16} | {'variant':<24} | {'batch':>5} | {'call p50 ms':>11} | {'call p90 ms':>11} | "
           f"{'fn p50 ms':>9} | {'pre p50 ms':>10} | {'first call s':>12} | peer")
     print("-" * 136)
     for r in rows:

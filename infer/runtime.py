@@ -257,7 +257,7 @@ class Policy:
     """
 
     def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
-                 seed: int = 0, compiler_options: dict | None = None):
+                 seed: int = 0, compiler_options: dict | None = None, pack_inputs: bool = False):
         self.manifest = manifest
         self.source = source
         self.image_size = int(manifest["image_size"])
@@ -265,13 +265,20 @@ class Policy:
         self.chunk = int(manifest["chunk"])
         self.action_dim = int(manifest["action_dim"])
         self._exported = exported
-        self._params = [jax.device_put(p) for p in params]
+        # pack_inputs: the small param leaves (norm scales, biases: 445 of the 3B export's 712) live on the device
+        # as one buffer per dtype, and the obs' small arrays travel as one float32 and one int32 array: a call
+        # hands the executable ~270 arrays instead of ~720 and makes 3 host-to-device copies instead of 7. The
+        # buffers are sliced back inside the same compiled program (`_program`): the same function, bit for bit.
+        self.pack_inputs = bool(pack_inputs)
+        self._plan, bufs = pack_leaves(params) if self.pack_inputs else (None, params)
+        self._params = [jax.device_put(p) for p in bufs]
         self._stats32 = {k: np.asarray(v, np.float32) for k, v in stats.items()}
         self._stats64 = {k: np.asarray(v, np.float64) for k, v in stats.items()}
         self._tok = tokenizer
         self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
         self.compiler_options = dict(compiler_options or {})
-        self._fn = jax.jit(exported.call, compiler_options=self.compiler_options or None)
+        self._fn = jax.jit(self._program if self.pack_inputs else exported.call,
+                           compiler_options=self.compiler_options or None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -280,6 +287,35 @@ class Policy:
         self.prior = GraspPrior(**manifest.get("prior", {}))
         self._q_prev = {}
         self.last_info: dict = {}
+
+    # -- packed calls (pack_inputs) --------------------------------------------------------------------------
+    def _obs_fields(self) -> dict:
+        """Per-row shapes of the obs arrays packed into the float32 / int32 buffers, in their order."""
+        return {"float32": (("fov", (types.FOV_DIM,)), ("state", (types.STATE_DIM,)),
+                            ("state_mask", (types.STATE_DIM,)), ("action_mask", (self.chunk, self.action_dim))),
+                "int32": (("tokens", (self.prompt_len,)), ("token_mask", (self.prompt_len,)))}
+
+    def _pack_obs(self, obs: dict) -> tuple:
+        """obs -> (image, float32 [b, F], int32 [b, 2 x prompt_len]): the host arrays as two."""
+        b = len(obs["tokens"])
+        f = self._obs_fields()
+        f32 = np.concatenate([np.asarray(obs[k], np.float32).reshape(b, -1) for k, _ in f["float32"]], axis=1)
+        i32 = np.concatenate([np.asarray(obs[k]).astype(np.int32).reshape(b, -1) for k, _ in f["int32"]], axis=1)
+        return obs["image"], f32, i32
+
+    def _program(self, bufs, packed_obs, key):
+        """The exported function on packed params and obs (traced once per batch size inside `self._fn`)."""
+        leaves = unpack_leaves(self._plan, bufs)
+        image, f32, i32 = packed_obs
+        b, obs, fields = image.shape[0], {"image": image}, self._obs_fields()
+        for buf, kind in ((f32, "float32"), (i32, "int32")):
+            at = 0
+            for k, shape in fields[kind]:
+                n = int(np.prod(shape))
+                obs[k] = buf[:, at:at + n].reshape((b, *shape))
+                at += n
+        obs["token_mask"] = obs["token_mask"] != 0
+        return self._exported.call(leaves, {k: obs[k] for k in OBS_ORDER}, key)
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _tokenize(self, text: str):
@@ -391,7 +427,8 @@ class Policy:
                 bad += self.last_info["nonfinite"]
             self.last_info["nonfinite"] = bad
             return np.concatenate(parts, axis=0)
-        out = self._fn(self._params, {k: obs[k] for k in OBS_ORDER}, np.asarray(key, np.uint32))
+        call_obs = self._pack_obs(obs) if self.pack_inputs else {k: obs[k] for k in OBS_ORDER}
+        out = self._fn(self._params, call_obs, np.asarray(key, np.uint32))
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
@@ -476,6 +513,43 @@ class Policy:
         self.calls = 0
 
 
+# Param leaves of at most this many elements are packed by `pack_leaves`.
+SMALL_LEAF = 1 << 20
+
+
+def pack_leaves(leaves: list, small: int | None = None) -> tuple[dict, list]:
+    """Param leaves -> (plan, buffers): the leaves of more than `small` (default `SMALL_LEAF`) elements as they
+    are, then the small ones of each dtype raveled into one 1-D buffer (dtypes in order of first appearance).
+    `unpack_leaves(plan, buffers)` gives the leaves back, in order."""
+    small = SMALL_LEAF if small is None else small
+    big, groups, where = [], {}, []
+    for x in leaves:
+        if int(np.prod(np.shape(x))) > small:
+            where.append(("big", len(big), None, tuple(np.shape(x))))
+            big.append(x)
+        else:
+            g = groups.setdefault(np.dtype(x.dtype), [])
+            where.append(("small", np.dtype(x.dtype), sum(int(np.size(y)) for y in g), tuple(np.shape(x))))
+            g.append(x)
+    order = list(groups)
+    bufs = big + [np.concatenate([np.asarray(y).reshape(-1) for y in groups[d]]) for d in order]
+    plan = {"n_big": len(big), "dtypes": order,
+            "leaves": [(kind, i if kind == "big" else order.index(i), at, shape) for kind, i, at, shape in where]}
+    return plan, bufs
+
+
+def unpack_leaves(plan: dict, bufs) -> list:
+    """The inverse of `pack_leaves` (NumPy or traced jax arrays): slices of the dtype buffers, reshaped."""
+    out = []
+    for kind, i, at, shape in plan["leaves"]:
+        if kind == "big":
+            out.append(bufs[i])
+        else:
+            n = int(np.prod(shape))
+            out.append(bufs[plan["n_big"] + i][at:at + n].reshape(shape))
+    return out
+
+
 def _check_platform(path: str, manifest: dict) -> None:
     plat = platform_name()
     if plat not in manifest.get("platforms", []):
@@ -496,7 +570,7 @@ def use_compile_cache(path: str) -> None:
 
 
 def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None,
-         compiler_options: dict | None = None) -> Policy:
+         compiler_options: dict | None = None, pack_inputs: bool = False) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
 
     verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
@@ -506,6 +580,7 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     compiler_options: XLA options for compiling the function on this machine, e.g.
     `{"xla_gpu_graph_min_graph_size": 1}` (`parse_compiler_options` reads them from "KEY=VALUE" strings);
     an unknown option raises at the first call.
+    pack_inputs: small param leaves and obs arrays passed to the function packed (`Policy`); the same actions.
     """
     from jax import export
 
@@ -535,7 +610,8 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
                                         f"expects {a.dtype}{list(a.shape)}")
         stats = _read_stats(path, r.read(art.STATS))
         tok = FastTokenizer(r.read(art.TOKENIZER + m["tokenizer"]["runtime"]).decode(), m["tokenizer"]["pad_id"])
-        return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options)
+        return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
+                      pack_inputs=pack_inputs)
     finally:
         r.close()
 

@@ -236,6 +236,26 @@ def test_device_resize_matches_the_numpy_resize(pol):
     assert isinstance(mixed["image"], np.ndarray)  # crops of two sizes: resized on the host
 
 
+def test_packed_inputs_give_the_same_actions(artifact, pol, monkeypatch):
+    """pack_inputs: small leaves in one buffer per dtype and the obs in two arrays, the same function: the same
+    actions bit for bit, on the device or host resize path, with fewer arrays a call."""
+    plan, bufs = runtime.pack_leaves(pol._params, small=100)
+    assert plan["n_big"] > 0 and len(bufs) < len(pol._params)
+    for a, b in zip(runtime.unpack_leaves(plan, bufs), pol._params):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    monkeypatch.setattr(runtime, "SMALL_LEAF", 100)  # big and small leaves in the tiny model too
+    packed = load(artifact[0], verify=False, pack_inputs=True)
+    assert packed._plan["n_big"] > 0 and len(packed._params) == packed._plan["n_big"] + len(packed._plan["dtypes"])
+    assert len(packed._params) < len(pol._params)
+    key = np.array([5, 6], np.uint32)
+    for dev in (False, True):
+        obs = pol.preprocess(*_inputs(3), resize_on_device=dev)
+        np.testing.assert_array_equal(packed.sample_normalized(obs, key), pol.sample_normalized(obs, key))
+    images, instr, fov, state = _inputs(1, seed=4)
+    np.testing.assert_array_equal(packed.batch(images, instr, fov, state, rng=3), pol.batch(images, instr, fov, state, rng=3))
+
+
 def test_bad_inputs_are_clear_errors(pol):
     img, instr, fov, state = _inputs(1)
     img = img[0]
