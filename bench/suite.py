@@ -15,7 +15,7 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
   dit           bench/dit_sample.py at batch 1 and 4: the DiT's guided DDIM alone, as exported, with each DiT
                 attention (reduce; "pallas", the attention as one Triton kernel; "block", each block as four)
-  infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults), --profile,
+  infer         bench/infer.py at batch 1 (the export's default layout, XLA's defaults; --profile traces it),
                 PEER_DIR/peer_torch_infer.py first; after the dit stage, with its fastest DiT attention at batch 1
                 among those whose actions match reduce's (`pick_dit`)
   variants      (not in the default run) the faster of the two train stages of this run (else --variant-base), once
@@ -184,7 +184,9 @@ def main(argv=None) -> int:
     p.add_argument("--attention-args", default="--iters 10", help="extra bench/attention.py arguments")
     p.add_argument("--train-args", default="--warmup 1 --steps 6", help="extra bench/train_step.py arguments")
     p.add_argument("--profile", action="store_true", help="train_pallas also traces 3 steps and keeps the kernel "
-                   "breakdown (bench/train_step.py --profile; about 30 s more)")
+                   "breakdown (bench/train_step.py --profile; about 30 s more); infer traces the exported function "
+                   "and the call (bench/infer.py --profile; a second compile)")
+    p.add_argument("--infer-args", default="", help="extra bench/infer.py arguments (e.g. '--pack-inputs both')")
     p.add_argument("--budget-s", type=float, default=560.0, help="the whole run's seconds")
     p.add_argument("--json-out")
     a = p.parse_args(argv)
@@ -256,7 +258,7 @@ def main(argv=None) -> int:
             else:  # infer
                 out = os.path.join(tmp, "infer.json")
                 cmd = [sys.executable, str(HERE / "infer.py"), "--config", a.config, "--batch", "1", "--iters", "30",
-                       "--profile", "--json-out", out]
+                       *(["--profile"] if a.profile else []), *shlex.split(a.infer_args), "--json-out", out]
                 if peer is not None:
                     cmd += ["--peer", str(peer / "peer_torch_infer.py")]
                 if dit_attn is not None:
