@@ -17,6 +17,20 @@ def commit() -> str:
         return "unknown"
 
 
+def header(bench: str, script: str, argv) -> dict:
+    """The fields every benchmark's JSON opens with: its name, the date, commit, device, jax version and the
+    command line (`script` run with argv, shell-quoted)."""
+    import datetime
+    import shlex
+    import sys
+
+    import jax
+
+    args = sys.argv[1:] if argv is None else argv
+    return {"bench": bench, "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
+            "jax": jax.__version__, "command": f"python bench/{script} " + shlex.join(args)}
+
+
 def write_json(path, obj, indent: int = 1) -> None:
     """obj as JSON at path, written to a temp file and renamed: a reader never sees half a result."""
     tmp = f"{path}.tmp"

@@ -12,10 +12,9 @@ of a call's latency that no kernel accounts for.
 from __future__ import annotations
 
 import argparse
-import datetime
 import sys
 
-from _common import commit, device, percentile, times, write_json
+from _common import header, percentile, times, write_json
 
 
 def main(argv=None) -> int:
@@ -51,9 +50,8 @@ def main(argv=None) -> int:
         extra = (r["p50_us"] - base["p50_us"]) / (r["args"] - base["args"]) if r["args"] != base["args"] else 0.0
         r["us_per_arg"] = extra
         print(f"{r['args']:>6} | {r['p50_us']:>8.1f} | {r['p90_us']:>8.1f} | {extra:>32.3f}")
-    res = {"bench": "dispatch", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
-           "jax": jax.__version__, "config": cfg.name, "param_leaves": leaves, "iters": a.iters, "results": rows,
-           "command": "python bench/dispatch.py " + " ".join(argv or sys.argv[1:])}
+    res = {**header("dispatch", "dispatch.py", argv), "config": cfg.name, "param_leaves": leaves, "iters": a.iters,
+           "results": rows}
     if a.json_out:
         write_json(a.json_out, res)
     return 0

@@ -12,8 +12,6 @@ times an attention kernel where it matters without exporting the 3B model.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import sys
 import time
@@ -21,7 +19,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile, times, write_json  # noqa: E402
+from _common import header, percentile, times, write_json  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -94,9 +92,7 @@ def main(argv=None) -> int:
         base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"] and "error" not in r)
         print(f"{q['batch']:>5} | {q['attn']:<9} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
               f"{q['first_call_s']:>7.1f} | {base / q['p50_ms']:>7.2f}x")
-    res = {"bench": "dit_sample", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
-           "jax": jax.__version__, "config": cfg.name, "iters": a.iters, "results": rows,
-           "command": "python bench/dit_sample.py " + " ".join(argv or sys.argv[1:])}
+    res = {**header("dit_sample", "dit_sample.py", argv), "config": cfg.name, "iters": a.iters, "results": rows}
     if a.json_out:
         write_json(a.json_out, res)
     return 0

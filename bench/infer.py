@@ -25,7 +25,6 @@ the kernels of one traced call are written there (gzip).
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import shlex
@@ -38,7 +37,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile, times, write_json  # noqa: E402
+from _common import device, header, percentile, times, write_json  # noqa: E402
 
 
 def _pct(ts, q) -> float:
@@ -277,13 +276,11 @@ def main(argv=None) -> int:
     for pr in peers:
         if "error" in pr:
             print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
-    res = {"bench": "infer", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
-           "jax": jax.__version__, "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
+    res = {**header("infer", "infer.py", argv), "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
            "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
            "overrides": a.set, "compile_cache": bool(a.compile_cache), "resize_on_device": resize_on_device,
-           "peer": peers, "profiles": profiles, "exports": exports, "total_s": time.perf_counter() - t_start,
-           "command": "python bench/infer.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
+           "peer": peers, "profiles": profiles, "exports": exports, "total_s": time.perf_counter() - t_start}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")
     if a.json_out:
         write_json(a.json_out, res)

@@ -247,8 +247,8 @@ def main(argv=None) -> int:
     # dex-retargeting always runs on the host CPU (one thread); ours on jax's default device
     dex = {"skipped": "--no-dex"} if args.no_dex else bench_dex(args.dex_frames, args.dex_urdf, args.repeats)
     print()
-    print(f"| direction    |  batch | frames/s     | ms/call   |")
-    print(f"|--------------|-------:|-------------:|----------:|")
+    print("| direction    |  batch | frames/s     | ms/call   |")
+    print("|--------------|-------:|-------------:|----------:|")
     for r in rows:
         if "skipped" in r:
             print(f"| {r['direction']:12s} | {r['batch']:6d} | skipped ({r['skipped']}) |")

@@ -13,10 +13,8 @@ untimed requests each. Reports per row: replies per second over all robots, the 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import shlex
 import statistics
 import sys
 import tempfile
@@ -26,7 +24,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import commit, device, percentile, write_json  # noqa: E402
+from _common import commit, device, header, percentile, write_json  # noqa: E402
 
 
 def _robot(url: str, i: int, n: int, warm: int, h: int, w: int, out: list, start: threading.Barrier) -> None:
@@ -91,7 +89,6 @@ def main(argv=None) -> int:
     p.add_argument("--json-out")
     a = p.parse_args(argv)
 
-    import jax
 
     from wh0_jax.infer import export as ex
     from wh0_jax.infer import load
@@ -129,10 +126,8 @@ def main(argv=None) -> int:
             continue
         print(f"{r['max_batch']:>9} | {r['robots']:>6} | {r['replies_per_s']:>9.1f} | {r['rtt_p50_ms']:>10.2f} | "
               f"{r['rtt_p90_ms']:>10.2f} | {r['infer_p50_ms']:>11.2f} | {r['mean_batch']:>10.2f}")
-    res = {"bench": "serve", "date": datetime.date.today().isoformat(), "commit": commit(), "device": device(),
-           "jax": jax.__version__, "config": m["config"], "param_count": m["param_count"], "image_hw": [h, w],
-           "requests": a.requests, "window_ms": a.window_ms, "rows": rows,
-           "command": "python bench/serve.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))}
+    res = {**header("serve", "serve.py", argv), "config": m["config"], "param_count": m["param_count"],
+           "image_hw": [h, w], "requests": a.requests, "window_ms": a.window_ms, "rows": rows}
     if a.json_out:
         write_json(a.json_out, res)
     os.remove(path)

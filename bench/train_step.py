@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import os
 import statistics
 import subprocess
@@ -105,7 +104,6 @@ def flop_terms(cfg, batch: int, prompt_len: int) -> dict[str, float]:
 
 def run_one(spec: dict) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     cache = os.environ.get("WH0_COMPILE_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "wh0_jax_xla"))
