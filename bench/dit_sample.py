@@ -2,7 +2,7 @@
 runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per DiT attention implementation.
 
     python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
-                               [--iters 50] [--json-out FILE]
+                               [--block-tiles K=V[,K=V...] ...] [--iters 50] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
 call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
@@ -12,6 +12,7 @@ times an attention kernel where it matters without exporting the 3B model.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -27,6 +28,9 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", default="1,4")
     p.add_argument("--attn", default="reduce,pallas,block", help="comma list of policy.dit.attn_impl values")
+    p.add_argument("--block-tiles", action="append", default=[], metavar="K=V[,K=V...]",
+                   help="(repeat) one more 'block' row with these `dit_block.Tiles` fields, e.g. "
+                        "'fc2_k_step=256,num_warps=8' (named block[...] in the table)")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--json-out", default=None)
@@ -37,7 +41,19 @@ def main(argv=None) -> int:
     from wh0_jax import configs, policy
     from wh0_jax.infer import export as ex
 
+    from wh0_jax import dit_block
+
     impls = [x.strip() for x in a.attn.split(",") if x.strip()]
+    tile_sets = {}  # row name -> Tiles, for the block rows
+    for spec in a.block_tiles:
+        kv = dict(item.split("=", 1) for item in spec.split(",") if item.strip())
+        types = {f.name: f.type for f in dataclasses.fields(dit_block.Tiles)}
+        bad = set(kv) - set(types)
+        if bad:
+            p.error(f"--block-tiles {spec!r}: no Tiles field {sorted(bad)}; fields: {sorted(types)}")
+        val = lambda k, v: (v.lower() in ("1", "true")) if types[k] in ("bool", bool) else int(v)  # noqa: E731
+        tile_sets[f"block[{spec}]"] = dataclasses.replace(dit_block.Tiles(), **{k: val(k, v) for k, v in kv.items()})
+    impls += list(tile_sets)
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     cfg = configs.get(a.config)
     pcfg = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impls[0]).policy
@@ -63,8 +79,11 @@ def main(argv=None) -> int:
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         for impl in impls:
-            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impl).policy
+            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn="block" if impl in tile_sets
+                                    else impl).policy
             f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
+            # the kernels read dit_block.TILES when they are lowered (the first call)
+            dit_block.TILES = tile_sets.get(impl, dit_block.Tiles())
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))
@@ -72,6 +91,8 @@ def main(argv=None) -> int:
                 rows.append({"batch": b, "attn": impl, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
                 print(f"batch {b} {impl}: FAILED {rows[-1]['error']}", flush=True)
                 continue
+            finally:
+                dit_block.TILES = dit_block.Tiles()
             first_s = time.perf_counter() - t0
             for _ in range(a.warmup):
                 f(params, cog, st, sm, am, x).block_until_ready()
@@ -84,13 +105,13 @@ def main(argv=None) -> int:
             q = rows[-1]
             print(f"batch {b} {impl}: p50 {q['p50_ms']:.3f} ms, p90 {q['p90_ms']:.3f}, first call {first_s:.1f} s, "
                   f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g}", flush=True)
-    print(f"\n{'batch':>5} | {'attention':<9} | {'p50 ms':>8} | {'p90 ms':>8} | {'first s':>7} | {'vs first':>8}")
+    print(f"\n{'batch':>5} | {'attention':<24} | {'p50 ms':>8} | {'p90 ms':>8} | {'first s':>7} | {'vs first':>8}")
     for q in rows:
         if "error" in q:
-            print(f"{q['batch']:>5} | {q['attn']:<9} | failed: {q['error'][:80]}")
+            print(f"{q['batch']:>5} | {q['attn']:<24} | failed: {q['error'][:80]}")
             continue
         base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"] and "error" not in r)
-        print(f"{q['batch']:>5} | {q['attn']:<9} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
+        print(f"{q['batch']:>5} | {q['attn']:<24} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
               f"{q['first_call_s']:>7.1f} | {base / q['p50_ms']:>7.2f}x")
     res = {**header("dit_sample", "dit_sample.py", argv), "config": cfg.name, "iters": a.iters, "results": rows}
     if a.json_out:

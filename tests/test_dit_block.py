@@ -41,14 +41,15 @@ def _leaves(layers):
     return [t[m][k] for t in layers for m, k in db.LEAVES]
 
 
-@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group", [
-    ("float32", 1e-5, False, True, True, 2), ("float32", 1e-5, True, True, False, 1),
-    ("float32", 1e-5, False, False, True, 4), ("float32", 1e-5, False, False, False, 2),
-    ("float32", 1e-5, False, True, True, 1), ("bfloat16", 2e-2, False, True, True, 2)])
-def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group):
+@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group,fc2_k", [
+    ("float32", 1e-5, False, True, True, 2, 0), ("float32", 1e-5, True, True, False, 1, 0),
+    ("float32", 1e-5, False, False, True, 4, 0), ("float32", 1e-5, False, False, False, 2, 0),
+    ("float32", 1e-5, False, True, True, 1, 0), ("bfloat16", 2e-2, False, True, True, 2, 0),
+    ("float32", 1e-5, False, True, True, 2, 256)])
+def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group, fc2_k):
     """Each way of running the rows (a loop in each program, or a grid axis; 1, 2 or 4 rows a matmul tile, the
-    3 rows padded to whole groups) and the attention (in the projection's kernel, or its own) computes the flax
-    blocks."""
+    3 rows padded to whole groups), the attention (in the projection's kernel, or its own) and fc2's K step
+    computes the flax blocks."""
     cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass)
     h, mod, layers = _layers(cfg, 2, 3)
     want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=cfg), np.float32)
@@ -57,7 +58,7 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, g
     for i, p in enumerate(layers):
         x, _ = DiTBlock(dataclasses.replace(cfg, attn_impl="reduce")).apply({"params": p}, x, None, mod[i])
     np.testing.assert_array_equal(np.asarray(x, np.float32), want)
-    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse, group=group)
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse, group=group, fc2_k_step=fc2_k)
     got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, tiles=tiles, interpret=True))(h, mod, *_leaves(layers))
     got = np.asarray(got, np.float32)
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()
@@ -94,7 +95,8 @@ def test_bad_shapes_are_named():
         db.pallas_blocks(h, mod, *_leaves(layers), cfg=dataclasses.replace(CFG, mlp_ratio=4.03125), interpret=True)
     with pytest.raises(ValueError, match="group 3"):
         db.pallas_blocks(h, mod, *_leaves(layers), cfg=CFG, tiles=db.Tiles(group=3), interpret=True)
-    assert db._fit_tiles(CFG, db.Tiles()) == db.Tiles(qkv=64, proj=32, fc1=64, fc2=32, k_step=128)
+    assert db._fit_tiles(CFG, db.Tiles()) == db.Tiles(qkv=64, proj=32, fc1=64, fc2=32, k_step=128, fc2_k_step=128)
+    assert db._fit_tiles(CFG, db.Tiles(fc2_k_step=1024)).fc2_k_step == 512  # fc2's K: the MLP width, 512
     assert db._fit_tiles(dataclasses.replace(CFG, width=64, heads=2), db.Tiles()).k_step == 64
     with pytest.raises(ValueError, match="parameter arrays"):
         db.pallas_blocks(h, mod, *_leaves(layers)[:-1], cfg=CFG, tiles=SMALL, interpret=True)

@@ -49,6 +49,8 @@ class Tiles:
     fc1: int = 64
     fc2: int = 32
     k_step: int = 128
+    # fc2's K step (its K is the MLP width, 4x the others'): 0 takes k_step.
+    fc2_k_step: int = 0
     num_warps: int = 4
     num_stages: int = 2
     # The rows (2 x batch) as a loop inside each program, the grid the column tiles alone (else a grid axis of
@@ -280,7 +282,8 @@ def _fit_tiles(cfg: DiTConfig, tiles: Tiles) -> Tiles:
         raise ValueError(f"dit_block: Tiles.group {tiles.group} must be a power of two (rows per matmul tile)")
     return dataclasses.replace(tiles, qkv=_fit(3 * d, tiles.qkv, "qkv width"), proj=_fit(d, tiles.proj, "width"),
                                fc1=_fit(hidden, tiles.fc1, "mlp width"), fc2=_fit(d, tiles.fc2, "width"),
-                               k_step=min(_fit(d, tiles.k_step, "width"), _fit(hidden, tiles.k_step, "mlp width")))
+                               k_step=min(_fit(d, tiles.k_step, "width"), _fit(hidden, tiles.k_step, "mlp width")),
+                               fc2_k_step=_fit(hidden, tiles.fc2_k_step or tiles.k_step, "mlp width"))
 
 
 def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves, cfg: DiTConfig,
@@ -352,7 +355,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
                      a, proj_w, proj_b, x, modp)
         y = call(functools.partial(ln, shift_col=3 * d, scale_col=4 * d, gelu=True), "dit_block_fc1", hidden,
                  tiles.fc1, [full(d), mods, cols(d, tiles.fc1), bias(tiles.fc1)], x, modp, fc1_w, fc1_b)
-        x = call(functools.partial(_linear_residual_kernel, k_step=tiles.k_step, gate_col=5 * d, s_valid=s,
+        x = call(functools.partial(_linear_residual_kernel, k_step=tiles.fc2_k_step, gate_col=5 * d, s_valid=s,
                                    **where), "dit_block_fc2", d, tiles.fc2,
                  [full(hidden), cols(hidden, tiles.fc2), bias(tiles.fc2), tile(tiles.fc2), mods],
                  y, fc2_w, fc2_b, x, modp)
