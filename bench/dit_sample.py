@@ -23,14 +23,26 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import header, percentile, times, write_json  # noqa: E402
 
 
+def block_row(spec: str) -> str:
+    """The row name of the block kernels with tiles `spec` (policy.dit.block_tiles): "block[spec]"."""
+    return f"block[{spec}]"
+
+
+def split_row(name: str) -> tuple[str, str]:
+    """A row name -> (policy.dit.attn_impl, policy.dit.block_tiles): "block[K=V]" -> ("block", "K=V")."""
+    if name.startswith("block[") and name.endswith("]"):
+        return "block", name[len("block["):-1]
+    return name, ""
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", default="1,4")
     p.add_argument("--attn", default="reduce,pallas,block", help="comma list of policy.dit.attn_impl values")
     p.add_argument("--block-tiles", action="append", default=[], metavar="K=V[,K=V...]",
-                   help="(repeat) one more 'block' row with these `dit_block.Tiles` fields, e.g. "
-                        "'fc2_k_step=256,num_warps=8' (named block[...] in the table)")
+                   help="(repeat) one more 'block' row with these `dit_block.Tiles` fields "
+                        "(policy.dit.block_tiles), e.g. 'fc2_k_step=256,num_warps=8'; named block[...]")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--json-out", default=None)
@@ -44,15 +56,13 @@ def main(argv=None) -> int:
     from wh0_jax import dit_block
 
     impls = [x.strip() for x in a.attn.split(",") if x.strip()]
-    tile_sets = {}  # row name -> Tiles, for the block rows
+    tile_sets = {}  # row name -> policy.dit.block_tiles, for the block rows with other tiles
     for spec in a.block_tiles:
-        kv = dict(item.split("=", 1) for item in spec.split(",") if item.strip())
-        types = {f.name: f.type for f in dataclasses.fields(dit_block.Tiles)}
-        bad = set(kv) - set(types)
-        if bad:
-            p.error(f"--block-tiles {spec!r}: no Tiles field {sorted(bad)}; fields: {sorted(types)}")
-        val = lambda k, v: (v.lower() in ("1", "true")) if types[k] in ("bool", bool) else int(v)  # noqa: E731
-        tile_sets[f"block[{spec}]"] = dataclasses.replace(dit_block.Tiles(), **{k: val(k, v) for k, v in kv.items()})
+        try:
+            dit_block.tiles_of(spec)
+        except ValueError as e:
+            p.error(f"--block-tiles: {e}")
+        tile_sets[block_row(spec)] = spec
     impls += list(tile_sets)
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     cfg = configs.get(a.config)
@@ -81,9 +91,9 @@ def main(argv=None) -> int:
         for impl in impls:
             c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn="block" if impl in tile_sets
                                     else impl).policy
+            if impl in tile_sets:
+                c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tile_sets[impl]))
             f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
-            # the kernels read dit_block.TILES when they are lowered (the first call)
-            dit_block.TILES = tile_sets.get(impl, dit_block.Tiles())
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))
@@ -91,8 +101,6 @@ def main(argv=None) -> int:
                 rows.append({"batch": b, "attn": impl, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
                 print(f"batch {b} {impl}: FAILED {rows[-1]['error']}", flush=True)
                 continue
-            finally:
-                dit_block.TILES = dit_block.Tiles()
             first_s = time.perf_counter() - t0
             for _ in range(a.warmup):
                 f(params, cog, st, sm, am, x).block_until_ready()

@@ -40,6 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import write_json  # noqa: E402
+from dit_sample import split_row  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "dit", "infer", "variants")
@@ -186,6 +187,8 @@ def main(argv=None) -> int:
     p.add_argument("--profile", action="store_true", help="train_pallas also traces 3 steps and keeps the kernel "
                    "breakdown (bench/train_step.py --profile; about 30 s more); infer traces the exported function "
                    "and the call (bench/infer.py --profile; a second compile)")
+    p.add_argument("--dit-args", default="", help="extra bench/dit_sample.py arguments (e.g. \"--block-tiles "
+                   "fc2_k_step=256\"): a block row with other tiles that wins is exported with them")
     p.add_argument("--infer-args", default="", help="extra bench/infer.py arguments (e.g. '--pack-inputs both')")
     p.add_argument("--budget-s", type=float, default=560.0, help="the whole run's seconds")
     p.add_argument("--json-out")
@@ -249,7 +252,7 @@ def main(argv=None) -> int:
             elif name == "dit":
                 out = os.path.join(tmp, "dit.json")
                 r = _run([sys.executable, str(HERE / "dit_sample.py"), "--config", a.config, "--batch", "1,4",
-                          "--attn", "reduce,pallas,block", "--json-out", out], left())
+                          "--attn", "reduce,pallas,block", *shlex.split(a.dit_args), "--json-out", out], left())
                 if os.path.exists(out):
                     r["results"] = json.loads(Path(out).read_text())["results"]
                     dit_attn = r["picked"] = pick_dit(r["results"])
@@ -262,7 +265,10 @@ def main(argv=None) -> int:
                 if peer is not None:
                     cmd += ["--peer", str(peer / "peer_torch_infer.py")]
                 if dit_attn is not None:
-                    cmd += ["--set", f"policy.dit.attn_impl={dit_attn}"]
+                    impl, dit_tiles = split_row(dit_attn)
+                    cmd += ["--set", f"policy.dit.attn_impl={impl}"]
+                    if dit_tiles:
+                        cmd += ["--set", f"policy.dit.block_tiles={dit_tiles}"]
                 r = _run(cmd, left())
                 r["dit_attention"] = dit_attn or "export default"
                 if os.path.exists(out):

@@ -238,6 +238,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
         "dit_attention": dit_attn, "max_batch": max_batch(kernel_cfg),
+        **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
+           if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
         "kernels": ["triton"] if uses_triton(kernel_cfg) else [],
         "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
         "inputs": {"params": f"{n_params} leaves (params index)",

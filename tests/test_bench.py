@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -171,8 +173,9 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     actions from each (off CUDA the fused kernels are the reduce path, so exactly those); the infer stage after it
     exports with its pick."""
     out = tmp_path / "suite.json"
-    r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--json-out",
-                        str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--dit-args",
+                        "--block-tiles fc2_k_step=256,row_loop=false", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     stages = json.loads(out.read_text())["stages"]
     assert list(stages) == ["dit", "infer"]  # the dit stage first, whatever the order asked
@@ -180,11 +183,30 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     assert st["picked"] == _suite().pick_dit(st["results"]) and stages["infer"]["dit_attention"] == st["picked"]
     assert "error" not in stages["infer"] and stages["infer"]["results"][0]["p50_ms"] > 0
     assert [(q["batch"], q["attn"]) for q in st["results"]] == [
-        (b, a) for b in (1, 4) for a in ("reduce", "pallas", "block")]
+        (b, a) for b in (1, 4) for a in ("reduce", "pallas", "block", "block[fc2_k_step=256,row_loop=false]")]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
         assert q["max_abs_diff"] == 0, q
     assert "dit           | ok       | b1 reduce" in r.stdout
+
+
+def test_dit_rows_name_the_block_tiles():
+    """A dit row of the block kernels with other tiles -> the export's attn_impl and block_tiles; the tiles parse
+    into dit_block.Tiles, and a bad field or value is named."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import dit_sample
+
+    from wh0_jax import dit_block
+
+    assert dit_sample.split_row(dit_sample.block_row("fc2_k_step=256,row_loop=false")) == (
+        "block", "fc2_k_step=256,row_loop=false")
+    assert dit_sample.split_row("reduce") == ("reduce", "") and dit_sample.split_row("block") == ("block", "")
+    t = dit_block.tiles_of(" fc2_k_step=256, row_loop=false ,")
+    assert t == dit_block.Tiles(fc2_k_step=256, row_loop=False)
+    for bad, what in (("nope=1", "nope=1"), ("fc2=x", "integer"), ("row_loop=maybe", "true or false"),
+                      ("fc2", "FIELD=VALUE")):
+        with pytest.raises(ValueError, match=what):
+            dit_block.tiles_of(bad)
 
 
 def test_pick_dit_takes_the_fastest_that_matches():

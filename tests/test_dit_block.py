@@ -86,6 +86,19 @@ def test_symbolic_rows_are_padded_and_skipped(row_loop, group):
                                          jax.ShapeDtypeStruct((2, 2 * b, 768), jnp.float32))
 
 
+def test_config_tiles_reach_the_kernels():
+    """policy.dit.block_tiles ("K=V,...") are the kernels' tiles when none are passed: they compute the flax
+    blocks, and a bad one is the kernels' error."""
+    h, mod, layers = _layers(CFG, 2, 3)
+    want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=CFG))
+    cfg = dataclasses.replace(CFG, block_tiles="qkv=32,proj=32,fc1=64,fc2=32,k_step=64,fc2_k_step=256,group=4")
+    got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, interpret=True))(h, mod, *_leaves(layers))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    with pytest.raises(ValueError, match="group 3"):
+        db.pallas_blocks(h, mod, *_leaves(layers), cfg=dataclasses.replace(CFG, block_tiles="group=3"),
+                         interpret=True)
+
+
 def test_bad_shapes_are_named():
     h, mod, layers = _layers(CFG, 2, 2)
     odd = dataclasses.replace(CFG, width=120, heads=4)

@@ -64,6 +64,30 @@ class Tiles:
 
 
 TILES = Tiles()
+
+
+def tiles_of(spec: str) -> Tiles:
+    """"K=V,..." (`DiTConfig.block_tiles`) -> Tiles: those fields over the defaults; a clear error otherwise."""
+    kinds = {f.name: f.type for f in dataclasses.fields(Tiles)}
+    out = {}
+    for item in (x.strip() for x in spec.split(",")):
+        if not item:
+            continue
+        k, eq, v = item.partition("=")
+        k, v = k.strip(), v.strip().lower()
+        if not eq or k not in kinds:
+            raise ValueError(f"dit_block tiles {spec!r}: {item!r} is not FIELD=VALUE of a Tiles field "
+                             f"{sorted(kinds)}")
+        if kinds[k] in ("bool", bool):
+            if v not in ("true", "false", "1", "0"):
+                raise ValueError(f"dit_block tiles {spec!r}: {k} takes true or false, got {v!r}")
+            out[k] = v in ("true", "1")
+        else:
+            try:
+                out[k] = int(v)
+            except ValueError:
+                raise ValueError(f"dit_block tiles {spec!r}: {k} takes an integer, got {v!r}") from None
+    return dataclasses.replace(Tiles(), **out)
 # Tests set this to run the kernels in Pallas' interpreter on every platform (the CPU included).
 INTERPRET = False
 
@@ -291,10 +315,11 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     """The blocks as kernels on h -> [n, s, d] (interpret: Pallas' interpreter, any platform).
 
     A symbolic n (an export's 2 x batch) is padded to max_rows (required then); the kernels skip the rows past n.
+    tiles: None takes cfg.block_tiles (over the defaults), or `TILES` when that is "".
     """
     from jax.experimental.pallas import triton as pltriton
 
-    tiles = _fit_tiles(cfg, tiles or TILES)
+    tiles = _fit_tiles(cfg, tiles or (tiles_of(cfg.block_tiles) if cfg.block_tiles else TILES))
     n, s, d = h.shape
     depth, per = mod.shape[0], len(LEAVES)
     if len(leaves) != depth * per:

@@ -38,6 +38,9 @@ class DiTConfig:
     # cond and uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime
     # splits more).
     attn_max_rows: int = 16
+    # "block": the kernels' tiles, `dit_block.Tiles` fields over its defaults as "K=V,..." (e.g.
+    # "fc2_k_step=256,num_warps=8"); "" keeps `dit_block.TILES`.
+    block_tiles: str = ""
     # LayerNorm variance as E[(x - E[x])^2] (two passes, as PyTorch's) instead of E[x^2] - E[x]^2 (flax's fast
     # default, one pass with two sums). The two-pass form is a chain of two row reductions each followed by
     # elementwise work, the pattern XLA's GPU compiler fuses, with the modulation after it, into one normalisation
