@@ -522,15 +522,16 @@ def pack_leaves(leaves: list, small: int | None = None) -> tuple[dict, list]:
     are, then the small ones of each dtype raveled into one 1-D buffer (dtypes in order of first appearance).
     `unpack_leaves(plan, buffers)` gives the leaves back, in order."""
     small = SMALL_LEAF if small is None else small
-    big, groups, where = [], {}, []
+    big, groups, ends, where = [], {}, {}, []
     for x in leaves:
-        if int(np.prod(np.shape(x))) > small:
+        n, dt = int(np.prod(np.shape(x))), np.dtype(x.dtype)
+        if n > small:
             where.append(("big", len(big), None, tuple(np.shape(x))))
             big.append(x)
         else:
-            g = groups.setdefault(np.dtype(x.dtype), [])
-            where.append(("small", np.dtype(x.dtype), sum(int(np.size(y)) for y in g), tuple(np.shape(x))))
-            g.append(x)
+            where.append(("small", dt, ends.get(dt, 0), tuple(np.shape(x))))
+            groups.setdefault(dt, []).append(x)
+            ends[dt] = ends.get(dt, 0) + n
     order = list(groups)
     bufs = big + [np.concatenate([np.asarray(y).reshape(-1) for y in groups[d]]) for d in order]
     plan = {"n_big": len(big), "dtypes": order,
