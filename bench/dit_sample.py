@@ -50,10 +50,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from wh0_jax import configs, policy
+    from wh0_jax import configs, dit_block, policy
     from wh0_jax.infer import export as ex
-
-    from wh0_jax import dit_block
 
     impls = [x.strip() for x in a.attn.split(",") if x.strip()]
     tile_sets = {}  # row name -> policy.dit.block_tiles, for the block rows with other tiles
