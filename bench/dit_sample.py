@@ -54,14 +54,12 @@ def main(argv=None) -> int:
     from wh0_jax.infer import export as ex
 
     impls = [x.strip() for x in a.attn.split(",") if x.strip()]
-    tile_sets = {}  # row name -> policy.dit.block_tiles, for the block rows with other tiles
-    for spec in a.block_tiles:
+    for spec in a.block_tiles:  # one more row each, named block[spec]
         try:
             dit_block.tiles_of(spec)
         except ValueError as e:
             p.error(f"--block-tiles: {e}")
-        tile_sets[block_row(spec)] = spec
-    impls += list(tile_sets)
+        impls.append(block_row(spec))
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     cfg = configs.get(a.config)
     pcfg = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impls[0]).policy
@@ -87,10 +85,10 @@ def main(argv=None) -> int:
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         for impl in impls:
-            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn="block" if impl in tile_sets
-                                    else impl).policy
-            if impl in tile_sets:
-                c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tile_sets[impl]))
+            attn, tiles = split_row(impl)
+            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
+            if tiles:
+                c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
             f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
             t0 = time.perf_counter()
             try:

@@ -267,7 +267,7 @@ class Policy:
         self._exported = exported
         # pack_inputs: the small param leaves (norm scales, biases: 445 of the 3B export's 712) live on the device
         # as one buffer per dtype, and the obs' small arrays travel as one float32 and one int32 array: a call
-        # hands the executable ~270 arrays instead of ~720 and makes 3 host-to-device copies instead of 7. The
+        # hands the executable ~270 arrays instead of ~720 and makes 4 host-to-device copies instead of 8. The
         # buffers are sliced back inside the same compiled program (`_program`): the same function, bit for bit.
         self.pack_inputs = bool(pack_inputs)
         self._plan, bufs = pack_leaves(params) if self.pack_inputs else (None, params)
@@ -277,6 +277,11 @@ class Policy:
         self._tok = tokenizer
         self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
         self.compiler_options = dict(compiler_options or {})
+        # Per-row shapes of the obs arrays packed into the float32 / int32 buffers, in their order.
+        self._obs_fields = {"float32": (("fov", (types.FOV_DIM,)), ("state", (types.STATE_DIM,)),
+                                        ("state_mask", (types.STATE_DIM,)),
+                                        ("action_mask", (self.chunk, self.action_dim))),
+                            "int32": (("tokens", (self.prompt_len,)), ("token_mask", (self.prompt_len,)))}
         self._fn = jax.jit(self._program if self.pack_inputs else exported.call,
                            compiler_options=self.compiler_options or None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
@@ -289,16 +294,10 @@ class Policy:
         self.last_info: dict = {}
 
     # -- packed calls (pack_inputs) --------------------------------------------------------------------------
-    def _obs_fields(self) -> dict:
-        """Per-row shapes of the obs arrays packed into the float32 / int32 buffers, in their order."""
-        return {"float32": (("fov", (types.FOV_DIM,)), ("state", (types.STATE_DIM,)),
-                            ("state_mask", (types.STATE_DIM,)), ("action_mask", (self.chunk, self.action_dim))),
-                "int32": (("tokens", (self.prompt_len,)), ("token_mask", (self.prompt_len,)))}
-
     def _pack_obs(self, obs: dict) -> tuple:
         """obs -> (image, float32 [b, F], int32 [b, 2 x prompt_len]): the host arrays as two."""
         b = len(obs["tokens"])
-        f = self._obs_fields()
+        f = self._obs_fields
         f32 = np.concatenate([np.asarray(obs[k], np.float32).reshape(b, -1) for k, _ in f["float32"]], axis=1)
         i32 = np.concatenate([np.asarray(obs[k]).astype(np.int32).reshape(b, -1) for k, _ in f["int32"]], axis=1)
         return obs["image"], f32, i32
@@ -307,7 +306,7 @@ class Policy:
         """The exported function on packed params and obs (traced once per batch size inside `self._fn`)."""
         leaves = unpack_leaves(self._plan, bufs)
         image, f32, i32 = packed_obs
-        b, obs, fields = image.shape[0], {"image": image}, self._obs_fields()
+        b, obs, fields = image.shape[0], {"image": image}, self._obs_fields
         for buf, kind in ((f32, "float32"), (i32, "int32")):
             at = 0
             for k, shape in fields[kind]:
