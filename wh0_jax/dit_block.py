@@ -257,11 +257,12 @@ def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_r
     dt = qkv_ref.dtype
 
     def body(g):
-        acc = jnp.zeros((rows.lines, o_ref.shape[-1]), f32)
-        for i in range(heads):
+        def head(i, acc):  # a loop, not unrolled: Triton keeps one head's buffers, not all of them at once
             o = _head_attention(qkv_ref, wq_ref, wk_ref, rows, g, i, heads=heads, head_dim=head_dim,
                                 s_valid=s_valid, eps=eps)
-            acc = acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
+            return acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
+
+        acc = jax.lax.fori_loop(0, heads, head, jnp.zeros((rows.lines, o_ref.shape[-1]), f32))
         y = _plus_bias(acc, b_ref, dt)
         _gated_residual(x_ref, mod_ref, o_ref, rows, g, y, gate_col=gate_col, s_valid=s_valid)
 
