@@ -231,3 +231,20 @@ def test_dispatch_bench_counts_leaves_and_times_calls(tmp_path):
     res = json.loads(out.read_text())
     assert res["param_leaves"]["unstacked+packed"] > res["param_leaves"]["stacked"] > 0
     assert [x["args"] for x in res["results"]] == [1, 50] and all(x["p50_us"] > 0 for x in res["results"])
+
+
+def test_kernel_resources_finds_each_pallas_kernel_with_its_launch():
+    """bench/kernel_resources.py's capture (no GPU, no triton): the flash attention's value and gradient lower to
+    its forward, dk/dv and dq Triton kernels with the tiles' warps and stages, and the DiT block primitive to its
+    four kernels, each layer a call site of the same four."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import kernel_resources as kr
+
+    ks = kr.flash_kernels("32,32,16,16,8,3,1", batch=2)
+    assert [k["name"] for k in ks] == ["flash_attention_fwd", "flash_attention_dkv_grouped", "flash_attention_dq"]
+    assert all(k["num_warps"] == 8 and k["num_stages"] == 3 and "tt.dot" in k["ttir"] for k in ks)
+    dit = kr.distinct(kr.dit_kernels("tiny", "block", "num_warps=2"))
+    assert [k["name"] for k in dit] == ["dit_block_qkv", "dit_block_attn_proj", "dit_block_fc1", "dit_block_fc2"]
+    from wh0_jax import configs
+    depth = configs.get("tiny").policy.dit.depth
+    assert all(k["sites"] == depth and k["num_warps"] == 2 for k in dit), [(k["name"], k["sites"]) for k in dit]
