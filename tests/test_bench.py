@@ -243,6 +243,10 @@ def test_kernel_resources_finds_each_pallas_kernel_with_its_launch():
     ks = kr.flash_kernels("32,32,16,16,8,3,1", batch=2)
     assert [k["name"] for k in ks] == ["flash_attention_fwd", "flash_attention_dkv_grouped", "flash_attention_dq"]
     assert all(k["num_warps"] == 8 and k["num_stages"] == 3 and "tt.dot" in k["ttir"] for k in ks)
+    # the backward kernels' own warps and stages (8th and 9th fields)
+    ks = kr.flash_kernels("32,32,16,16,8,3,0,4,1", batch=2)
+    assert [(k["name"], k["num_warps"], k["num_stages"]) for k in ks] == [
+        ("flash_attention_fwd", 8, 3), ("flash_attention_dkv", 4, 1), ("flash_attention_dq", 4, 1)]
     dit = kr.distinct(kr.dit_kernels("tiny", "block", "num_warps=2"))
     assert [k["name"] for k in dit] == ["dit_block_qkv", "dit_block_attn_proj", "dit_block_fc1", "dit_block_fc2"]
     from wh0_jax import configs

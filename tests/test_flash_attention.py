@@ -184,6 +184,13 @@ def test_bad_shapes_and_blocks_are_refused():
     valid = jnp.ones((1, 20), bool)
     with pytest.raises(ValueError, match="power of two"):
         flash_attention.Blocks(q=24)
+    with pytest.raises(ValueError, match="warps_bwd=3"):
+        flash_attention.Blocks(warps_bwd=3)
+    with pytest.raises(ValueError, match="stages=0"):
+        flash_attention.Blocks(stages=0)
+    b = flash_attention.Blocks(64, 64, 32, 32, 8, 2, 1, 4, 1)
+    assert b.spec() == "64,64,32,32,8,2,1,4,1" and flash_attention.Blocks(*map(int, b.spec().split(","))) == b
+    assert (b.backward().warps, b.backward().stages) == (4, 1) and flash_attention.Blocks(gqa=2).spec().count(",") == 6
     with pytest.raises(ValueError, match="kv_valid"):
         flash_attention.attention(q, k, v, valid[:, :10], scale=1.0, softcap=None, interpret=True)
     with pytest.raises(ValueError, match="multiple of kv"):

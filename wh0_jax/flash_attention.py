@@ -61,6 +61,10 @@ class Blocks:
     # group's query heads; 2 the group's query heads packed as rows of one kv head (q [b, t*g, kv, h], transposed
     # outside the kernels), so every kernel runs per kv head, each program on g times the query rows.
     gqa: int = 0
+    # The two backward kernels' num_warps / num_stages (0: `warps` / `stages`): the forward and the backward
+    # kernels hold different accumulators ([q, h] against dk and dv [k_bwd, h]), so each may want its own.
+    warps_bwd: int = 0
+    stages_bwd: int = 0
 
     def __post_init__(self):
         for f in dataclasses.fields(self)[:4]:
@@ -69,11 +73,23 @@ class Blocks:
                 raise ValueError(f"flash attention block {f.name}={n}: must be a power of two >= 16")
         if self.gqa not in (0, 1, 2):
             raise ValueError(f"flash attention gqa={self.gqa}: must be 0, 1 or 2")
+        for name in ("warps", "stages", "warps_bwd", "stages_bwd"):
+            n = getattr(self, name)
+            if n < (0 if name.endswith("_bwd") else 1) or (name.startswith("warps") and n & (n - 1)):
+                raise ValueError(f"flash attention {name}={n}: warps a power of two, stages >= 1 "
+                                 f"(0 in a *_bwd field: the forward's)")
+
+    def backward(self) -> "Blocks":
+        """The tiles with the backward kernels' warps and stages as `warps` / `stages`."""
+        return dataclasses.replace(self, warps=self.warps_bwd or self.warps, stages=self.stages_bwd or self.stages,
+                                   warps_bwd=0, stages_bwd=0)
 
     def spec(self) -> str:
-        """"q,k,q_bwd,k_bwd,warps,stages[,gqa]": the tuple `attn_blocks` and bench/attention.py's --blocks take."""
+        """"q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,stages_bwd]]": the tuple `attn_blocks` and
+        bench/attention.py's --blocks take."""
         fields = dataclasses.astuple(self)
-        return ",".join(str(x) for x in (fields if self.gqa else fields[:6]))
+        n = 9 if self.warps_bwd or self.stages_bwd else 7 if self.gqa else 6
+        return ",".join(str(x) for x in fields[:n])
 
 
 def _round_up(n: int, m: int) -> int:
@@ -284,7 +300,7 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
     delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
-    params = _compiler_params(blocks, interpret)
+    params = _compiler_params(blocks.backward(), interpret)
     dkv = _dkv_grouped if blocks.gqa == 1 and n > kv else _dkv_per_head
     dk, dv = dkv(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret)
     sp = _specs(t, s, n, kv, h, blocks.q_bwd)
