@@ -52,11 +52,12 @@ USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_ste
 # The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field is the grouped-kv-head mode (Blocks.gqa).
 # Backward tiles of 64 (q_bwd: the dk/dv loop's rows and the dq programs'; k_bwd: the dk/dv programs' rows) have
 # not been timed before: their float32 accumulators [64, 256] want 8 warps.
-# The last two: 64-row backward tiles, 8 warps, one stage: every product a Hopper wgmma and (almost) no register
-# spills in any of the three kernels for sm_90 (bench/kernel_resources.py), where the 32-row backward tiles use
-# mma.sync and the 4-warp forward and dk/dv kernels spill.
+# The last three, from bench/kernel_resources.py for sm_90: the forward at 8 warps (no register spills; 4 spill)
+# before the default backward, and 64-row backward tiles at 8 warps and one stage (every product a Hopper wgmma
+# and almost no spills, where the 32-row backward tiles use mma.sync and the 4-warp dk/dv kernel spills).
 TILES = ("64,64,32,32,4,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "64,64,32,32,4,2,2", "64,64,64,32,8,2",
-         "64,64,32,64,8,2", "128,64,32,32,8,2", "64,64,32,32,4,3", "64,64,64,32,8,1", "64,64,64,32,8,1,2")
+         "64,64,32,64,8,2", "128,64,32,32,8,2", "64,64,32,32,4,3", "64,64,32,32,8,2,1,4,2", "64,64,64,32,8,2,0,8,1",
+         "64,64,64,32,8,2,2,8,1")
 # (The infer stage's second compile with cuBLAS instead of Triton GEMMs, xla_gpu_enable_triton_gemm=false, was
 # slower on an H200 on 2026-12-20 in both layouts, 17.19 vs 16.12 ms and 17.49 vs 16.82 ms: dropped.)
 
