@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from wh0_jax.configs.base import (WH0_MIXTURE, Config, DataConfig, MeshConfig, OptimConfig, PretrainConfig,
+from wh0_jax.configs.base import (WH0_MIXTURE, Config, DataConfig, OptimConfig, PretrainConfig,
                                   TrainConfig)
 from wh0_jax.paligemma import PaliGemmaConfig
 from wh0_jax.policy_config import DiTConfig, PolicyConfig

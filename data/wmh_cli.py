@@ -99,7 +99,7 @@ def cmd_stats(args) -> int:
 
 
 def cmd_prompts(args) -> int:
-    from wh0_jax.data import wmh_editing, wmh_prompts
+    from wh0_jax.data import wmh_prompts
     p = _prompts(args)
     pos, neg = wmh_prompts.ea_edit_prompts(p)
     out = {"vlm_dynamics": wmh_prompts.vlm_dynamics_prompt(args.instruction, args.hand, p),

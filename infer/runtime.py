@@ -159,7 +159,7 @@ def place_state(state, hands: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     _finite("state", s)
     if s.shape == (types.HAND_DIM,):
         if len(hands) != 1:
-            raise InputError(f"state: shape (51,) is one hand's; hand='both' needs (102,) or (212,)")
+            raise InputError("state: shape (51,) is one hand's; hand='both' needs (102,) or (212,)")
         full[types.hand_slice(hands[0])] = s
     elif s.shape in ((types.ACTIVE_ACTION_DIM,), (types.STATE_DIM,)):
         full[: s.shape[0]] = s

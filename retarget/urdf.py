@@ -34,7 +34,7 @@ def build_urdf(hand: str = "right", variant: str = "dexurdf") -> str:
     name = lambda o, i: mujoco.mj_id2name(mj, o, i)
     inertial = ('    <inertial><origin xyz="0 0 0"/><mass value="0.01"/>'
                 '<inertia ixx="1e-6" ixy="0" ixz="0" iyy="1e-6" iyz="0" izz="1e-6"/></inertial>')
-    out = [f'<?xml version="1.0"?>', f'<robot name="inspire_hand_{hand}">']
+    out = ['<?xml version="1.0"?>', f'<robot name="inspire_hand_{hand}">']
     for b in range(1, mj.nbody):
         out += [f'  <link name="{name(mujoco.mjtObj.mjOBJ_BODY, b)}">', inertial, "  </link>"]
     for b in range(2, mj.nbody):

@@ -1,10 +1,6 @@
 """Small random transformers PaliGemma2 checkpoints and tokenizers for tests (no network)."""
 from __future__ import annotations
 
-import os
-
-import numpy as np
-
 from wh0_jax.hf import hf_config_dict
 from wh0_jax.paligemma import PaliGemmaConfig
 

@@ -14,7 +14,6 @@ import time
 from typing import Any
 
 import jax
-import numpy as np
 
 from wh0_jax import configs, sharding
 from wh0_jax.train import checkpoint as ckpt

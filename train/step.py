@@ -6,8 +6,7 @@ state, kept in the compute dtype), opt_state, rng, ema (optional)}. Everything i
 """
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
