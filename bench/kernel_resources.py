@@ -7,9 +7,10 @@
 Lowers the kernels for CUDA on this machine (jax emits their Triton IR without a device) and compiles each
 distinct one with the `triton` package (an optional tool: `pip install triton`) for --arch with its own num_warps
 and num_stages; ptxas reports registers and spills. Kernels: the decoder's flash attention forward and backward
-at batch --batch x 290 tokens (one row per --blocks), and the DiT sampler's kernels at batch 1 (--dit: block,
-pallas). A kernel whose shared memory is over the arch's limit per block does not launch on that card; spills go
-to local memory. The Triton here is not the one XLA compiles with, so the figures are close, not identical.
+at --config's heads, batch --batch x the train benchmark's sequence (290 tokens at 224 px; one row per --blocks),
+and the DiT sampler's kernels at batch 1 (--dit: block, pallas). A kernel whose shared memory is over the arch's
+limit per block does not launch on that card; spills go to local memory. The Triton here is not the one XLA
+compiles with, so the figures are close, not identical.
 Prints a table and writes JSON (--json-out).
 """
 from __future__ import annotations
@@ -91,22 +92,25 @@ def compile_stats(kernel: dict, arch: int) -> dict:
             "triton": triton.__version__}
 
 
-def flash_kernels(spec: str, batch: int) -> list[dict]:
-    """The decoder attention's three kernels (value and gradient) at the 3B shape with tiles `spec`."""
+def flash_kernels(spec: str, batch: int, config: str = "paligemma2_3b_224", prompt_len: int = 32) -> list[dict]:
+    """The decoder attention's three kernels (value and gradient) with tiles `spec`, at `config`'s heads and the
+    train benchmark's sequence (image + prompt_len prompt tokens + FoV + cognition)."""
     import jax
     import jax.numpy as jnp
 
+    from wh0_jax import configs
     from wh0_jax import flash_attention as fa
 
-    t, n, kv, h = 290, 8, 4, 256
+    bb = configs.get(config).policy.backbone
+    t, n, kv, h = bb.num_patches + prompt_len + 2, bb.heads, bb.kv_heads, bb.head_dim
     blocks = fa.Blocks(*(int(x) for x in spec.split(",")))
     q = jax.ShapeDtypeStruct((batch, t, n, h), jnp.bfloat16)
     k = jax.ShapeDtypeStruct((batch, t, kv, h), jnp.bfloat16)
     valid = jax.ShapeDtypeStruct((batch, t), jnp.bool_)
 
     def grads(q, k, v, valid):
-        loss = lambda q, k, v: fa.attention(q, k, v, valid, scale=h ** -0.5, softcap=50.0,  # noqa: E731
-                                            blocks=blocks).astype(jnp.float32).sum()
+        loss = lambda q, k, v: fa.attention(q, k, v, valid, scale=bb.query_pre_attn_scalar ** -0.5,  # noqa: E731
+                                            softcap=bb.attn_softcap, blocks=blocks).astype(jnp.float32).sum()
         return jax.grad(loss, argnums=(0, 1, 2))(q, k, v)
 
     return triton_modules(grads, (q, k, k, valid))
@@ -152,7 +156,8 @@ def main(argv=None) -> int:
     except ImportError:
         ap.error("needs the `triton` package to compile the kernels (pip install triton)")
     limit = SHARED_LIMIT.get(a.arch, SHARED_LIMIT[90])
-    groups = [(f"flash[{s}]", lambda s=s: flash_kernels(s, a.batch)) for s in (a.blocks or ["64,64,32,32,4,2,1"])]
+    groups = [(f"flash[{s}]", lambda s=s: flash_kernels(s, a.batch, a.config))
+              for s in (a.blocks or ["64,64,32,32,4,2,1"])]
     groups += [(attn, lambda attn=attn: dit_kernels(a.config, attn, "")) for attn in a.dit.split(",") if attn]
     groups += [(f"block[{t}]", lambda t=t: dit_kernels(a.config, "block", t)) for t in a.block_tiles]
     rows = []

@@ -64,6 +64,8 @@ class Tiles:
 
 
 TILES = Tiles()
+# Tests set this to run the kernels in Pallas' interpreter on every platform (the CPU included).
+INTERPRET = False
 
 
 def tiles_of(spec: str) -> Tiles:
@@ -88,8 +90,6 @@ def tiles_of(spec: str) -> Tiles:
             except ValueError:
                 raise ValueError(f"dit_block tiles {spec!r}: {k} takes an integer, got {v!r}") from None
     return dataclasses.replace(Tiles(), **out)
-# Tests set this to run the kernels in Pallas' interpreter on every platform (the CPU included).
-INTERPRET = False
 
 
 # ---- XLA's path: the flax block ------------------------------------------------------------------------------
