@@ -129,9 +129,7 @@ def dit_kernels(config: str, attn: str, tiles: str) -> list[dict]:
         c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
     f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
     d, a = c.backbone.width, (1, c.chunk, c.action_dim)
-    shapes = jax.eval_shape(policy._head(c).init, jax.random.key(0), jnp.zeros(a), jnp.zeros((1,), jnp.int32),
-                            jnp.zeros((1, d)), jnp.zeros((1, c.state_dim)), jnp.zeros((1, c.state_dim)),
-                            jnp.ones(a), jnp.zeros((1,), bool))["params"]
+    shapes = jax.eval_shape(lambda r: policy.init(c, r), jax.random.key(0))["head"]  # abstract: nothing allocated
     params = {"head": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.bfloat16 if x.ndim >= 2 else x.dtype),
                                    shapes)}
     fn = lambda p, *args: policy.sample_head(p, c, *args, c.diffusion.cfg_scale)  # noqa: E731
