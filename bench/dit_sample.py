@@ -2,12 +2,15 @@
 runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per DiT attention implementation.
 
     python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
-                               [--block-tiles K=V[,K=V...] ...] [--iters 50] [--json-out FILE]
+                               [--block-tiles K=V[,K=V...] ...] [--xla-opts "K=V [K=V ...]" ...]
+                               [--iters 50] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
 call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
 The DiT is the launch-bound part of the exported function at batch 1 (about 2,500 of its 3,436 kernels), so this
-times an attention kernel where it matters without exporting the 3B model.
+times an attention kernel where it matters without exporting the 3B model. Each --xla-opts (space-separated XLA
+options, as `bench/infer.py --xla-opts` and `infer.load(compiler_options=...)` take them) times every attention
+once more compiled with them (rows "ATTN+opts#i").
 """
 from __future__ import annotations
 
@@ -43,6 +46,8 @@ def main(argv=None) -> int:
     p.add_argument("--block-tiles", action="append", default=[], metavar="K=V[,K=V...]",
                    help="(repeat) one more 'block' row with these `dit_block.Tiles` fields "
                         "(policy.dit.block_tiles), e.g. 'fc2_k_step=256,num_warps=8'; named block[...]")
+    p.add_argument("--xla-opts", action="append", default=[], metavar="'K=V [K=V ...]'",
+                   help="(repeat) every attention once more, compiled with these XLA options; rows ATTN+opts#i")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--json-out", default=None)
@@ -52,6 +57,7 @@ def main(argv=None) -> int:
 
     from wh0_jax import configs, dit_block, policy
     from wh0_jax.infer import export as ex
+    from wh0_jax.infer.runtime import parse_compiler_options
 
     impls = [x.strip() for x in a.attn.split(",") if x.strip()]
     for spec in a.block_tiles:  # one more row each, named block[spec]
@@ -60,6 +66,10 @@ def main(argv=None) -> int:
         except ValueError as e:
             p.error(f"--block-tiles: {e}")
         impls.append(block_row(spec))
+    try:
+        opt_sets = [None] + [parse_compiler_options(o.split()) for o in a.xla_opts]
+    except ValueError as e:
+        p.error(f"--xla-opts: {e}")
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     cfg = configs.get(a.config)
     pcfg = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=impls[0]).policy
@@ -84,12 +94,14 @@ def main(argv=None) -> int:
         sm = jnp.ones((b, pcfg.state_dim), jnp.float32)
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
-        for impl in impls:
-            attn, tiles = split_row(impl)
+        for (oi, opts), base in ((o, i) for o in enumerate(opt_sets) for i in impls):
+            impl = base if opts is None else f"{base}+opts#{oi}"
+            attn, tiles = split_row(base)
             c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
             if tiles:
                 c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
-            f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale))
+            f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale),
+                        compiler_options=opts)
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))
@@ -102,7 +114,7 @@ def main(argv=None) -> int:
                 f(params, cog, st, sm, am, x).block_until_ready()
             ts = times(lambda: f(params, cog, st, sm, am, x).block_until_ready(), a.iters)
             ref = first.setdefault(b, out)
-            rows.append({"batch": b, "attn": impl, "p50_ms": 1e3 * percentile(ts, 0.5),
+            rows.append({"batch": b, "attn": impl, "xla_opts": opts or {}, "p50_ms": 1e3 * percentile(ts, 0.5),
                          "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s,
                          "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max()),
                          "finite": bool(np.isfinite(out).all())})
@@ -117,7 +129,10 @@ def main(argv=None) -> int:
         base = next(r["p50_ms"] for r in rows if r["batch"] == q["batch"] and "error" not in r)
         print(f"{q['batch']:>5} | {q['attn']:<24} | {q['p50_ms']:>8.3f} | {q['p90_ms']:>8.3f} | "
               f"{q['first_call_s']:>7.1f} | {base / q['p50_ms']:>7.2f}x")
-    res = {**header("dit_sample", "dit_sample.py", argv), "config": cfg.name, "iters": a.iters, "results": rows}
+    for i, o in enumerate(opt_sets[1:], 1):
+        print(f"opts#{i}: {o}")
+    res = {**header("dit_sample", "dit_sample.py", argv), "config": cfg.name, "iters": a.iters,
+           "xla_opts": [o or {} for o in opt_sets], "results": rows}
     if a.json_out:
         write_json(a.json_out, res)
     return 0

@@ -99,6 +99,21 @@ def pick_dit(rows: list[dict], max_rel_diff: float = 0.05) -> str | None:
     return min(ok, key=lambda r: r["p50_ms"])["attn"] if ok else None
 
 
+def dit_export_args(picked: str, rows: list[dict]) -> list[str]:
+    """The infer stage's options for the dit stage's pick: its attention (and block tiles) as --set, and where
+    the row was compiled with XLA options ("ATTN+opts#i"), the export timed without and with them."""
+    base, _, _ = picked.partition("+opts#")
+    impl, tiles = split_row(base)
+    args = ["--set", f"policy.dit.attn_impl={impl}"]
+    if tiles:
+        args += ["--set", f"policy.dit.block_tiles={tiles}"]
+    opts = next((q.get("xla_opts") for q in rows if q.get("attn") == picked), None)
+    if opts:
+        args += ["--xla-opts", "", "--xla-opts", " ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}"
+                                                         for k, v in opts.items())]
+    return args
+
+
 def pick_tiles(rows: list[dict], max_rel_err: float) -> str | None:
     """Fastest matching Pallas row of bench/attention.py -> "q,k,q_bwd,k_bwd,warps,stages"."""
     ok = [r for r in rows if r.get("impl", "").startswith("pallas ") and "ms" in r
@@ -269,10 +284,7 @@ def main(argv=None) -> int:
                 if peer is not None:
                     cmd += ["--peer", str(peer / "peer_torch_infer.py")]
                 if dit_attn is not None:
-                    impl, dit_tiles = split_row(dit_attn)
-                    cmd += ["--set", f"policy.dit.attn_impl={impl}"]
-                    if dit_tiles:
-                        cmd += ["--set", f"policy.dit.block_tiles={dit_tiles}"]
+                    cmd += dit_export_args(dit_attn, res["stages"]["dit"].get("results", []))
                 r = _run(cmd, left())
                 r["dit_attention"] = dit_attn or "export default"
                 if os.path.exists(out):

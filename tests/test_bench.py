@@ -209,6 +209,29 @@ def test_dit_rows_name_the_block_tiles():
             dit_block.tiles_of(bad)
 
 
+def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
+    """--xla-opts: every attention once more, compiled with the options (rows ATTN+opts#i, the same actions); a
+    malformed option is refused; the suite hands such a pick to the export with and without its options."""
+    out = tmp_path / "dit.json"
+    r = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--batch", "1", "--attn", "reduce",
+                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    rows = res["results"]
+    assert [q["attn"] for q in rows] == ["reduce", "reduce+opts#1"]
+    assert rows[0]["xla_opts"] == {} and rows[1]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
+    assert rows[1]["max_abs_diff"] == 0 and rows[1]["p50_ms"] > 0
+    bad = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--xla-opts", "novalue"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "--xla-opts" in bad.stderr and "KEY=VALUE" in bad.stderr
+    suite = _suite()
+    assert suite.dit_export_args("reduce+opts#1", rows) == [
+        "--set", "policy.dit.attn_impl=reduce", "--xla-opts", "", "--xla-opts", "xla_cpu_enable_fast_math=false"]
+    assert suite.dit_export_args("block[num_warps=8]", []) == [
+        "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
+
+
 def test_pick_dit_takes_the_fastest_that_matches():
     rows = [{"batch": 1, "attn": "reduce", "p50_ms": 5.0, "finite": True, "max_abs_diff": 0.0, "max_abs": 2.0},
             {"batch": 1, "attn": "pallas", "p50_ms": 1.0, "finite": True, "max_abs_diff": 0.5, "max_abs": 2.0},
