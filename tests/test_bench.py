@@ -1,6 +1,7 @@
 """The benchmark scripts keep working (tiny configs on CPU); their numbers are not asserted."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -275,3 +276,90 @@ def test_kernel_resources_finds_each_pallas_kernel_with_its_launch():
     from wh0_jax import configs
     depth = configs.get("tiny").policy.dit.depth
     assert all(k["sites"] == depth and k["num_warps"] == 2 for k in dit), [(k["name"], k["sites"]) for k in dit]
+
+
+def _gpu_compile():
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import gpu_compile
+
+    return gpu_compile
+
+
+def test_gpu_compile_counts_each_launch_of_the_optimised_module():
+    """bench/gpu_compile.py's counter on an optimised module (the CPU's here): a scan body's kernels count once per
+    trip, the rest once, and each kernel keeps its op_name for the model area; a module without ENTRY is an error."""
+    import jax
+    import jax.numpy as jnp
+
+    gc = _gpu_compile()
+
+    def f(x):
+        def body(c, _):
+            return jnp.tanh(c @ c) + 1.0, None
+
+        c, _ = jax.lax.scan(body, x, None, length=5)
+        return (c * 2.0).sum()
+
+    text = jax.jit(f).lower(jnp.ones((8, 8))).compile().as_text()
+    ks = gc.launches(text)
+    loop = [k for k in ks if "/while/body/" in k[2]]
+    assert loop and all(n == 5 for *_, n in loop)
+    assert all(n == 1 for *_, tag, n in ks if "/while/" not in tag)
+    s = gc.summarize(text)
+    assert s["kernels"] == 5 * len(loop) + len(ks) - len(loop)
+    assert sum(s["by_opcode"].values()) == s["kernels"] and "while" not in s["by_opcode"]
+    nested = (
+        "%inner (p: f32[]) -> f32[] {\n  %p = f32[] parameter(0)\n"
+        "  ROOT %fusion.1 = f32[] fusion(%p), kind=kLoop, calls=%x, metadata={op_name=\"jit(s)/llm/DecoderBlock/add\"}\n}\n"
+        "%outer (q: f32[]) -> f32[] {\n  %q = f32[] parameter(0)\n"
+        "  ROOT %while.2 = f32[] while(%q), condition=%c, body=%inner, backend_config={\"known_trip_count\":{\"n\":\"26\"}}\n}\n"
+        "ENTRY %main (r: f32[]) -> f32[] {\n  %r = f32[] parameter(0)\n"
+        "  %while.3 = f32[] while(%r), condition=%c, body=%outer, backend_config={\"known_trip_count\":{\"n\":\"3\"}}\n"
+        "  ROOT %custom-call.4 = f32[] custom-call(%while.3), custom_call_target=\"__gpu$xla.gpu.triton\", "
+        "metadata={op_name=\"jit(s)/DiT.denoise/blocks_0/qkv\"}\n}\n")
+    assert gc.summarize(nested) == {"kernels": 79, "by_area": {"llm": 78, "dit": 1},
+                                    "by_opcode": {"fusion": 78, "custom-call": 1}, "distinct_instructions": 2}
+    with pytest.raises(ValueError, match="ENTRY"):
+        gc.launches(nested.replace("ENTRY ", ""))
+
+
+def test_gpu_compile_targets_and_gpu_paths():
+    """The target descriptions name their card and memory; an unknown target is named; inside gpu_paths the model
+    sees a GPU backend and the target's cuDNN, and outside it jax's own answers are back."""
+    import jax
+    from jax._src.cudnn import fused_attention_stablehlo as fa
+
+    gc = _gpu_compile()
+    h100, h200 = gc.target_config("h100"), gc.target_config("h200")
+    assert gc.target_field(h100, "device_description_str") == "NVIDIA H100 80GB HBM3"
+    assert int(gc.target_field(h100, "device_memory_size")) == 81559 * 2 ** 20
+    assert int(gc.target_field(h200, "device_memory_size")) == 143771 * 2 ** 20
+    with pytest.raises(ValueError, match="h100"):
+        gc.target_config("b200")
+    before = (jax.default_backend, fa.check_cudnn_version, fa.check_compute_capability)
+    with gc.gpu_paths(90800, 9.0):
+        assert jax.default_backend() == "gpu" and fa.check_cudnn_version() == 90800
+        assert fa.check_compute_capability("9.0") and not fa.check_compute_capability("10.0")
+    assert (jax.default_backend, fa.check_cudnn_version, fa.check_compute_capability) == before
+    assert jax.default_backend() == "cpu"
+
+
+def _has_cuda_plugin() -> bool:
+    try:
+        return importlib.util.find_spec("jax_plugins.xla_cuda12") is not None
+    except ImportError:  # no jax_plugins package at all
+        return False
+
+
+@pytest.mark.skipif(not _has_cuda_plugin(), reason="needs jax's CUDA plugin (deviceless GPU compile)")
+def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
+    """With the CUDA plugin installed, the tiny config's three programs compile for an H100 without a device."""
+    out = tmp_path / "gc.json"
+    r = subprocess.run([sys.executable, "bench/gpu_compile.py", "--config", "tiny", "--what", "dit,export,train",
+                        "--train-batch", "2", "--dit-attention", "reduce", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=900, cwd=ROOT, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["results"]
+    assert [q["program"] for q in rows] == ["dit", "export", "train"]
+    assert all(q["kernels"] > 0 and q["memory_gib"]["argument"] > 0 for q in rows)
+    assert rows[1]["by_area"].get("dit", 0) > 0 and rows[2]["by_area"].get("llm", 0) > 0

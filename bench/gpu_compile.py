@@ -1,0 +1,326 @@
+"""Compile the policy's GPU programs for an NVIDIA target on a machine without a GPU, and read what XLA made.
+
+    python bench/gpu_compile.py [--target h100|h200|FILE.txtpb] [--what dit,export,train]
+                                [--config paligemma2_3b_224] [--batch 1] [--train-batch 64]
+                                [--dit-attention reduce,pallas] [--xla-opts "K=V [K=V ...]" ...]
+                                [--hlo-dir DIR] [--json-out FILE]
+
+XLA's deviceless compile (a CUDA topology built from a target description, `bench/gpu_targets/`) runs the whole
+GPU compiler: fusion, layout, scheduling, buffer assignment, the Pallas kernels through XLA's Triton. No kernel
+runs and nothing is autotuned (XLA's default tiles instead), so this gives no time. It gives, per program:
+
+- kernels a call: the launches of the optimised HLO (fusions, custom calls, copies; a while loop's body times
+  its trip count), and those per model scope (vision, llm, dit, optim, other);
+- XLA's memory analysis: arguments, outputs, aliased, temporaries, for the target's memory (does it fit);
+- the compile time on this machine.
+
+Programs: "dit" (the DiT's guided DDIM alone, as `bench/dit_sample.py` times it), "export" (the exported
+function at a fixed batch, as `infer.export` builds it), "train" (the train step at --train-batch, as
+`bench/train_step.py` times it). Each --xla-opts compiles every program once more with those options.
+
+Needs the CUDA plugin of the installed jax (`pip install jax-cuda12-plugin==<jax version>`; no GPU, driver or
+CUDA toolkit). The model picks its GPU paths (Pallas attention, cuDNN attention) from `jax.default_backend()`,
+which is "cpu" here: the compile runs inside `gpu_paths()`, which answers "gpu" and the target's cuDNN version
+for its duration. jax 0.10.2's deviceless compile cannot tile one of the train step's Triton GEMM fusions
+("Couldn't find output tile sizes"); the train program is then compiled again with
+`xla_gpu_enable_triton_gemm=false` (cuBLAS for every GEMM) and its row says so: its memory figure stays close
+(40.6 GiB of temporaries at batch 64 here against 40.4 measured on an H100), its kernels are not the card's.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import os
+import re
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import header, scope_of, write_json  # noqa: E402
+
+TARGETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu_targets")
+# Instructions of an optimised GPU module that launch nothing (control flow is counted through its bodies).
+_NO_LAUNCH = {"parameter", "constant", "bitcast", "get-tuple-element", "tuple", "while", "conditional", "call",
+              "after-all", "add-dependency", "opt-barrier", "copy-done", "all-reduce-done", "all-gather-done",
+              "collective-permute-done", "async-done", "send-done", "recv-done", "partition-id", "replica-id"}
+_INSTR = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*?) ([a-z][a-z0-9\-]*)\(", re.M)
+_COMP = re.compile(r"^(ENTRY )?%([\w.\-]+) [^\n]*\{\n(.*?)^\}", re.M | re.S)
+
+
+def target_config(name: str) -> str:
+    """'h100' / 'h200' (bench/gpu_targets) or a path to a target description -> its text."""
+    path = name if os.path.exists(name) else os.path.join(TARGETS, f"{name}.txtpb")
+    if not os.path.exists(path):
+        known = sorted(f[:-6] for f in os.listdir(TARGETS) if f.endswith(".txtpb"))
+        raise ValueError(f"--target {name!r}: no such file, and not one of {known}")
+    with open(path) as f:
+        return f.read()
+
+
+def target_field(text: str, field: str, default=None):
+    m = re.search(rf"^\s*{field}:\s*\"?([^\"\n]+)\"?", text, re.M)
+    return m.group(1) if m else default
+
+
+def launches(hlo_text: str) -> list[tuple[str, str, str, int]]:
+    """The kernels one run of an optimised HLO module launches: [(instruction, opcode, op_name, times)], a while
+    body's instructions `known_trip_count` times (once if XLA does not know it), nested loops multiplied."""
+    comps, entry = {}, None
+    for m in _COMP.finditer(hlo_text):
+        comps[m.group(2)] = m.group(3)
+        if m.group(1):
+            entry = m.group(2)
+    if entry is None:
+        raise ValueError("launches: no ENTRY computation in the HLO text")
+    out: list[tuple[str, str, str, int]] = []
+
+    def walk(comp: str, times: int, depth: int = 0) -> None:
+        if depth > 16:
+            raise ValueError(f"launches: computations nested deeper than 16 at {comp}")
+        for line in comps[comp].splitlines():
+            m = _INSTR.match(line)
+            if not m:
+                continue
+            name, op = m.group(1), m.group(3)
+            if op == "while":
+                body = re.search(r"body=%([\w.\-]+)", line).group(1)
+                trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                walk(body, times * (int(trip.group(1)) if trip else 1), depth + 1)
+            elif op in ("call", "conditional"):
+                for callee in re.findall(r"(?:to_apply|branch_computations=\{|true_computation|false_computation)"
+                                         r"=?%([\w.\-]+)", line):
+                    walk(callee, times, depth + 1)
+            elif op not in _NO_LAUNCH:
+                tag = re.search(r'op_name="([^"]+)"', line)
+                out.append((name, op, tag.group(1) if tag else "", times))
+
+    walk(entry, 1)
+    return out
+
+
+def area(op_name: str) -> str:
+    """The model part of a kernel's op_name: vision, llm, dit, optim or other (`_common.scope_of`'s areas)."""
+    return scope_of(op_name).split()[1]
+
+
+def summarize(hlo_text: str) -> dict:
+    """launches() counted: kernels a run, per model area (`area`) and per opcode, and the distinct instructions."""
+    ks = launches(hlo_text)
+    by_area: collections.Counter = collections.Counter()
+    by_op: collections.Counter = collections.Counter()
+    for _, op, tag, n in ks:
+        by_area[area(tag)] += n
+        by_op[op] += n
+    return {"kernels": sum(n for *_, n in ks), "by_area": dict(by_area), "by_opcode": dict(by_op),
+            "distinct_instructions": len(ks)}
+
+
+@contextlib.contextmanager
+def gpu_paths(cudnn_version: int, compute_capability: float):
+    """The model's GPU code paths while compiling for a GPU from a CPU-only jax: `jax.default_backend()` answers
+    "gpu", and jax's cuDNN attention checks answer the target's cuDNN version and compute capability."""
+    import jax
+    from jax._src.cudnn import fused_attention_stablehlo as fa
+
+    saved = jax.default_backend, fa.check_cudnn_version, fa.check_compute_capability
+    jax.default_backend = lambda: "gpu"
+    fa.check_cudnn_version = lambda: cudnn_version
+    fa.check_compute_capability = lambda cap: float(cap) <= compute_capability
+    try:
+        yield
+    finally:
+        jax.default_backend, fa.check_cudnn_version, fa.check_compute_capability = saved
+
+
+def gpu_devices(config_text: str):
+    """The one device of a deviceless CUDA topology for the target."""
+    from jax.experimental import topologies
+
+    try:
+        topo = topologies.get_topology_desc(platform="cuda", topology_name="", target_config=config_text,
+                                            topology="1x1x1")
+    except Exception as e:  # noqa: BLE001 - the plugin is missing or refuses the description: say which
+        raise SystemExit(f"gpu_compile: no CUDA topology ({type(e).__name__}: {e}); this needs the CUDA plugin of "
+                         f"the installed jax: pip install jax-cuda12-plugin==<jax version>") from None
+    return topo.devices
+
+
+# ---- the programs ---------------------------------------------------------------------------------------------
+
+def _sds(x, sharding, dtype=None):
+    import jax
+
+    return jax.ShapeDtypeStruct(x.shape, dtype or x.dtype, sharding=sharding)
+
+
+def dit_program(cfg, batch: int, attn: str, sharding):
+    import jax
+    import jax.numpy as jnp
+
+    from wh0_jax import policy
+    from wh0_jax.infer import export as ex
+
+    c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
+    head, d = policy._head(c), c.backbone.width
+    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    v = jax.eval_shape(head.init, jax.random.key(0), z(1, c.chunk, c.action_dim), jnp.zeros((1,), jnp.int32),
+                       z(1, d), z(1, c.state_dim), z(1, c.state_dim), jnp.ones((1, c.chunk, c.action_dim)),
+                       jnp.zeros((1,), bool))
+    params = {"head": jax.tree.map(lambda x: _sds(x, sharding, jnp.bfloat16 if x.ndim >= 2 else None),
+                                   v["params"])}
+    f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32, sharding=sharding)  # noqa: E731
+    fn = jax.jit(lambda pr, *a: policy.sample_head(pr, c, *a, c.diffusion.cfg_scale))
+    return fn, (params, f32(batch, d), f32(batch, c.state_dim), f32(batch, c.state_dim),
+                f32(batch, c.chunk, c.action_dim), f32(batch, c.chunk, c.action_dim))
+
+
+def export_program(cfg, batch: int, attn: str, sharding):
+    import jax
+    import jax.numpy as jnp
+
+    from wh0_jax import policy
+    from wh0_jax.infer import export as ex
+
+    def shapes():
+        p = ex.cast_for_inference(policy.init(cfg.policy, jax.random.PRNGKey(0)), cfg)
+        return policy.pack_projections(policy.unstack_layers(p))
+
+    leaves, treedef = jax.tree.flatten(jax.eval_shape(shapes))
+    run_cfg = ex.inference_config(cfg, True, True, attn)
+    fn = jax.jit(ex.sample_function(ex.portable_config(run_cfg), treedef))
+    obs = {k: _sds(v, sharding) for k, v in ex.obs_spec(run_cfg, batch=batch).items()}
+    return fn, ([_sds(x, sharding) for x in leaves], obs, jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=sharding))
+
+
+def train_program(cfg, batch: int, devices):
+    import jax
+
+    from wh0_jax import configs, policy, sharding
+    from wh0_jax.train.step import init_state, jit_train_step, state_shardings
+
+    cfg = configs.override(cfg, {"data.batch_size": batch})
+    mesh = sharding.make_mesh(1, -1, devices=devices)
+    abstract = jax.eval_shape(lambda r: init_state(cfg, r), jax.random.PRNGKey(0))
+    shard = state_shardings(mesh, abstract)
+    example = jax.eval_shape(lambda: policy.example_batch(cfg.policy, batch, jax.random.PRNGKey(1),
+                                                          prompt_len=cfg.data.prompt_len))
+    step = jit_train_step(cfg, mesh, shard, example)
+    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard)
+    b = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
+         for k, v in example.items()}
+    return step, (state, b)
+
+
+def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile(compiler_options=opts or None)
+    row = {"compile_s": time.perf_counter() - t0}
+    text = compiled.as_text()
+    row.update(summarize(text))
+    m = compiled.memory_analysis()
+    if m is not None:
+        row["memory_gib"] = {k: getattr(m, f"{k}_size_in_bytes") / 2 ** 30
+                             for k in ("argument", "output", "alias", "temp")}
+    if hlo_path:
+        with open(hlo_path + ".tmp", "w") as f:
+            f.write(text)
+        os.replace(hlo_path + ".tmp", hlo_path)
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--target", default="h100", help="h100, h200 (bench/gpu_targets) or a target description file")
+    p.add_argument("--what", default="dit,export", help="comma list of dit, export, train")
+    p.add_argument("--config", default="paligemma2_3b_224")
+    p.add_argument("--batch", type=int, default=1, help="batch of the dit and export programs")
+    p.add_argument("--train-batch", type=int, default=64)
+    p.add_argument("--dit-attention", default="reduce,pallas", help="the DiT attentions of dit and export")
+    p.add_argument("--xla-opts", action="append", default=[], metavar="'K=V [K=V ...]'",
+                   help="(repeat) every program once more, compiled with these XLA options")
+    p.add_argument("--hlo-dir", default=None, help="write each program's optimised HLO text there")
+    p.add_argument("--json-out", default=None)
+    a = p.parse_args(argv)
+    from wh0_jax import configs
+    from wh0_jax.infer.runtime import parse_compiler_options
+
+    try:
+        text = target_config(a.target)
+        opt_sets = [{}] + [parse_compiler_options(o.split()) for o in a.xla_opts]
+    except ValueError as e:
+        p.error(str(e))
+    whats = [w.strip() for w in a.what.split(",") if w.strip()]
+    bad = sorted(set(whats) - {"dit", "export", "train"})
+    if bad:
+        p.error(f"--what: unknown {bad}; expected dit, export, train")
+    import jax
+
+    devices = gpu_devices(text)
+    cudnn = 90000
+    dnn = re.search(r"dnn_version_info \{\s*major: (\d+)\s*minor: (\d+)", text)
+    if dnn:
+        cudnn = int(dnn.group(1)) * 10000 + int(dnn.group(2)) * 100
+    cc = re.search(r"cuda_compute_capability \{\s*major: (\d+)(?:\s*minor: (\d+))?", text)
+    capability = float(f"{cc.group(1)}.{cc.group(2) or 0}") if cc else 9.0
+    cfg = configs.get(a.config)
+    sharding = jax.sharding.SingleDeviceSharding(devices[0])
+    if a.hlo_dir:
+        os.makedirs(a.hlo_dir, exist_ok=True)
+    jobs = []
+    for w in whats:
+        attns = [x.strip() for x in a.dit_attention.split(",") if x.strip()] if w != "train" else ["config"]
+        jobs += [(w, at) for at in attns]
+    rows = []
+    with gpu_paths(cudnn, capability):
+        for (oi, opts), (what, attn) in ((o, j) for o in enumerate(opt_sets) for j in jobs):
+            name = f"{what} {attn}" + (f" +opts#{oi}" if oi else "")
+            if what == "dit":
+                fn, args = dit_program(cfg, a.batch, attn, sharding)
+            elif what == "export":
+                fn, args = export_program(cfg, a.batch, attn, sharding)
+            else:
+                fn, args = train_program(cfg, a.train_batch, devices)
+            hlo = os.path.join(a.hlo_dir, re.sub(r"[^\w.\-]", "_", name) + ".hlo.txt") if a.hlo_dir else None
+            row = {"program": what, "dit_attention": attn, "batch": a.train_batch if what == "train" else a.batch,
+                   "xla_opts": opts}
+            try:
+                row.update(compile_row(fn, args, opts, hlo))
+            except Exception as e:  # noqa: BLE001 - a program XLA cannot compile: its row says why
+                msg = f"{type(e).__name__}: {str(e)[:400]}"
+                if what == "train" and "output tile sizes" in msg and "xla_gpu_enable_triton_gemm" not in opts:
+                    retry = {**opts, "xla_gpu_enable_triton_gemm": False}
+                    row.update(compile_row(fn, args, retry, hlo), triton_gemm_off=True, first_error=msg)
+                else:
+                    row["error"] = msg
+            rows.append(row)
+            mem = row.get("memory_gib", {})
+            print(f"{name}: " + (f"FAILED {row['error']}" if "error" in row else
+                                 f"{row['kernels']} kernels {row['by_area']}, temp {mem.get('temp', 0):.2f} GiB, "
+                                 f"args {mem.get('argument', 0):.2f} GiB, compile {row['compile_s']:.1f} s"
+                                 + (" (Triton GEMMs off)" if row.get("triton_gemm_off") else "")), flush=True)
+    print(f"\ntarget {target_field(text, 'device_description_str', a.target)}, {a.config}, jax {jax.__version__}")
+    print(f"{'program':<28} | {'kernels':>7} | {'vision':>6} | {'llm':>6} | {'dit':>6} | {'optim':>5} | "
+          f"{'other':>6} | {'temp GiB':>8} | {'args GiB':>8} | {'compile s':>9}")
+    for i, r in enumerate(rows):
+        name = f"{r['program']} {r['dit_attention']}" + (f" +opts#{opt_sets.index(r['xla_opts'])}"
+                                                          if r["xla_opts"] else "")
+        if "error" in r:
+            print(f"{name:<28} | failed: {r['error'][:90]}")
+            continue
+        ar, mem = collections.Counter(r["by_area"]), r.get("memory_gib", {})
+        print(f"{name:<28} | {r['kernels']:>7} | {ar['vision']:>6} | {ar['llm']:>6} | {ar['dit']:>6} | "
+              f"{ar['optim']:>5} | {ar['other']:>6} | {mem.get('temp', 0):>8.2f} | {mem.get('argument', 0):>8.2f} | "
+              f"{r['compile_s']:>9.1f}" + ("  (Triton GEMMs off)" if r.get("triton_gemm_off") else ""))
+    for i, o in enumerate(opt_sets[1:], 1):
+        print(f"opts#{i}: {o}")
+    res = {**header("gpu_compile", "gpu_compile.py", argv), "target": a.target,
+           "target_device": target_field(text, "device_description_str", ""), "config": cfg.name,
+           "xla_opts": opt_sets, "results": rows}
+    if a.json_out:
+        write_json(a.json_out, res)
+    return 0 if all("error" not in r for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
