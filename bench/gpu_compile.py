@@ -2,7 +2,7 @@
 
     python bench/gpu_compile.py [--target h100|h200|FILE.txtpb] [--what dit,export,train]
                                 [--config paligemma2_3b_224] [--batch 1] [--train-batch 64]
-                                [--dit-attention reduce,pallas] [--xla-opts "K=V [K=V ...]" ...]
+                                [--dit-attention reduce,pallas] [--set KEY=VALUE ...] [--xla-opts "K=V [K=V ...]" ...]
                                 [--hlo-dir DIR] [--json-out FILE]
 
 XLA's deviceless compile (a CUDA topology built from a target description, `bench/gpu_targets/`) runs the whole
@@ -237,6 +237,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=1, help="batch of the dit and export programs")
     p.add_argument("--train-batch", type=int, default=64)
     p.add_argument("--dit-attention", default="reduce,pallas", help="the DiT attentions of dit and export")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override (as bench/train_step.py's), for every program")
     p.add_argument("--xla-opts", action="append", default=[], metavar="'K=V [K=V ...]'",
                    help="(repeat) every program once more, compiled with these XLA options")
     p.add_argument("--hlo-dir", default=None, help="write each program's optimised HLO text there")
@@ -264,6 +266,11 @@ def main(argv=None) -> int:
     cc = re.search(r"cuda_compute_capability \{\s*major: (\d+)(?:\s*minor: (\d+))?", text)
     capability = float(f"{cc.group(1)}.{cc.group(2) or 0}") if cc else 9.0
     cfg = configs.get(a.config)
+    try:
+        sets = dict(kv.split("=", 1) for kv in a.set)
+        cfg = configs.override(cfg, {k: configs.parse_value(v) for k, v in sets.items()})
+    except ValueError as e:
+        p.error(f"--set: {e}")
     sharding = jax.sharding.SingleDeviceSharding(devices[0])
     if a.hlo_dir:
         os.makedirs(a.hlo_dir, exist_ok=True)
@@ -315,7 +322,7 @@ def main(argv=None) -> int:
     for i, o in enumerate(opt_sets[1:], 1):
         print(f"opts#{i}: {o}")
     res = {**header("gpu_compile", "gpu_compile.py", argv), "target": a.target,
-           "target_device": target_field(text, "device_description_str", ""), "config": cfg.name,
+           "target_device": target_field(text, "device_description_str", ""), "config": cfg.name, "set": a.set,
            "xla_opts": opt_sets, "results": rows}
     if a.json_out:
         write_json(a.json_out, res)

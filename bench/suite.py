@@ -74,6 +74,16 @@ VARIANTS = {
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
     # The step without CUDA-graph command buffers (XLA's default puts most kernels in them).
     "command_buffers_off": ([], "--xla_gpu_enable_command_buffer="),
+    # The decoder and vision stacks unrolled (each layer rematerialised under the same policy), with cuBLAS for
+    # every GEMM. Unrolled, the step has none of the scan's residual stacking (its zero fill and copies, 36.8 ms of
+    # the H100's 557 ms step on 2026-12-21) nor the weights' slices out of the stack (9.7 ms). Its compile with
+    # Triton GEMM fusions did not end in 318 s on an H200 (one Triton kernel to build per unrolled GEMM fusion);
+    # without them XLA's deviceless compile of it takes 68 s on a 2-core CPU, at 43.6 GiB of temporaries (scanned:
+    # 40.6) and the same 31.6 GiB of state (bench/gpu_compile.py).
+    "no_scan_cublas": (["--set", "policy.backbone.scan_layers=false"], "--xla_gpu_enable_triton_gemm=false"),
+    # The same with the DiT's 12 blocks unrolled too (its scan stacks 8 samples x 64 examples of residuals).
+    "no_scan_dit_cublas": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"],
+                           "--xla_gpu_enable_triton_gemm=false"),
 }
 
 

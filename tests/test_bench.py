@@ -233,6 +233,22 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
         "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
 
 
+def test_every_suite_variant_names_real_config_keys_and_xla_flags():
+    """Each entry of the suite's VARIANTS overrides keys the paper config has (with values it takes) and passes
+    XLA_FLAGS in --flag=value form, so no variant fails on the GPU for a typo."""
+    from wh0_jax import configs
+
+    suite = _suite()
+    cfg = configs.get("paligemma2_3b_224")
+    for name, (args, flags) in suite.VARIANTS.items():
+        sets = [args[i + 1] for i, x in enumerate(args) if x == "--set"]
+        assert len(sets) * 2 == len(args), name
+        configs.override(cfg, {k: configs.parse_value(v) for k, v in (kv.split("=", 1) for kv in sets)})
+        assert all(f.startswith("--xla_") and "=" in f for f in flags.split()), (name, flags)
+    args, flags = suite.VARIANTS["no_scan_cublas"]
+    assert "policy.backbone.scan_layers=false" in args and flags == "--xla_gpu_enable_triton_gemm=false"
+
+
 def test_pick_dit_takes_the_fastest_that_matches():
     rows = [{"batch": 1, "attn": "reduce", "p50_ms": 5.0, "finite": True, "max_abs_diff": 0.0, "max_abs": 2.0},
             {"batch": 1, "attn": "pallas", "p50_ms": 1.0, "finite": True, "max_abs_diff": 0.5, "max_abs": 2.0},
