@@ -81,9 +81,14 @@ VARIANTS = {
     # without them XLA's deviceless compile of it takes 68 s on a 2-core CPU, at 43.6 GiB of temporaries (scanned:
     # 40.6) and the same 31.6 GiB of state (bench/gpu_compile.py).
     "no_scan_cublas": (["--set", "policy.backbone.scan_layers=false"], "--xla_gpu_enable_triton_gemm=false"),
-    # The same with the DiT's 12 blocks unrolled too (its scan stacks 8 samples x 64 examples of residuals).
+    # The same with the DiT's 12 blocks unrolled too (its scan stacks 8 samples x 64 examples of residuals). The
+    # whole program unrolled, XLA's deviceless compile needs 30.5 GiB of temporaries (63 s on a 2-core CPU): 10
+    # GiB less than the scanned step, where the DiT alone unrolled changes nothing (40.7).
     "no_scan_dit_cublas": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"],
                            "--xla_gpu_enable_triton_gemm=false"),
+    # The same with XLA's Triton GEMM fusions (the step's largest kernel, 51 ms on the H100, is one): last, for
+    # its compile may not end within the stage's time.
+    "no_scan_dit": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"], ""),
 }
 
 
