@@ -37,7 +37,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import header, scope_of, write_json  # noqa: E402
+from _common import dit_sampler_program, header, scope_of, write_json  # noqa: E402
 
 TARGETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu_targets")
 # Instructions of an optimised GPU module that launch nothing (control flow is counted through its bodies).
@@ -148,31 +148,10 @@ def gpu_devices(config_text: str):
 
 # ---- the programs ---------------------------------------------------------------------------------------------
 
-def _sds(x, sharding, dtype=None):
+def _sds(x, sharding):
     import jax
 
-    return jax.ShapeDtypeStruct(x.shape, dtype or x.dtype, sharding=sharding)
-
-
-def dit_program(cfg, batch: int, attn: str, sharding):
-    import jax
-    import jax.numpy as jnp
-
-    from wh0_jax import policy
-    from wh0_jax.infer import export as ex
-
-    c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
-    head, d = policy._head(c), c.backbone.width
-    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    v = jax.eval_shape(head.init, jax.random.key(0), z(1, c.chunk, c.action_dim), jnp.zeros((1,), jnp.int32),
-                       z(1, d), z(1, c.state_dim), z(1, c.state_dim), jnp.ones((1, c.chunk, c.action_dim)),
-                       jnp.zeros((1,), bool))
-    params = {"head": jax.tree.map(lambda x: _sds(x, sharding, jnp.bfloat16 if x.ndim >= 2 else None),
-                                   v["params"])}
-    f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32, sharding=sharding)  # noqa: E731
-    fn = jax.jit(lambda pr, *a: policy.sample_head(pr, c, *a, c.diffusion.cfg_scale))
-    return fn, (params, f32(batch, d), f32(batch, c.state_dim), f32(batch, c.state_dim),
-                f32(batch, c.chunk, c.action_dim), f32(batch, c.chunk, c.action_dim))
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
 
 def export_program(cfg, batch: int, attn: str, sharding):
@@ -194,22 +173,17 @@ def export_program(cfg, batch: int, attn: str, sharding):
 
 
 def train_program(cfg, batch: int, devices):
+    """The train step at `batch` as bench/train_step.py compiles it (`train_step.abstract_step`)."""
     import jax
 
-    from wh0_jax import configs, policy, sharding
-    from wh0_jax.train.step import init_state, jit_train_step, state_shardings
+    from train_step import abstract_step
+    from wh0_jax import configs, policy
 
     cfg = configs.override(cfg, {"data.batch_size": batch})
-    mesh = sharding.make_mesh(1, -1, devices=devices)
-    abstract = jax.eval_shape(lambda r: init_state(cfg, r), jax.random.PRNGKey(0))
-    shard = state_shardings(mesh, abstract)
     example = jax.eval_shape(lambda: policy.example_batch(cfg.policy, batch, jax.random.PRNGKey(1),
                                                           prompt_len=cfg.data.prompt_len))
-    step = jit_train_step(cfg, mesh, shard, example)
-    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard)
-    b = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
-         for k, v in example.items()}
-    return step, (state, b)
+    step, args, _ = abstract_step(cfg, devices, example)
+    return step, args
 
 
 def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
@@ -283,14 +257,15 @@ def main(argv=None) -> int:
         for (oi, opts), (what, attn) in ((o, j) for o in enumerate(opt_sets) for j in jobs):
             name = f"{what} {attn}" + (f" +opts#{oi}" if oi else "")
             if what == "dit":
-                fn, args = dit_program(cfg, a.batch, attn, sharding)
+                fn, args = dit_sampler_program(cfg, attn, batch=a.batch, sharding=sharding)
+                fn = jax.jit(fn)
             elif what == "export":
                 fn, args = export_program(cfg, a.batch, attn, sharding)
             else:
                 fn, args = train_program(cfg, a.train_batch, devices)
             hlo = os.path.join(a.hlo_dir, re.sub(r"[^\w.\-]", "_", name) + ".hlo.txt") if a.hlo_dir else None
-            row = {"program": what, "dit_attention": attn, "batch": a.train_batch if what == "train" else a.batch,
-                   "xla_opts": opts}
+            row = {"name": name, "program": what, "dit_attention": attn,
+                   "batch": a.train_batch if what == "train" else a.batch, "xla_opts": opts}
             try:
                 row.update(compile_row(fn, args, opts, hlo))
             except Exception as e:  # noqa: BLE001 - a program XLA cannot compile: its row says why
@@ -309,9 +284,8 @@ def main(argv=None) -> int:
     print(f"\ntarget {target_field(text, 'device_description_str', a.target)}, {a.config}, jax {jax.__version__}")
     print(f"{'program':<28} | {'kernels':>7} | {'vision':>6} | {'llm':>6} | {'dit':>6} | {'optim':>5} | "
           f"{'other':>6} | {'temp GiB':>8} | {'args GiB':>8} | {'compile s':>9}")
-    for i, r in enumerate(rows):
-        name = f"{r['program']} {r['dit_attention']}" + (f" +opts#{opt_sets.index(r['xla_opts'])}"
-                                                          if r["xla_opts"] else "")
+    for r in rows:
+        name = r["name"]
         if "error" in r:
             print(f"{name:<28} | failed: {r['error'][:90]}")
             continue

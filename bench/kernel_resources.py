@@ -16,7 +16,6 @@ Prints a table and writes JSON (--json-out).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import re
 import subprocess
@@ -118,22 +117,9 @@ def flash_kernels(spec: str, batch: int, config: str = "paligemma2_3b_224", prom
 
 def dit_kernels(config: str, attn: str, tiles: str) -> list[dict]:
     """The DiT sampler's kernels (`policy.sample_head` as exported) at batch 1 with attention `attn`."""
-    import jax
-    import jax.numpy as jnp
+    from wh0_jax import configs
 
-    from wh0_jax import configs, policy
-    from wh0_jax.infer import export as ex
-
-    c = ex.inference_config(configs.get(config), unstack=True, pack=True, dit_attn=attn).policy
-    if tiles:
-        c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
-    f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
-    d, a = c.backbone.width, (1, c.chunk, c.action_dim)
-    shapes = jax.eval_shape(lambda r: policy.init(c, r), jax.random.key(0))["head"]  # abstract: nothing allocated
-    params = {"head": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.bfloat16 if x.ndim >= 2 else x.dtype),
-                                   shapes)}
-    fn = lambda p, *args: policy.sample_head(p, c, *args, c.diffusion.cfg_scale)  # noqa: E731
-    return triton_modules(fn, (params, f32(1, d), f32(1, c.state_dim), f32(1, c.state_dim), f32(*a), f32(*a)))
+    return triton_modules(*_common.dit_sampler_program(configs.get(config), attn, tiles))
 
 
 def main(argv=None) -> int:

@@ -102,6 +102,24 @@ def flop_terms(cfg, batch: int, prompt_len: int) -> dict[str, float]:
 # One configuration (subprocess)
 # ------------------------------------------------------------------------------------------------------------
 
+def abstract_step(cfg, devices, batch_example: dict):
+    """(jitted train_step, its abstract (state, batch) with their shardings, mesh) on a data x FSDP mesh of
+    `devices`, from `init_state`'s shapes alone: nothing is allocated. batch_example: arrays or ShapeDtypeStructs."""
+    import jax
+
+    from wh0_jax import sharding
+    from wh0_jax.train.step import init_state, jit_train_step, state_shardings
+
+    mesh = sharding.make_mesh(1, -1, devices=devices)
+    abstract = jax.eval_shape(lambda r: init_state(cfg, r), jax.random.PRNGKey(0))
+    shard = state_shardings(mesh, abstract)
+    step = jit_train_step(cfg, mesh, shard, batch_example)
+    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard)
+    batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
+             for k, v in batch_example.items()}
+    return step, (state, batch), mesh
+
+
 def run_one(spec: dict) -> dict:
     import jax
     import numpy as np
@@ -111,7 +129,7 @@ def run_one(spec: dict) -> dict:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
     from wh0_jax import configs, policy, sharding
-    from wh0_jax.train.step import create_state, init_state, jit_train_step, state_shardings
+    from wh0_jax.train.step import create_state
 
     cfg = configs.get(spec["config"])
     upd = {"data.batch_size": spec["batch"], "data.prompt_len": spec["prompt_len"]}
@@ -124,19 +142,13 @@ def run_one(spec: dict) -> dict:
     upd.update(spec.get("set", {}))
     cfg = configs.override(cfg, upd)
     devices = jax.devices()[:spec["devices"]]
-    mesh = sharding.make_mesh(1, -1, devices=devices)
     rng = jax.random.PRNGKey(0)
-    # Compile from abstract values before any state exists: the autotuner then has the whole card.
-    abstract = jax.eval_shape(lambda r: init_state(cfg, r), rng)
-    shard = state_shardings(mesh, abstract)
     batch_np = jax.device_get(policy.example_batch(cfg.policy, cfg.data.batch_size, jax.random.PRNGKey(1),
                                                    prompt_len=cfg.data.prompt_len))
-    step = jit_train_step(cfg, mesh, shard, batch_np)
+    # Compile from abstract values before any state exists: the autotuner then has the whole card.
+    step, abstract_args, mesh = abstract_step(cfg, devices, batch_np)
     t0 = time.perf_counter()
-    lowered = step.lower(
-        jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shard),
-        {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding.batch_sharding(mesh, v.ndim))
-         for k, v in batch_np.items()})
+    lowered = step.lower(*abstract_args)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     state, _ = create_state(cfg, mesh, rng)

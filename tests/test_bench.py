@@ -1,6 +1,7 @@
 """The benchmark scripts keep working (tiny configs on CPU); their numbers are not asserted."""
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import os
@@ -119,13 +120,17 @@ def test_serve_bench_runs_and_writes_json(tmp_path):
     assert "replies/s" in r.stdout
 
 
-def _suite():
+def _bench(name: str):
+    """The bench script `name` as a module (bench/ on the path while it imports)."""
     sys.path.insert(0, os.path.join(ROOT, "bench"))
     try:
-        import suite
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
-    return suite
+
+
+def _suite():
+    return _bench("suite")
 
 
 def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
@@ -194,10 +199,9 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
 def test_dit_rows_name_the_block_tiles():
     """A dit row of the block kernels with other tiles -> the export's attn_impl and block_tiles; the tiles parse
     into dit_block.Tiles, and a bad field or value is named."""
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
-    import dit_sample
-
     from wh0_jax import dit_block
+
+    dit_sample = _bench("dit_sample")
 
     assert dit_sample.split_row(dit_sample.block_row("fc2_k_step=256,row_loop=false")) == (
         "block", "fc2_k_step=256,row_loop=false")
@@ -277,8 +281,7 @@ def test_kernel_resources_finds_each_pallas_kernel_with_its_launch():
     """bench/kernel_resources.py's capture (no GPU, no triton): the flash attention's value and gradient lower to
     its forward, dk/dv and dq Triton kernels with the tiles' warps and stages, and the DiT block primitive to its
     four kernels, each layer a call site of the same four."""
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
-    import kernel_resources as kr
+    kr = _bench("kernel_resources")
 
     ks = kr.flash_kernels("32,32,16,16,8,3,1", batch=2)
     assert [k["name"] for k in ks] == ["flash_attention_fwd", "flash_attention_dkv_grouped", "flash_attention_dq"]
@@ -295,10 +298,7 @@ def test_kernel_resources_finds_each_pallas_kernel_with_its_launch():
 
 
 def _gpu_compile():
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
-    import gpu_compile
-
-    return gpu_compile
+    return _bench("gpu_compile")
 
 
 def test_gpu_compile_counts_each_launch_of_the_optimised_module():
