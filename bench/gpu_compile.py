@@ -163,7 +163,7 @@ def export_program(cfg, batch: int, attn: str, sharding):
 
     def shapes():
         p = ex.cast_for_inference(policy.init(cfg.policy, jax.random.PRNGKey(0)), cfg)
-        return policy.pack_projections(policy.unstack_layers(p))
+        return ex.inference_params(p, cfg, unstack=True, pack=True)
 
     leaves, treedef = jax.tree.flatten(jax.eval_shape(shapes))
     run_cfg = ex.inference_config(cfg, True, True, attn)

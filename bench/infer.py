@@ -109,14 +109,12 @@ def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
     """Kernel breakdown of the exported function alone (preprocessed inputs of batch b), printed and returned."""
     from _common import print_profile, profile_kernels
 
-    from wh0_jax.infer.runtime import OBS_ORDER
-
     obs = pol.preprocess(*_inputs(b, h, w), "right")
     key = np.array([0, 1], np.uint32)
     pol.sample_normalized(obs, key)  # compiled (and cached) for this batch size
     t0 = time.perf_counter()
     try:  # the optimised HLO of what runs, for the model scopes: the same compile, read back from the cache
-        hlo = pol._fn.lower(pol._params, {k: obs[k] for k in OBS_ORDER}, key).compile().as_text()
+        hlo = pol._fn.lower(pol._params, *pol._pack_obs(obs, key)).compile().as_text()
     except Exception as e:  # the breakdown by kernel kind stands without it
         print(f"optimised HLO not read back ({type(e).__name__}: {str(e)[:200]}): no model scopes", flush=True)
         hlo = None
@@ -156,8 +154,8 @@ def main(argv=None) -> int:
                    help="XLA compiler options of the loaded policy, e.g. xla_gpu_graph_min_graph_size=1; repeat "
                         "for variants, each timed in turn (\"\" for the defaults)")
     p.add_argument("--pack-inputs", default="off", choices=("off", "on", "both"),
-                   help="load with `pack_inputs` (small param leaves and obs arrays packed: fewer arguments and "
-                        "copies a call); both: each XLA-option variant once without, once with")
+                   help="load with `pack_inputs` (the small param leaves packed: fewer arguments a call; the obs "
+                        "travel as one array either way); both: each XLA-option variant once without, once with")
     p.add_argument("--profile", action="store_true",
                    help="trace the exported function at the first batch size and print its kernel breakdown (by "
                         "model scope too: its optimised HLO is read back through the compilation cache)")

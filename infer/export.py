@@ -91,6 +91,12 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
 DIT_ATTN = "reduce"
 
 
+# The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
+# SigLIP's 4304 is not a multiple of the GEMM tiles, and XLA padded fc2's kernel to 4352 inside every call (27
+# pad kernels, 0.21 ms of the 3B export's 11.2 ms of kernels at batch 1 on an H100, bench/RESULTS.md).
+VISION_MLP_MULTIPLE = 128
+
+
 def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False,
                      dit_attn: str | None = None) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
@@ -105,6 +111,7 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     pack: the backbone's q|k|v and gate|up kernels packed into one leaf each (`policy.packed_config`; params of
     `policy.pack_projections`): one wider matmul each, nothing concatenated per call.
     dit_attn: the DiT blocks' attention (`DiTConfig.attn_impl`) in place of the config's (None: the config's).
+    The vision MLP is `VISION_MLP_MULTIPLE`-padded (`inference_params` gives the params of this config).
     """
     p = cfg.policy
     if unstack:
@@ -112,11 +119,22 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     if pack:
         p = policy.packed_config(p)
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
-                             remat_policy="none")
+                             remat_policy="none", vision_mlp=policy.padded_vision_mlp(p, VISION_MLP_MULTIPLE))
     dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none",
                               attn_impl=dit_attn or p.dit.attn_impl)
     diff = dataclasses.replace(p.diffusion, sample_unroll=True)
     return dataclasses.replace(cfg, policy=dataclasses.replace(p, backbone=bb, dit=dit, diffusion=diff))
+
+
+def inference_params(params: dict, cfg: configs.Config, unstack: bool = False, pack: bool = False) -> dict:
+    """Params of cfg -> the same numbers in the layout `inference_config(cfg, unstack, pack)` reads: stacks
+    unstacked (`policy.unstack_layers`), projections packed (`policy.pack_projections`), the vision MLP padded
+    with zeros (`policy.pad_vision_mlp`)."""
+    if unstack:
+        params = policy.unstack_layers(params)
+    if pack:
+        params = policy.pack_projections(params)
+    return policy.pad_vision_mlp(params, policy.padded_vision_mlp(cfg.policy, VISION_MLP_MULTIPLE))
 
 
 def portable_config(cfg: configs.Config) -> configs.Config:
@@ -138,10 +156,8 @@ def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: 
           pack: bool = True, dit_attn: str | None = DIT_ATTN):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`;
     with unstack and pack too, the leaves are those of `policy.unstack_layers` and `policy.pack_projections`)."""
-    if unroll and unstack:
-        params = policy.unstack_layers(params)
-    if unroll and pack:
-        params = policy.pack_projections(params)
+    if unroll:
+        params = inference_params(params, cfg, unstack, pack)
     leaves, treedef = jax.tree.flatten(params)
     run_cfg = inference_config(cfg, unstack, pack, dit_attn) if unroll else cfg
     fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
@@ -241,7 +257,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
            if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
         "kernels": ["triton"] if uses_triton(kernel_cfg) else [],
-        "param_count": int(sum(int(np.prod(x.shape)) for x in leaves)),
+        "param_count": int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))),  # the model's, unpadded
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order
                    "key": _aval_json(exp.in_avals[-1])},

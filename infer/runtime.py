@@ -265,10 +265,11 @@ class Policy:
         self.chunk = int(manifest["chunk"])
         self.action_dim = int(manifest["action_dim"])
         self._exported = exported
+        # Every call hands the executable the obs' small arrays and the key as one int32 array (float32 fields
+        # bit-cast, the mask as 0 / 1), split back inside the compiled program (`_program`): one host-to-device copy
+        # where there were seven, for the same function bit for bit.
         # pack_inputs: the small param leaves (norm scales, biases: 445 of the 3B export's 712) live on the device
-        # as one buffer per dtype, and the obs' small arrays travel as one float32 and one int32 array: a call
-        # hands the executable ~270 arrays instead of ~720 and makes 4 host-to-device copies instead of 8. The
-        # buffers are sliced back inside the same compiled program (`_program`): the same function, bit for bit.
+        # as one buffer per dtype, sliced back inside the same program: ~270 arrays a call instead of ~720.
         self.pack_inputs = bool(pack_inputs)
         self._plan, bufs = pack_leaves(params) if self.pack_inputs else (None, params)
         self._params = [jax.device_put(p) for p in bufs]
@@ -277,13 +278,12 @@ class Policy:
         self._tok = tokenizer
         self._tokens = functools.lru_cache(maxsize=1024)(self._tokenize)
         self.compiler_options = dict(compiler_options or {})
-        # Per-row shapes of the obs arrays packed into the float32 / int32 buffers, in their order.
-        self._obs_fields = {"float32": (("fov", (types.FOV_DIM,)), ("state", (types.STATE_DIM,)),
-                                        ("state_mask", (types.STATE_DIM,)),
-                                        ("action_mask", (self.chunk, self.action_dim))),
-                            "int32": (("tokens", (self.prompt_len,)), ("token_mask", (self.prompt_len,)))}
-        self._fn = jax.jit(self._program if self.pack_inputs else exported.call,
-                           compiler_options=self.compiler_options or None)
+        # The obs arrays packed after the key, in this order: (name, per-row shape, how they are stored).
+        self._obs_fields = (("tokens", (self.prompt_len,), "int32"), ("token_mask", (self.prompt_len,), "bool"),
+                            ("fov", (types.FOV_DIM,), "float32"), ("state", (types.STATE_DIM,), "float32"),
+                            ("state_mask", (types.STATE_DIM,), "float32"),
+                            ("action_mask", (self.chunk, self.action_dim), "float32"))
+        self._fn = jax.jit(self._program, compiler_options=self.compiler_options or None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -293,28 +293,36 @@ class Policy:
         self._q_prev = {}
         self.last_info: dict = {}
 
-    # -- packed calls (pack_inputs) --------------------------------------------------------------------------
-    def _pack_obs(self, obs: dict) -> tuple:
-        """obs -> (image, float32 [b, F], int32 [b, 2 x prompt_len]): the host arrays as two."""
+    # -- the packed call ---------------------------------------------------------------------------------------
+    def _pack_obs(self, obs: dict, key) -> tuple:
+        """obs + key data -> (image, int32 [2 + b x F]): the key, then each small field's [b, ...] rows raveled."""
         b = len(obs["tokens"])
-        f = self._obs_fields
-        f32 = np.concatenate([np.asarray(obs[k], np.float32).reshape(b, -1) for k, _ in f["float32"]], axis=1)
-        i32 = np.concatenate([np.asarray(obs[k]).astype(np.int32).reshape(b, -1) for k, _ in f["int32"]], axis=1)
-        return obs["image"], f32, i32
+        parts = [np.asarray(key, np.uint32).reshape(2).view(np.int32)]
+        for k, shape, kind in self._obs_fields:
+            x = np.asarray(obs[k])
+            if x.shape != (b, *shape):
+                raise InputError(f"obs[{k!r}]: expected shape {(b, *shape)}, got {x.shape}")
+            x = np.ascontiguousarray(x, np.float32).view(np.int32) if kind == "float32" else x.astype(np.int32)
+            parts.append(x.reshape(-1))
+        return obs["image"], np.concatenate(parts)
 
-    def _program(self, bufs, packed_obs, key):
-        """The exported function on packed params and obs (traced once per batch size inside `self._fn`)."""
-        leaves = unpack_leaves(self._plan, bufs)
-        image, f32, i32 = packed_obs
-        b, obs, fields = image.shape[0], {"image": image}, self._obs_fields
-        for buf, kind in ((f32, "float32"), (i32, "int32")):
-            at = 0
-            for k, shape in fields[kind]:
-                n = int(np.prod(shape))
-                obs[k] = buf[:, at:at + n].reshape((b, *shape))
-                at += n
-        obs["token_mask"] = obs["token_mask"] != 0
-        return self._exported.call(leaves, {k: obs[k] for k in OBS_ORDER}, key)
+    def _unpack_obs(self, image, small) -> tuple[dict, jax.Array]:
+        """The inverse of `_pack_obs` on jax arrays (inside the program) -> (obs in OBS_ORDER, key data)."""
+        b, at = image.shape[0], 2
+        key = jax.lax.bitcast_convert_type(small[:2], jnp.uint32)
+        obs = {"image": image}
+        for k, shape, kind in self._obs_fields:
+            n = b * int(np.prod(shape))
+            x = small[at:at + n].reshape((b, *shape))
+            at += n
+            obs[k] = (jax.lax.bitcast_convert_type(x, jnp.float32) if kind == "float32"
+                      else x != 0 if kind == "bool" else x)
+        return {k: obs[k] for k in OBS_ORDER}, key
+
+    def _program(self, bufs, image, small):
+        """The exported function on `_pack_obs`'s arrays (and packed params; traced once per batch size)."""
+        leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
+        return self._exported.call(leaves, *self._unpack_obs(image, small))
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _tokenize(self, text: str):
@@ -426,8 +434,7 @@ class Policy:
                 bad += self.last_info["nonfinite"]
             self.last_info["nonfinite"] = bad
             return np.concatenate(parts, axis=0)
-        call_obs = self._pack_obs(obs) if self.pack_inputs else {k: obs[k] for k in OBS_ORDER}
-        out = self._fn(self._params, call_obs, np.asarray(key, np.uint32))
+        out = self._fn(self._params, *self._pack_obs(obs, key))
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
@@ -580,7 +587,8 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     compiler_options: XLA options for compiling the function on this machine, e.g.
     `{"xla_gpu_graph_min_graph_size": 1}` (`parse_compiler_options` reads them from "KEY=VALUE" strings);
     an unknown option raises at the first call.
-    pack_inputs: small param leaves and obs arrays passed to the function packed (`Policy`); the same actions.
+    pack_inputs: the small param leaves passed to the function packed, one buffer per dtype (`Policy`; the obs
+    always travel as one array); the same actions.
     """
     from jax import export
 

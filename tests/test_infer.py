@@ -236,6 +236,25 @@ def test_device_resize_matches_the_numpy_resize(pol):
     assert isinstance(mixed["image"], np.ndarray)  # crops of two sizes: resized on the host
 
 
+def test_a_call_hands_over_the_obs_as_one_array(pol):
+    """The obs' small arrays and the key travel as one int32 array, which the program splits back bit for bit
+    (float32 fields bit-cast, the token mask as 0 / 1); an obs field of the wrong shape is an error naming it."""
+    obs = pol.preprocess(*_inputs(2))
+    key = np.array([7, 2 ** 32 - 1], np.uint32)
+    image, small = pol._pack_obs(obs, key)
+    assert small.dtype == np.int32 and small.ndim == 1 and image is obs["image"]
+    got, got_key = jax.jit(pol._unpack_obs)(jnp.asarray(image), small)
+    assert sorted(got) == sorted(runtime.OBS_ORDER)
+    np.testing.assert_array_equal(np.asarray(got_key), key)
+    for k in runtime.OBS_ORDER:
+        g, w = np.asarray(got[k]), np.asarray(obs[k])
+        assert g.dtype == w.dtype, k
+        np.testing.assert_array_equal(g, w, err_msg=k)
+    bad = dict(obs, state=obs["state"][:, :10])
+    with pytest.raises(runtime.InputError, match=r"obs\['state'\]: expected shape \(2, 212\)"):
+        pol._pack_obs(bad, key)
+
+
 def test_packed_inputs_give_the_same_actions(artifact, pol, monkeypatch):
     """pack_inputs: small leaves in one buffer per dtype and the obs in two arrays, the same function: the same
     actions bit for bit, on the device or host resize path, with fewer arrays a call."""

@@ -12,7 +12,7 @@ from jax import export
 
 from wh0_jax import diffusion, policy, types
 from wh0_jax.configs import get
-from wh0_jax.infer.export import inference_config
+from wh0_jax.infer.export import inference_config, inference_params
 
 CFG = get("tiny").policy
 B = 3
@@ -246,7 +246,7 @@ def test_sample_equals_per_step_head_eps(live, batch, unroll):
     and as exported (unrolled, unstacked params), for guidance 1 and 5, with right, left and both hands in one
     batch."""
     cfg = inference_config(get("tiny"), unstack=True).policy if unroll else CFG
-    params = policy.unstack_layers(live) if unroll else live
+    params = inference_params(live, get("tiny"), unstack=True) if unroll else live
     mask = jnp.stack([jnp.asarray(types.hand_action_mask(h)) for h in (("left", "right"), ("right",), ("left",))])
     obs = dict(_obs(batch), action_mask=mask)
     fast = jax.jit(lambda p, o, r, s: policy.sample(p, cfg, o, r, cfg_scale=s))
@@ -347,6 +347,37 @@ def test_pack_projections_is_the_packed_layout_with_the_same_loss(live, batch, u
     np.testing.assert_array_equal(vis["qkv"]["bias"], jnp.concatenate([vsep[n]["bias"] for n in "qkv"], axis=ax))
     assert "q" in sep and "q" not in dec  # the caller's tree is not changed
     assert jax.tree.structure(policy.pack_projections(got)) == jax.tree.structure(got)
+    rng = jax.random.key(3)
+    a = jax.jit(lambda p: policy.loss(p, base, batch, rng)[0])(params)
+    b = jax.jit(lambda p: policy.loss(p, cfg, batch, rng)[0])(got)
+    np.testing.assert_allclose(float(b), float(a), rtol=1e-6)
+
+
+@pytest.mark.parametrize("unstack", [False, True])
+def test_pad_vision_mlp_is_the_wider_layout_with_the_same_features(live, batch, unstack):
+    """pad_vision_mlp gives exactly the tree a config with the wider vision MLP initialises, the old weights in
+    place and zeros around them, and the same image features and loss, stacked and unstacked; a tree already that
+    wide comes back as it was, a narrower width is an error."""
+    base = policy.unstacked_config(CFG) if unstack else CFG
+    params = policy.unstack_layers(live) if unstack else live
+    width = policy.padded_vision_mlp(base, 48)
+    assert (CFG.backbone.vision_mlp, width) == (64, 96)
+    cfg = dataclasses.replace(base, backbone=dataclasses.replace(base.backbone, vision_mlp=width))
+    got = policy.pad_vision_mlp(params, width)
+    _assert_layout_of(got, cfg)
+    name, ax = ("blocks_1", 0) if unstack else ("blocks", 1)
+    new, old = got["backbone"]["img"][name], params["backbone"]["img"][name]
+    assert old["fc1"]["kernel"].shape[ax + 1] == 64  # the caller's tree is not changed
+    np.testing.assert_array_equal(np.take(np.asarray(new["fc1"]["kernel"]), np.arange(64), axis=ax + 1), old["fc1"]["kernel"])
+    assert not np.any(np.take(np.asarray(new["fc1"]["kernel"]), np.arange(64, 96), axis=ax + 1))
+    assert not np.any(np.take(np.asarray(new["fc2"]["kernel"]), np.arange(64, 96), axis=ax))
+    assert jax.tree.structure(policy.pad_vision_mlp(got, width)) == jax.tree.structure(got)
+    with pytest.raises(ValueError, match="fc1: width 96 > 64"):
+        policy.pad_vision_mlp(got, 64)
+    img = jnp.asarray(batch["image"]).astype(jnp.float32) / 127.5 - 1.0
+    feats = lambda c: jax.jit(lambda p: policy._backbone(c).apply({"params": p["backbone"]}, img,  # noqa: E731
+                                                                  method="embed_image"))
+    np.testing.assert_allclose(feats(cfg)(got), feats(base)(params), rtol=1e-6, atol=1e-6)
     rng = jax.random.key(3)
     a = jax.jit(lambda p: policy.loss(p, base, batch, rng)[0])(params)
     b = jax.jit(lambda p: policy.loss(p, cfg, batch, rng)[0])(got)

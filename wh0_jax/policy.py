@@ -64,7 +64,11 @@ class FovEncoder(nn.Module):
         init = nn.initializers.normal(0.02)
         dense = lambda name: nn.Dense(self.width, dtype=jnp.dtype(self.dtype), param_dtype=jnp.dtype(self.param_dtype),
                                       kernel_init=init, bias_init=init, name=name)
-        return dense("fc2")(nn.gelu(dense("fc1")(fov), approximate=False))
+        token = dense("fc2")(nn.gelu(dense("fc1")(fov), approximate=False))
+        # At batch 1 XLA turns fc2 into a multiply + reduce and fused it into the prefix's concatenate, where every
+        # output element redid the 2304-long sum: one 0.28 ms kernel of the export's 11.2 ms on an H100. The barrier
+        # keeps fc2 its own kernel (bench/RESULTS.md); it changes no number.
+        return jax.lax.optimization_barrier(token)
 
 
 def _backbone(cfg: PolicyConfig) -> PaliGemma:
@@ -202,6 +206,44 @@ def pack_projections(params: dict) -> dict:
                 block[packed] = {k: jnp.concatenate([lf[k] for lf in leaves], axis=stacked + (k == "kernel"))
                                  for k in leaves[0]}
             parent[name] = block
+    return out
+
+
+def padded_vision_mlp(cfg: PolicyConfig, multiple: int) -> int:
+    """The vision MLP's width rounded up to `multiple` (SigLIP So400m's 4304 -> 4352 for 128)."""
+    return -(-cfg.backbone.vision_mlp // multiple) * multiple
+
+
+def pad_vision_mlp(params: dict, width: int) -> dict:
+    """Params -> the same function with every vision block's MLP `width` wide: fc1's kernel and bias get zero
+    columns, fc2's kernel zero rows (gelu(0) = 0, so the extra units add exact zeros). The GEMMs then take a
+    width that tiles (XLA otherwise pads fc2's kernel to a tile multiple inside every call). Stacked and unstacked
+    layouts alike; the caller's tree is not changed; a tree already that wide comes back as it was."""
+    out = dict(params)
+    if "img" not in out.get("backbone", {}):
+        return out
+    out["backbone"] = dict(out["backbone"])
+    img = out["backbone"]["img"] = dict(out["backbone"]["img"])
+    for name, block in list(img.items()):
+        if not isinstance(block, dict) or not (name == "blocks" or name.startswith("blocks_")) or "fc1" not in block:
+            continue
+        lead = 1 if name == "blocks" else 0  # the leading layer axis of a scanned stack
+        fc1, fc2 = block["fc1"], block["fc2"]
+        extra = width - fc1["kernel"].shape[lead + 1]
+        if extra < 0:
+            raise ValueError(f"params/backbone/img/{name}/fc1: width {fc1['kernel'].shape[lead + 1]} > {width}")
+        if extra == 0:
+            continue
+
+        def pad(x, axis):
+            widths = [(0, 0)] * x.ndim
+            widths[axis] = (0, extra)
+            return jnp.pad(x, widths)
+
+        block = dict(block)
+        block["fc1"] = {**fc1, "kernel": pad(fc1["kernel"], lead + 1), "bias": pad(fc1["bias"], lead)}
+        block["fc2"] = {**fc2, "kernel": pad(fc2["kernel"], lead)}
+        img[name] = block
     return out
 
 
