@@ -79,11 +79,13 @@ VARIANTS = {
     # the H100's 557 ms step on 2026-12-21) nor the weights' slices out of the stack (9.7 ms). Its compile with
     # Triton GEMM fusions did not end in 318 s on an H200 (one Triton kernel to build per unrolled GEMM fusion);
     # without them XLA's deviceless compile of it takes 68 s on a 2-core CPU, at 43.6 GiB of temporaries (scanned:
-    # 40.6) and the same 31.6 GiB of state (bench/gpu_compile.py).
+    # 40.6) and the same 31.6 GiB of state (bench/gpu_compile.py). On an H100 (2026-12-21) it did not fit: 43.70
+    # GiB of temporaries, out of memory after a 4-minute compile. For a card with more memory.
     "no_scan_cublas": (["--set", "policy.backbone.scan_layers=false"], "--xla_gpu_enable_triton_gemm=false"),
     # The same with the DiT's 12 blocks unrolled too (its scan stacks 8 samples x 64 examples of residuals). The
     # whole program unrolled, XLA's deviceless compile needs 30.5 GiB of temporaries (63 s on a 2-core CPU): 10
-    # GiB less than the scanned step, where the DiT alone unrolled changes nothing (40.7).
+    # GiB less than the scanned step, where the DiT alone unrolled changes nothing (40.7). On an H100 (2026-12-21)
+    # its compile did not end within 199 s: past the step's 2-minute compile goal.
     "no_scan_dit_cublas": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"],
                            "--xla_gpu_enable_triton_gemm=false"),
     # The same with XLA's Triton GEMM fusions (the step's largest kernel, 51 ms on the H100, is one): last, for
