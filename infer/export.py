@@ -154,8 +154,8 @@ def portable_config(cfg: configs.Config) -> configs.Config:
 
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = True,
           pack: bool = True, dit_attn: str | None = DIT_ATTN):
-    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`;
-    with unstack and pack too, the leaves are those of `policy.unstack_layers` and `policy.pack_projections`)."""
+    """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`,
+    the leaves those of `inference_params`: unstacked and packed as asked, the vision MLP padded)."""
     if unroll:
         params = inference_params(params, cfg, unstack, pack)
     leaves, treedef = jax.tree.flatten(params)

@@ -256,8 +256,8 @@ def test_a_call_hands_over_the_obs_as_one_array(pol):
 
 
 def test_packed_inputs_give_the_same_actions(artifact, pol, monkeypatch):
-    """pack_inputs: small leaves in one buffer per dtype and the obs in two arrays, the same function: the same
-    actions bit for bit, on the device or host resize path, with fewer arrays a call."""
+    """pack_inputs: small leaves in one buffer per dtype, the same function: the same actions bit for bit, on the
+    device or host resize path, with fewer arrays a call."""
     plan, bufs = runtime.pack_leaves(pol._params, small=100)
     assert plan["n_big"] > 0 and len(bufs) < len(pol._params)
     for a, b in zip(runtime.unpack_leaves(plan, bufs), pol._params):

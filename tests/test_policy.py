@@ -368,9 +368,11 @@ def test_pad_vision_mlp_is_the_wider_layout_with_the_same_features(live, batch, 
     name, ax = ("blocks_1", 0) if unstack else ("blocks", 1)
     new, old = got["backbone"]["img"][name], params["backbone"]["img"][name]
     assert old["fc1"]["kernel"].shape[ax + 1] == 64  # the caller's tree is not changed
-    np.testing.assert_array_equal(np.take(np.asarray(new["fc1"]["kernel"]), np.arange(64), axis=ax + 1), old["fc1"]["kernel"])
-    assert not np.any(np.take(np.asarray(new["fc1"]["kernel"]), np.arange(64, 96), axis=ax + 1))
-    assert not np.any(np.take(np.asarray(new["fc2"]["kernel"]), np.arange(64, 96), axis=ax))
+    k1, k2 = np.asarray(new["fc1"]["kernel"]), np.asarray(new["fc2"]["kernel"])
+    np.testing.assert_array_equal(np.take(k1, np.arange(64), axis=ax + 1), old["fc1"]["kernel"])
+    np.testing.assert_array_equal(np.take(k2, np.arange(64), axis=ax), old["fc2"]["kernel"])
+    assert not np.any(np.take(k1, np.arange(64, 96), axis=ax + 1))
+    assert not np.any(np.take(k2, np.arange(64, 96), axis=ax))
     assert jax.tree.structure(policy.pad_vision_mlp(got, width)) == jax.tree.structure(got)
     with pytest.raises(ValueError, match="fc1: width 96 > 64"):
         policy.pad_vision_mlp(got, 64)
