@@ -66,14 +66,10 @@ def device() -> str:
     return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
 
 
-def dit_sampler_program(cfg, attn: str, tiles: str = "", batch: int = 1, sharding=None):
-    """The DiT's guided DDIM as exported (`policy.sample_head` of the unrolled, unstacked inference config with DiT
-    attention `attn` and block tiles `tiles`) -> (fn, abstract args): bf16 kernels, the head's param shapes from
-    `policy.init` under eval_shape (nothing allocated), float32 inputs at `batch`, each on `sharding` if given."""
+def dit_sampler(cfg, attn: str, tiles: str = ""):
+    """The DiT's guided DDIM as exported -> (fn(params, cog, state, state_mask, action_mask, x_T), policy config):
+    `policy.sample_head` of the unrolled, unstacked inference config with DiT attention `attn`, block tiles `tiles`."""
     import dataclasses
-
-    import jax
-    import jax.numpy as jnp
 
     from wh0_jax import policy
     from wh0_jax.infer import export as ex
@@ -81,13 +77,25 @@ def dit_sampler_program(cfg, attn: str, tiles: str = "", batch: int = 1, shardin
     c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
     if tiles:
         c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
+    return (lambda p, *rest: policy.sample_head(p, c, *rest, c.diffusion.cfg_scale)), c
+
+
+def dit_sampler_program(cfg, attn: str, tiles: str = "", batch: int = 1, sharding=None):
+    """`dit_sampler`'s fn -> (fn, abstract args): bf16 kernels, the head's param shapes from `policy.init` under
+    eval_shape (nothing allocated), float32 inputs at `batch`, each on `sharding` if given."""
+    import jax
+    import jax.numpy as jnp
+
+    from wh0_jax import policy
+
+    fn, c = dit_sampler(cfg, attn, tiles)
     sds = lambda shape, dt: jax.ShapeDtypeStruct(shape, dt, sharding=sharding)  # noqa: E731
     head = jax.eval_shape(lambda r: policy.init(c, r), jax.random.key(0))["head"]
     params = {"head": jax.tree.map(lambda x: sds(x.shape, jnp.bfloat16 if x.ndim >= 2 else x.dtype), head)}
     a = (batch, c.chunk, c.action_dim)
     args = (params, sds((batch, c.backbone.width), jnp.float32), sds((batch, c.state_dim), jnp.float32),
             sds((batch, c.state_dim), jnp.float32), sds(a, jnp.float32), sds(a, jnp.float32))
-    return (lambda p, *rest: policy.sample_head(p, c, *rest, c.diffusion.cfg_scale)), args
+    return fn, args
 
 
 def _kernel_kind(name: str) -> str:

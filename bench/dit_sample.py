@@ -15,7 +15,6 @@ once more compiled with them (rows "ATTN+opts#i").
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
@@ -23,7 +22,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import header, percentile, times, write_json  # noqa: E402
+from _common import dit_sampler, header, percentile, times, write_json  # noqa: E402
 
 
 def block_row(spec: str) -> str:
@@ -96,12 +95,7 @@ def main(argv=None) -> int:
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         for (oi, opts), base in ((o, i) for o in enumerate(opt_sets) for i in impls):
             impl = base if opts is None else f"{base}+opts#{oi}"
-            attn, tiles = split_row(base)
-            c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
-            if tiles:
-                c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
-            f = jax.jit(lambda pr, *args, c=c: policy.sample_head(pr, c, *args, c.diffusion.cfg_scale),
-                        compiler_options=opts)
+            f = jax.jit(dit_sampler(cfg, *split_row(base))[0], compiler_options=opts)
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))
