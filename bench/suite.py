@@ -69,6 +69,15 @@ TILES = ("64,64,32,32,4,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "64,64,32,32
 # On 2026-12-20: packed_projections 0.986x; no_scan, `policy.backbone.scan_layers=false` with each layer
 # rematerialised, did not finish compiling in 318 s, past the 2-minute compile goal.)
 VARIANTS = {
+    # The DiT's 12 blocks unrolled, each with every intermediate kept (its remat policy "none"): scanned, those
+    # intermediates are copied into the scan's stacked buffers (after a zero fill) and sliced back out in the
+    # backward, about 75 GB of memory traffic a step at batch 64 for a decoder of 5e12 FLOP (XLA's deviceless
+    # compile for an H100, read per fusion: the DiT's kernels move 116 GB scanned, 41 GB unrolled, for 0.64 GiB
+    # more temporaries).
+    "dit_unrolled": (["--set", "policy.dit.scan_layers=false"], ""),
+    # The decoder attention's backward as before 2026-12-21's fourteenth session (a dk/dv and a dq kernel, each
+    # recomputing the probabilities, on q, k, v padded to the tiles): the same run's baseline for the new tiles.
+    "attn_two_kernel_bwd": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,2,1)"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x and 1.006x in two runs, at 68.1 GiB instead
     # of 73.2; kept here for an H100, whose ~75 GiB the base nearly fills.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),

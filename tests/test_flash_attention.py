@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -29,10 +30,17 @@ def _qkv(b, t, n, kv, h, seed=0, scale=3.0):
 
 @pytest.mark.parametrize("softcap,blocks", [(5.0, SMALL), (None, flash_attention.Blocks(32, 16, 16, 32)),
                                             (5.0, dataclasses.replace(SMALL, gqa=1)),
-                                            (5.0, dataclasses.replace(SMALL, gqa=2))])
+                                            (5.0, dataclasses.replace(SMALL, gqa=2)),
+                                            (5.0, dataclasses.replace(SMALL, ragged=1, gqa=1)),
+                                            (5.0, dataclasses.replace(SMALL, bwd=1)),
+                                            (5.0, dataclasses.replace(SMALL, bwd=2, ragged=1)),
+                                            (None, flash_attention.Blocks(32, 16, 16, 32, bwd=1, ragged=1)),
+                                            (5.0, dataclasses.replace(SMALL, bwd=2, ragged=1, gqa=2))])
 def test_kernels_equal_einsum_attention(softcap, blocks):
     """Output and dq, dk, dv of the kernels (Pallas interpreter) equal the einsum path's on the valid rows:
-    grouped kv heads, logits large enough that the soft-cap bends them, padded keys, lengths not a block multiple."""
+    grouped kv heads, logits large enough that the soft-cap bends them, padded keys, lengths not a block multiple;
+    each backward (`Blocks.bwd`), on padded inputs and on ragged ones (the kernels masking the sequence's end, where
+    the interpreter fills blocks past an array's end with NaN: an unmasked read there would show)."""
     b, t, n, kv, h = 2, 37, 4, 2, 32
     q, k, v = _qkv(b, t, n, kv, h)
     valid = jnp.arange(t)[None] < jnp.array([[30], [37]])
@@ -105,10 +113,12 @@ def test_export_of_a_pallas_config_uses_the_einsum_path(monkeypatch):
     assert export.portable_config(cfg).policy.backbone.attn_impl == "einsum"
 
 
-@pytest.mark.parametrize("gqa", [0, 1])
-def test_kernels_lower_for_the_gpu(gqa):
-    """The forward and both backward kernels lower to Triton for CUDA (checked here without a GPU): three
-    fused calls at the 3B model's attention shape in bf16 (gqa=1: the dk/dv kernel per kv head)."""
+@pytest.mark.parametrize("gqa,bwd,ragged", [(0, 0, 0), (1, 0, 1), (1, 1, 1), (1, 2, 1)])
+def test_kernels_lower_for_the_gpu(gqa, bwd, ragged):
+    """The forward and backward kernels lower to Triton for CUDA (checked here without a GPU) at the 3B model's
+    attention shape in bf16: three fused calls (gqa=1: the dk/dv kernel per kv head), or two with the tiles'
+    backward (bwd 1: dq and the tiles in one kernel, 2: the tiles alone, dk, dv and dq as GEMMs); ragged: no pad
+    around them."""
     b, t, n, kv, h = 2, 290, 8, 4, 256
     q = jax.ShapeDtypeStruct((b, t, n, h), jnp.bfloat16)
     k = jax.ShapeDtypeStruct((b, t, kv, h), jnp.bfloat16)
@@ -116,15 +126,17 @@ def test_kernels_lower_for_the_gpu(gqa):
 
     def grads(q, k, v, valid):
         f = lambda q, k, v: flash_attention.attention(q, k, v, valid, scale=h ** -0.5, softcap=50.0,
-                                                      blocks=flash_attention.Blocks(gqa=gqa))
+                                                      blocks=flash_attention.Blocks(gqa=gqa, bwd=bwd, ragged=ragged))
         return jax.grad(lambda *a: f(*a).astype(jnp.float32).sum(), argnums=(0, 1, 2))(q, k, v)
 
     exp = jax.export.export(jax.jit(grads), platforms=["cuda"],
                             disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])
     text = exp(q, k, k, valid).mlir_module()
     dkv = "flash_attention_dkv_grouped" if gqa else "flash_attention_dkv"
-    for name in ("flash_attention_fwd", dkv, "flash_attention_dq"):
-        assert f'name = "{name}"' in text, name
+    names = {0: (dkv, "flash_attention_dq"), 1: ("flash_attention_dq_tiles",), 2: ("flash_attention_tiles",)}[bwd]
+    found = set(re.findall(r'name = "(flash_attention\w*)"', text))
+    assert found == {"flash_attention_fwd", *names}, found
+    assert ("stablehlo.pad" in text) == (not ragged)
 
 
 SHARDED_SCRIPT = textwrap.dedent("""
@@ -191,6 +203,12 @@ def test_bad_shapes_and_blocks_are_refused():
     b = flash_attention.Blocks(64, 64, 32, 32, 8, 2, 1, 4, 1)
     assert b.spec() == "64,64,32,32,8,2,1,4,1" and flash_attention.Blocks(*map(int, b.spec().split(","))) == b
     assert (b.backward().warps, b.backward().stages) == (4, 1) and flash_attention.Blocks(gqa=2).spec().count(",") == 6
+    b = flash_attention.Blocks(64, 64, 64, 64, 4, 2, 1, 0, 0, 2, 1)
+    assert b.spec() == "64,64,64,64,4,2,1,0,0,2,1" and flash_attention.Blocks(*map(int, b.spec().split(","))) == b
+    with pytest.raises(ValueError, match="bwd=3"):
+        flash_attention.Blocks(bwd=3)
+    with pytest.raises(ValueError, match="ragged=2"):
+        flash_attention.Blocks(ragged=2)
     with pytest.raises(ValueError, match="kv_valid"):
         flash_attention.attention(q, k, v, valid[:, :10], scale=1.0, softcap=None, interpret=True)
     with pytest.raises(ValueError, match="multiple of kv"):

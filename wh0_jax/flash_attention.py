@@ -65,6 +65,14 @@ class Blocks:
     # kernels hold different accumulators ([q, h] against dk and dv [k_bwd, h]), so each may want its own.
     warps_bwd: int = 0
     stages_bwd: int = 0
+    # The backward: 0 two kernels, one for dk and dv and one for dq, each recomputing the probabilities and dp
+    # tile by tile; 1 the dq kernel alone, which also writes each tile's probabilities and logit gradients (bf16,
+    # [b, heads, t, s]), and dk, dv as two matmuls over them (XLA's GEMMs): the logits and dp computed once; 2 a
+    # kernel that only writes those tiles (two products a tile, no [rows, h] accumulator), dq, dk, dv as matmuls.
+    bwd: int = 0
+    # 0: q, k, v padded to the tiles before the kernels (and the results sliced back); 1: no padding, the kernels
+    # mask their loads and stores past the sequence end (no pad or slice copies around them).
+    ragged: int = 0
 
     def __post_init__(self):
         for f in dataclasses.fields(self)[:4]:
@@ -73,6 +81,10 @@ class Blocks:
                 raise ValueError(f"flash attention block {f.name}={n}: must be a power of two >= 16")
         if self.gqa not in (0, 1, 2):
             raise ValueError(f"flash attention gqa={self.gqa}: must be 0, 1 or 2")
+        if self.bwd not in (0, 1, 2):
+            raise ValueError(f"flash attention bwd={self.bwd}: must be 0, 1 or 2")
+        if self.ragged not in (0, 1):
+            raise ValueError(f"flash attention ragged={self.ragged}: must be 0 or 1")
         for name in ("warps", "stages", "warps_bwd", "stages_bwd"):
             n = getattr(self, name)
             if n < (0 if name.endswith("_bwd") else 1) or (name.startswith("warps") and n & (n - 1)):
@@ -85,10 +97,10 @@ class Blocks:
                                    warps_bwd=0, stages_bwd=0)
 
     def spec(self) -> str:
-        """"q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,stages_bwd]]": the tuple `attn_blocks` and
+        """"q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,stages_bwd[,bwd,ragged]]]": the tuple `attn_blocks` and
         bench/attention.py's --blocks take."""
         fields = dataclasses.astuple(self)
-        n = 9 if self.warps_bwd or self.stages_bwd else 7 if self.gqa else 6
+        n = (11 if self.bwd or self.ragged else 9 if self.warps_bwd or self.stages_bwd else 7 if self.gqa else 6)
         return ",".join(str(x) for x in fields[:n])
 
 
@@ -121,8 +133,48 @@ def _dot(a, b, trans_a=False, trans_b=False):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Kernels. Refs are one (batch, head) slice: q-like [rows, h], k-like [s_pad, h], vectors [s_pad] or [rows].
+# Kernels. Refs are one (batch, head) slice: q-like [rows, h], k-like [s_blk, h], vectors [s_blk] or [rows], where
+# s_blk (t_blk) is the key (query) length rounded up to the tiles. `t_len` / `s_len` are the arrays' true lengths:
+# a tile that runs past them is loaded masked (zeros) and stored masked; with lengths that are tile multiples (the
+# padded inputs) no mask is built.
 # ---------------------------------------------------------------------------------------------------------------
+
+def _in_bounds(start, size: int, length: int):
+    """[size] bool: which of the rows start .. start + size - 1 lie before `length`; None when every tile of
+    `size` rows lies inside (length a multiple of size)."""
+    if length % size == 0:
+        return None
+    return start + jnp.arange(size) < length
+
+
+def _load(ref, idx, ok, other=0):
+    """ref[idx], the rows where `ok` (a [rows] mask over the view's first axis, or None) is False read as `other`."""
+    view = ref.at[idx] if idx is not None else ref
+    if ok is None:
+        return view[...]
+    from jax.experimental.pallas import triton as plgpu
+    mask = ok if len(view.shape) == 1 else ok.reshape((ok.shape[0],) + (1,) * (len(view.shape) - 1))
+    return plgpu.load(view, mask=mask, other=other)
+
+
+def _store(ref, idx, val, ok_rows, ok_cols=None):
+    """ref[idx] = val on the rows (and, for a matrix, columns) where the masks hold (None: all)."""
+    view = ref.at[idx] if idx is not None else ref
+    if ok_rows is None and ok_cols is None:
+        view[...] = val
+        return
+    from jax.experimental.pallas import triton as plgpu
+    if val.ndim == 1:
+        mask = ok_rows
+    else:
+        mask = ok_rows[:, None] if ok_rows is not None else None
+        if ok_cols is not None:
+            mask = ok_cols[None, :] if mask is None else mask & ok_cols[None, :]
+    plgpu.store(view, val, mask=mask)
+
+
+_ALL = slice(None)
+
 
 def _logits(q, k, valid, scale, softcap):
     """Scaled, soft-capped, masked logits [rows, keys] of one tile, and the soft-cap's derivative factor."""
@@ -130,25 +182,27 @@ def _logits(q, k, valid, scale, softcap):
     return jnp.where(valid[None, :] != 0, s, _MASKED), dcap
 
 
-def _forward_kernel(q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *, scale, softcap, block_k):
-    q = q_ref[...]
-    rows = q.shape[0]
+def _forward_kernel(q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *, scale, softcap, block_k, t_len, s_len):
+    rows = q_ref.shape[0]
+    ok = _in_bounds(pl.program_id(0) * rows, rows, t_len)
+    q = _load(q_ref, None, ok)
 
     def step(j, carry):
         acc, m, l = carry
         ks = pl.ds(j * block_k, block_k)
-        s, _ = _logits(q, k_ref[ks, :], valid_ref[ks], scale, softcap)
+        kok = _in_bounds(j * block_k, block_k, s_len)
+        s, _ = _logits(q, _load(k_ref, (ks, _ALL), kok), _load(valid_ref, ks, kok), scale, softcap)
         m_new = jnp.maximum(m, s.max(axis=1))
         p = jnp.exp(s - m_new[:, None])
         corr = jnp.exp(m - m_new)
-        acc = acc * corr[:, None] + _dot(p.astype(v_ref.dtype), v_ref[ks, :])
+        acc = acc * corr[:, None] + _dot(p.astype(v_ref.dtype), _load(v_ref, (ks, _ALL), kok))
         return acc, m_new, l * corr + p.sum(axis=1)
 
     init = (jnp.zeros((rows, q.shape[1]), jnp.float32), jnp.full((rows,), _MASKED, jnp.float32),
             jnp.zeros((rows,), jnp.float32))
-    acc, m, l = jax.lax.fori_loop(0, k_ref.shape[0] // block_k, step, init)
-    o_ref[...] = (acc / l[:, None]).astype(o_ref.dtype)
-    lse_ref[...] = m + jnp.log(l)
+    acc, m, l = jax.lax.fori_loop(0, pl.cdiv(s_len, block_k), step, init)
+    _store(o_ref, None, (acc / l[:, None]).astype(o_ref.dtype), ok)
+    _store(lse_ref, None, m + jnp.log(l), ok)
 
 
 def _recompute(q, k, valid, lse, scale, softcap):
@@ -166,89 +220,122 @@ def _logit_grad(p, dp, delta, dcap, scale):
 
 
 def _dkv_accumulate(dk, dv, q, do, lse, delta, k, v, valid, scale, softcap):
-    """dk, dv of a key tile plus one query tile's contribution (q, do [rows, h]; lse, delta [rows])."""
+    """dk, dv of a key tile plus one query tile's contribution (q, do [rows, h]; lse, delta [rows]). Rows past the
+    sequence end come in as zeros (q, do, lse, delta): their p is finite and do, dp - delta are 0, so they add 0."""
     p, dcap = _recompute(q, k, valid, lse, scale, softcap)
     dv = dv + _dot(p.astype(do.dtype), do, trans_a=True)
     ds = _logit_grad(p, _dot(do, v, trans_b=True), delta, dcap, scale)
     return dk + _dot(ds.astype(q.dtype), q, trans_a=True), dv
 
 
+def _query_tile(q_ref, do_ref, lse_ref, delta_ref, i, block_q, t_len, head=None):
+    """Query step i of a dk/dv program: q, do [block_q, h], lse, delta [block_q] (head: the group's query head
+    of [t, group, h] / [group, t] refs), zeros past the sequence end."""
+    qs = pl.ds(i * block_q, block_q)
+    ok = _in_bounds(i * block_q, block_q, t_len)
+    if head is not None and ok is not None:
+        head = jnp.int32(head)  # a masked load's view takes an array index, not a Python int
+    rows = (qs, _ALL) if head is None else (qs, head, _ALL)
+    vec = qs if head is None else (head, qs)
+    return (_load(q_ref, rows, ok), _load(do_ref, rows, ok), _load(lse_ref, vec, ok, 0.0),
+            _load(delta_ref, vec, ok, 0.0))
+
+
 def _dkv_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
-                scale, softcap, block_q):
-    k, v = k_ref[...], v_ref[...]
-    valid = valid_ref[...]
+                scale, softcap, block_q, t_len, s_len):
+    rows = k_ref.shape[0]
+    kok = _in_bounds(pl.program_id(0) * rows, rows, s_len)
+    k, v, valid = _load(k_ref, None, kok), _load(v_ref, None, kok), _load(valid_ref, None, kok)
 
     def step(i, carry):
-        qs = pl.ds(i * block_q, block_q)
-        return _dkv_accumulate(*carry, q_ref[qs, :], do_ref[qs, :], lse_ref[qs], delta_ref[qs], k, v, valid,
-                               scale, softcap)
+        return _dkv_accumulate(*carry, *_query_tile(q_ref, do_ref, lse_ref, delta_ref, i, block_q, t_len),
+                               k, v, valid, scale, softcap)
 
     zeros = jnp.zeros(k.shape, jnp.float32)
-    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // block_q, step, (zeros, zeros))
-    dk_ref[...] = dk.astype(dk_ref.dtype)
-    dv_ref[...] = dv.astype(dv_ref.dtype)
+    dk, dv = jax.lax.fori_loop(0, pl.cdiv(t_len, block_q), step, (zeros, zeros))
+    _store(dk_ref, None, dk.astype(dk_ref.dtype), kok)
+    _store(dv_ref, None, dv.astype(dv_ref.dtype), kok)
 
 
 def _dkv_group_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
-                      scale, softcap, block_q, group):
+                      scale, softcap, block_q, group, t_len, s_len):
     """dk, dv of one kv head's key tile, summed over its `group` query heads in the accumulators: q-like refs are
     [t, group, h], vectors [group, t]; the outputs are the kv head's, in k's dtype (no per-query-head buffer)."""
-    k, v = k_ref[...], v_ref[...]
-    valid = valid_ref[...]
+    rows = k_ref.shape[0]
+    kok = _in_bounds(pl.program_id(0) * rows, rows, s_len)
+    k, v, valid = _load(k_ref, None, kok), _load(v_ref, None, kok), _load(valid_ref, None, kok)
     dk = dv = jnp.zeros(k.shape, jnp.float32)
     for gi in range(group):
         def step(i, carry, gi=gi):
-            qs = pl.ds(i * block_q, block_q)
-            return _dkv_accumulate(*carry, q_ref[qs, gi, :], do_ref[qs, gi, :], lse_ref[gi, qs], delta_ref[gi, qs],
+            return _dkv_accumulate(*carry, *_query_tile(q_ref, do_ref, lse_ref, delta_ref, i, block_q, t_len, gi),
                                    k, v, valid, scale, softcap)
 
-        dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // block_q, step, (dk, dv))
-    dk_ref[...] = dk.astype(dk_ref.dtype)
-    dv_ref[...] = dv.astype(dv_ref.dtype)
+        dk, dv = jax.lax.fori_loop(0, pl.cdiv(t_len, block_q), step, (dk, dv))
+    _store(dk_ref, None, dk.astype(dk_ref.dtype), kok)
+    _store(dv_ref, None, dv.astype(dv_ref.dtype), kok)
 
 
-def _dq_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *, scale, softcap, block_k):
-    q, do = q_ref[...], do_ref[...]
-    lse, delta = lse_ref[...], delta_ref[...]
+def _dq_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, *out_refs, scale, softcap,
+               block_k, t_len, s_len, dq: bool, tiles: bool):
+    """For a query tile: dq (`dq`: out_refs[0]) and / or (`tiles`: the last two out_refs, p_ref and ds_ref, [rows,
+    s_blk] of [b, heads, t, s]) each key tile's probabilities and logit gradients, in the dtypes the dk / dv
+    products take them."""
+    rows = q_ref.shape[0]
+    ok = _in_bounds(pl.program_id(0) * rows, rows, t_len)
+    q, do = _load(q_ref, None, ok), _load(do_ref, None, ok)
+    lse, delta = _load(lse_ref, None, ok, 0.0), _load(delta_ref, None, ok, 0.0)
 
-    def step(j, dq):
+    def step(j, acc):
         ks = pl.ds(j * block_k, block_k)
-        k = k_ref[ks, :]
-        p, dcap = _recompute(q, k, valid_ref[ks], lse, scale, softcap)
-        dp = _dot(do, v_ref[ks, :], trans_b=True)
-        ds = _logit_grad(p, dp, delta, dcap, scale)
-        return dq + _dot(ds.astype(k.dtype), k)
+        kok = _in_bounds(j * block_k, block_k, s_len)
+        k = _load(k_ref, (ks, _ALL), kok)
+        p, dcap = _recompute(q, k, _load(valid_ref, ks, kok), lse, scale, softcap)
+        dp = _dot(do, _load(v_ref, (ks, _ALL), kok), trans_b=True)
+        ds = _logit_grad(p, dp, delta, dcap, scale).astype(k.dtype)
+        if tiles:
+            p_ref, ds_ref = out_refs[-2:]
+            _store(p_ref, (_ALL, ks), p.astype(p_ref.dtype), ok, kok)
+            _store(ds_ref, (_ALL, ks), ds.astype(ds_ref.dtype), ok, kok)
+        return acc + _dot(ds, k) if dq else acc
 
-    dq = jax.lax.fori_loop(0, k_ref.shape[0] // block_k, step, jnp.zeros(q.shape, jnp.float32))
-    dq_ref[...] = dq.astype(dq_ref.dtype)
+    acc = jnp.zeros(q.shape if dq else (), jnp.float32)
+    acc = jax.lax.fori_loop(0, pl.cdiv(s_len, block_k), step, acc)
+    if dq:
+        _store(out_refs[0], None, acc.astype(out_refs[0].dtype), ok)
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# pallas_call wrappers on the padded inputs: q [b, t, n, h], k/v [b, s, kv, h], valid [b, s] int32
+# pallas_call wrappers: q [b, t, n, h], k/v [b, s, kv, h], valid [b, s] int32, padded to the tiles or (ragged) not
 # ---------------------------------------------------------------------------------------------------------------
 
-def _specs(t, s, n, kv, h, rows):
+def _lengths(t: int, s: int, blocks: Blocks):
+    """The lengths the "whole sequence" blocks span: t and s rounded up to every kernel's tiles."""
+    return _round_up(t, math.lcm(blocks.q, blocks.q_bwd)), _round_up(s, math.lcm(blocks.k, blocks.k_bwd))
+
+
+def _specs(t_blk, s_blk, n, kv, h, rows):
     """BlockSpecs for a grid (row block, batch, head): q-like tiles, whole k/v of the head's kv head, vectors."""
     g = n // kv
     q_tile = pl.BlockSpec((None, rows, None, h), lambda i, bi, ni: (bi, i, ni, 0))
-    q_all = pl.BlockSpec((None, t, None, h), lambda i, bi, ni: (bi, 0, ni, 0))
-    kv_all = pl.BlockSpec((None, s, None, h), lambda i, bi, ni: (bi, 0, ni // g, 0))
+    q_all = pl.BlockSpec((None, t_blk, None, h), lambda i, bi, ni: (bi, 0, ni, 0))
+    kv_all = pl.BlockSpec((None, s_blk, None, h), lambda i, bi, ni: (bi, 0, ni // g, 0))
     kv_tile = pl.BlockSpec((None, rows, None, h), lambda i, bi, ni: (bi, i, ni // g, 0))
-    valid_all = pl.BlockSpec((None, s), lambda i, bi, ni: (bi, 0))
+    valid_all = pl.BlockSpec((None, s_blk), lambda i, bi, ni: (bi, 0))
     valid_tile = pl.BlockSpec((None, rows), lambda i, bi, ni: (bi, i))
     vec_tile = pl.BlockSpec((None, None, rows), lambda i, bi, ni: (bi, ni, i))
-    vec_all = pl.BlockSpec((None, None, t), lambda i, bi, ni: (bi, ni, 0))
+    vec_all = pl.BlockSpec((None, None, t_blk), lambda i, bi, ni: (bi, ni, 0))
+    tile_rows = pl.BlockSpec((None, None, rows, s_blk), lambda i, bi, ni: (bi, ni, i, 0))
     return dict(q_tile=q_tile, q_all=q_all, kv_all=kv_all, kv_tile=kv_tile, valid_all=valid_all,
-                valid_tile=valid_tile, vec_tile=vec_tile, vec_all=vec_all)
+                valid_tile=valid_tile, vec_tile=vec_tile, vec_all=vec_all, tile_rows=tile_rows)
 
 
 def _forward(q, k, v, valid, scale, softcap, blocks: Blocks, interpret: bool):
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
-    sp = _specs(t, s, n, kv, h, blocks.q)
-    kernel = functools.partial(_forward_kernel, scale=scale, softcap=softcap, block_k=blocks.k)
+    sp = _specs(*_lengths(t, s, blocks), n, kv, h, blocks.q)
+    kernel = functools.partial(_forward_kernel, scale=scale, softcap=softcap, block_k=blocks.k, t_len=t, s_len=s)
     return pl.pallas_call(
-        kernel, grid=(t // blocks.q, b, n),
+        kernel, grid=(pl.cdiv(t, blocks.q), b, n),
         in_specs=[sp["q_tile"], sp["kv_all"], sp["kv_all"], sp["valid_all"]],
         out_specs=[sp["q_tile"], sp["vec_tile"]],
         out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, n, t), jnp.float32)],
@@ -261,10 +348,10 @@ def _dkv_per_head(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks
     over each kv head's group outside the kernel."""
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
-    sp = _specs(t, s, n, kv, h, blocks.k_bwd)
+    sp = _specs(*_lengths(t, s, blocks), n, kv, h, blocks.k_bwd)
     dk, dv = pl.pallas_call(
-        functools.partial(_dkv_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd),
-        grid=(s // blocks.k_bwd, b, n),
+        functools.partial(_dkv_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd, t_len=t, s_len=s),
+        grid=(pl.cdiv(s, blocks.k_bwd), b, n),
         in_specs=[sp["q_all"], sp["kv_tile"], sp["kv_tile"], sp["valid_tile"], sp["q_all"], sp["vec_all"],
                   sp["vec_all"]],
         out_specs=[sp["q_tile"], sp["q_tile"]],
@@ -282,17 +369,43 @@ def _dkv_grouped(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks,
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
     g, rows = n // kv, blocks.k_bwd
-    q_group = pl.BlockSpec((None, t, g, h), lambda i, bi, ki: (bi, 0, ki, 0))
+    t_blk, _ = _lengths(t, s, blocks)
+    q_group = pl.BlockSpec((None, t_blk, g, h), lambda i, bi, ki: (bi, 0, ki, 0))
     kv_tile = pl.BlockSpec((None, rows, None, h), lambda i, bi, ki: (bi, i, ki, 0))
-    vec_group = pl.BlockSpec((None, g, t), lambda i, bi, ki: (bi, ki, 0))
+    vec_group = pl.BlockSpec((None, g, t_blk), lambda i, bi, ki: (bi, ki, 0))
     valid_tile = pl.BlockSpec((None, rows), lambda i, bi, ki: (bi, i))
     return pl.pallas_call(
-        functools.partial(_dkv_group_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd, group=g),
-        grid=(s // rows, b, kv),
+        functools.partial(_dkv_group_kernel, scale=scale, softcap=softcap, block_q=blocks.q_bwd, group=g,
+                          t_len=t, s_len=s),
+        grid=(pl.cdiv(s, rows), b, kv),
         in_specs=[q_group, kv_tile, kv_tile, valid_tile, q_group, vec_group, vec_group],
         out_specs=[kv_tile, kv_tile],
         out_shape=[jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
         compiler_params=params, interpret=interpret, name="flash_attention_dkv_grouped",
+    )(q, k, v, valid, do, lse, delta)
+
+
+def _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, interpret: bool, *, dq: bool,
+        tiles: bool):
+    """[dq [b, t, n, h]] (`dq`) + [p, ds [b, n, t, s] in q's dtype] (`tiles`): one kernel over the query tiles."""
+    b, t, n, h = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    sp = _specs(*_lengths(t, s, blocks), n, kv, h, blocks.q_bwd)
+    out_specs, out_shape = [], []
+    if dq:
+        out_specs, out_shape = [sp["q_tile"]], [jax.ShapeDtypeStruct(q.shape, q.dtype)]
+    if tiles:
+        out_specs += [sp["tile_rows"]] * 2
+        out_shape += [jax.ShapeDtypeStruct((b, n, t, s), q.dtype)] * 2
+    name = "flash_attention_dq" + ("_tiles" if dq and tiles else "") if dq else "flash_attention_tiles"
+    return pl.pallas_call(
+        functools.partial(_dq_kernel, scale=scale, softcap=softcap, block_k=blocks.k_bwd, t_len=t, s_len=s, dq=dq,
+                          tiles=tiles),
+        grid=(pl.cdiv(t, blocks.q_bwd), b, n),
+        in_specs=[sp["q_tile"], sp["kv_all"], sp["kv_all"], sp["valid_all"], sp["q_tile"], sp["vec_tile"],
+                  sp["vec_tile"]],
+        out_specs=out_specs, out_shape=out_shape,
+        compiler_params=params, interpret=interpret, name=name,
     )(q, k, v, valid, do, lse, delta)
 
 
@@ -301,18 +414,22 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
     s, kv = k.shape[1], k.shape[2]
     delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
     params = _compiler_params(blocks.backward(), interpret)
+    if blocks.bwd:
+        *dq, p, ds = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret,
+                         dq=blocks.bwd == 1, tiles=True)
+        g = n // kv
+        p, ds = (x.reshape(b, kv, g, t, s) for x in (p, ds))
+        by_group = lambda x: x.reshape(b, t, kv, g, h)
+        # dk, dv: summed over the (query head, query position) pairs of each kv head; float32 accumulation.
+        kv_grad = lambda tile, x, dtype: jnp.einsum("bkgts,btkgh->bskh", tile, by_group(x),
+                                                    preferred_element_type=jnp.float32).astype(dtype)
+        if not dq:
+            dq = [jnp.einsum("bkgts,bskh->btkgh", ds, k, preferred_element_type=jnp.float32)
+                  .astype(q.dtype).reshape(b, t, n, h)]
+        return dq[0], kv_grad(ds, q, k.dtype), kv_grad(p, do, v.dtype)
     dkv = _dkv_grouped if blocks.gqa == 1 and n > kv else _dkv_per_head
     dk, dv = dkv(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret)
-    sp = _specs(t, s, n, kv, h, blocks.q_bwd)
-    dq = pl.pallas_call(
-        functools.partial(_dq_kernel, scale=scale, softcap=softcap, block_k=blocks.k_bwd),
-        grid=(t // blocks.q_bwd, b, n),
-        in_specs=[sp["q_tile"], sp["kv_all"], sp["kv_all"], sp["valid_all"], sp["q_tile"], sp["vec_tile"],
-                  sp["vec_tile"]],
-        out_specs=sp["q_tile"],
-        out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
-        compiler_params=params, interpret=interpret, name="flash_attention_dq",
-    )(q, k, v, valid, do, lse, delta)
+    (dq,) = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret, dq=True, tiles=False)
     return dq, dk, dv
 
 
@@ -381,13 +498,15 @@ def _attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks
         out = _attention(pack(q), k, v, kv_valid, scale=scale, softcap=softcap,
                          blocks=dataclasses.replace(blocks, gqa=0), interpret=interpret)
         return out.reshape(b, t, g, kv, h).transpose(0, 1, 3, 2, 4).reshape(b, t, n, h)
+    valid = kv_valid.astype(jnp.int32)
+    scale, softcap = float(scale), None if softcap is None else float(softcap)
+    if blocks.ragged:  # the kernels mask the ends of the sequences themselves
+        return _flash(q, k, v, valid, scale, softcap, blocks, interpret)
     # Queries: forward programs of q rows, dq programs and dk/dv loop steps of q_bwd rows; keys: forward loop steps
     # of k, dk/dv programs and dq loop steps of k_bwd.
-    tp = _round_up(t, math.lcm(blocks.q, blocks.q_bwd))
-    spad = _round_up(s, math.lcm(blocks.k, blocks.k_bwd))
+    tp, spad = _lengths(t, s, blocks)
     pad_t = [(0, 0), (0, tp - t), (0, 0), (0, 0)]
     pad_s = [(0, 0), (0, spad - s), (0, 0), (0, 0)]
-    valid = jnp.pad(kv_valid.astype(jnp.int32), [(0, 0), (0, spad - s)])
-    out = _flash(jnp.pad(q, pad_t), jnp.pad(k, pad_s), jnp.pad(v, pad_s), valid, float(scale),
-                 None if softcap is None else float(softcap), blocks, interpret)
+    valid = jnp.pad(valid, [(0, 0), (0, spad - s)])
+    out = _flash(jnp.pad(q, pad_t), jnp.pad(k, pad_s), jnp.pad(v, pad_s), valid, scale, softcap, blocks, interpret)
     return out[:, :t]
