@@ -8,6 +8,7 @@ Times `sum(attention(q, k, v) * w)`'s value and gradient in q, k, v (what the tr
 each layer, without the remat recompute) for the einsum paths and the Pallas kernels, median of --iters after
 warm-up, with the largest relative error of the gradients against the float32 einsum path (on the valid query
 rows) and the products' FLOPs (q.k and p.v forward, dp, dq, dk, dv backward = 6 products of 2*b*n*t*s*h).
+With --profile each Pallas row's kernels are traced too (time per call by kernel and HLO instruction).
 Prints a table and writes JSON (--json-out). On a machine without a GPU the Pallas rows run in the interpreter
 (correctness only, not a speed).
 """
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
     ap.add_argument("--blocks", action="append", default=None,
                     help="Pallas tiles q,k,q_bwd,k_bwd,warps,stages (repeat for a sweep)")
     ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--profile", action="store_true",
+                    help="trace 3 more calls of each Pallas row and print its kernels (time per call by kernel)")
     ap.add_argument("--json-out")
     a = ap.parse_args(argv)
     b, t, n, kv, h = a.batch, a.seq, a.heads, a.kv_heads, a.head_dim
@@ -105,6 +108,14 @@ def main(argv=None) -> int:
                     ms = statistics.median(times) * 1e3
                     rows.append(dict(impl=label, ms=ms, tflops=flops / ms / 1e9, compile_s=compile_s,
                                      max_rel_err=_max_rel_err(f(q, k, v, w), ref)))
+                    if a.profile and impl == "pallas":
+                        hlo = f.lower(q, k, v, w).compile().as_text()
+                        pr = _common.profile_kernels(lambda: jax.block_until_ready(f(q, k, v, w)), steps=3, top=20,
+                                                     hlo_text=hlo, tag=f"attention_{blocks.spec()}",
+                                                     write_hlo=False)
+                        rows[-1]["profile"] = {k: pr[k] for k in ("step_device_ms", "kernels_per_step",
+                                                                   "by_kind_ms", "top_ops_ms")}
+                        _common.print_profile({**pr, "by_scope_ms": []}, f"kernels of {label}")
                 except Exception as e:  # a tile that does not fit (shared memory, registers) ends only its row
                     rows.append(dict(impl=label, error=f"{type(e).__name__}: {str(e)[:300]}"))
                 print(rows[-1], flush=True)
