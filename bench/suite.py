@@ -75,10 +75,10 @@ VARIANTS = {
     # compile for an H100, read per fusion: the DiT's kernels move 116 GB scanned, 41 GB unrolled, for 0.64 GiB
     # more temporaries).
     "dit_unrolled": (["--set", "policy.dit.scan_layers=false"], ""),
-    # The DiT's blocks rematerialised under the weight-matmul policy: only the matmul outputs stacked by the scan,
-    # the elementwise work recomputed in the backward (the deviceless compile: 82 GB of the DiT's traffic against
-    # 116 GB with every intermediate kept, and 3 GiB fewer temporaries).
-    "dit_remat_dots": (["--set", "policy.dit.remat_policy=dots_with_no_batch_dims_saveable"], ""),
+    # The DiT's blocks with every intermediate kept (remat "none", the paper configs' DiT before 2026-12-21's
+    # fourteenth session): their default keeps only the matmul outputs, the scan stacking those alone (the
+    # deviceless compile: 82 GB of the DiT's traffic against 116 GB, 3 GiB fewer temporaries; 1.009x on an H200).
+    "dit_remat_none": (["--set", "policy.dit.remat_policy='none'"], ""),  # quoted: a bare none is None
     # The backbone's last layer on all positions (`policy.cognition_only_last_layer=false`): no slice of the first
     # 25 layers out of the stack (a copy of their weights every step, and of their gradients back), for the last
     # layer's 289 positions that the cognition feature does not need.

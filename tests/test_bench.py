@@ -247,7 +247,8 @@ def test_every_suite_variant_names_real_config_keys_and_xla_flags():
     for name, (args, flags) in suite.VARIANTS.items():
         sets = [args[i + 1] for i, x in enumerate(args) if x == "--set"]
         assert len(sets) * 2 == len(args), name
-        configs.override(cfg, {k: configs.parse_value(v) for k, v in (kv.split("=", 1) for kv in sets)})
+        # As train_step.py hands them over: override parses each value as the CLI does (quotes keep a string).
+        configs.override(cfg, dict(kv.split("=", 1) for kv in sets))
         assert all(f.startswith("--xla_") and "=" in f for f in flags.split()), (name, flags)
     args, flags = suite.VARIANTS["no_scan_cublas"]
     assert "policy.backbone.scan_layers=false" in args and flags == "--xla_gpu_enable_triton_gemm=false"

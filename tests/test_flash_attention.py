@@ -35,7 +35,9 @@ def _qkv(b, t, n, kv, h, seed=0, scale=3.0):
                                             (5.0, dataclasses.replace(SMALL, bwd=1)),
                                             (5.0, dataclasses.replace(SMALL, bwd=2, ragged=1)),
                                             (None, flash_attention.Blocks(32, 16, 16, 32, bwd=1, ragged=1)),
-                                            (5.0, dataclasses.replace(SMALL, bwd=2, ragged=1, gqa=2))])
+                                            (5.0, dataclasses.replace(SMALL, bwd=2, ragged=1, gqa=2)),
+                                            (5.0, dataclasses.replace(SMALL, bwd=3)),
+                                            (5.0, flash_attention.Blocks(32, 16, 16, 32, bwd=3, ragged=1))])
 def test_kernels_equal_einsum_attention(softcap, blocks):
     """Output and dq, dk, dv of the kernels (Pallas interpreter) equal the einsum path's on the valid rows:
     grouped kv heads, logits large enough that the soft-cap bends them, padded keys, lengths not a block multiple;
@@ -113,12 +115,12 @@ def test_export_of_a_pallas_config_uses_the_einsum_path(monkeypatch):
     assert export.portable_config(cfg).policy.backbone.attn_impl == "einsum"
 
 
-@pytest.mark.parametrize("gqa,bwd,ragged", [(0, 0, 0), (1, 0, 1), (1, 1, 1), (1, 2, 1)])
+@pytest.mark.parametrize("gqa,bwd,ragged", [(0, 0, 0), (1, 0, 1), (1, 1, 1), (1, 2, 1), (1, 3, 1)])
 def test_kernels_lower_for_the_gpu(gqa, bwd, ragged):
     """The forward and backward kernels lower to Triton for CUDA (checked here without a GPU) at the 3B model's
     attention shape in bf16: three fused calls (gqa=1: the dk/dv kernel per kv head), or two with the tiles'
-    backward (bwd 1: dq and the tiles in one kernel, 2: the tiles alone, dk, dv and dq as GEMMs); ragged: no pad
-    around them."""
+    backward (bwd 1: dq and the tiles in one kernel, 2: the tiles alone, dk, dv and dq as GEMMs; 3: as 1, dk and
+    dv from the tiles in a third kernel); ragged: no pad around them."""
     b, t, n, kv, h = 2, 290, 8, 4, 256
     q = jax.ShapeDtypeStruct((b, t, n, h), jnp.bfloat16)
     k = jax.ShapeDtypeStruct((b, t, kv, h), jnp.bfloat16)
@@ -133,7 +135,8 @@ def test_kernels_lower_for_the_gpu(gqa, bwd, ragged):
                             disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])
     text = exp(q, k, k, valid).mlir_module()
     dkv = "flash_attention_dkv_grouped" if gqa else "flash_attention_dkv"
-    names = {0: (dkv, "flash_attention_dq"), 1: ("flash_attention_dq_tiles",), 2: ("flash_attention_tiles",)}[bwd]
+    names = {0: (dkv, "flash_attention_dq"), 1: ("flash_attention_dq_tiles",), 2: ("flash_attention_tiles",),
+             3: ("flash_attention_dq_tiles", "flash_attention_dkv_tiles")}[bwd]
     found = set(re.findall(r'name = "(flash_attention\w*)"', text))
     assert found == {"flash_attention_fwd", *names}, found
     assert ("stablehlo.pad" in text) == (not ragged)
@@ -205,8 +208,8 @@ def test_bad_shapes_and_blocks_are_refused():
     assert (b.backward().warps, b.backward().stages) == (4, 1) and flash_attention.Blocks(gqa=2).spec().count(",") == 6
     b = flash_attention.Blocks(64, 64, 64, 64, 4, 2, 1, 0, 0, 2, 1)
     assert b.spec() == "64,64,64,64,4,2,1,0,0,2,1" and flash_attention.Blocks(*map(int, b.spec().split(","))) == b
-    with pytest.raises(ValueError, match="bwd=3"):
-        flash_attention.Blocks(bwd=3)
+    with pytest.raises(ValueError, match="bwd=4"):
+        flash_attention.Blocks(bwd=4)
     with pytest.raises(ValueError, match="ragged=2"):
         flash_attention.Blocks(ragged=2)
     with pytest.raises(ValueError, match="kv_valid"):

@@ -68,7 +68,9 @@ class Blocks:
     # The backward: 0 two kernels, one for dk and dv and one for dq, each recomputing the probabilities and dp
     # tile by tile; 1 the dq kernel alone, which also writes each tile's probabilities and logit gradients (bf16,
     # [b, heads, t, s]), and dk, dv as two matmuls over them (XLA's GEMMs): the logits and dp computed once; 2 a
-    # kernel that only writes those tiles (two products a tile, no [rows, h] accumulator), dq, dk, dv as matmuls.
+    # kernel that only writes those tiles (two products a tile, no [rows, h] accumulator), dq, dk, dv as matmuls;
+    # 3 as 1, with dk, dv from the tiles in a kernel of their own (per key tile and kv head, two products a query
+    # step, reading q and do in place: no transposes around GEMMs).
     bwd: int = 0
     # 0: q, k, v padded to the tiles before the kernels (and the results sliced back); 1: no padding, the kernels
     # mask their loads and stores past the sequence end (no pad or slice copies around them).
@@ -81,8 +83,8 @@ class Blocks:
                 raise ValueError(f"flash attention block {f.name}={n}: must be a power of two >= 16")
         if self.gqa not in (0, 1, 2):
             raise ValueError(f"flash attention gqa={self.gqa}: must be 0, 1 or 2")
-        if self.bwd not in (0, 1, 2):
-            raise ValueError(f"flash attention bwd={self.bwd}: must be 0, 1 or 2")
+        if self.bwd not in (0, 1, 2, 3):
+            raise ValueError(f"flash attention bwd={self.bwd}: must be 0, 1, 2 or 3")
         if self.ragged not in (0, 1):
             raise ValueError(f"flash attention ragged={self.ragged}: must be 0 or 1")
         for name in ("warps", "stages", "warps_bwd", "stages_bwd"):
@@ -147,13 +149,19 @@ def _in_bounds(start, size: int, length: int):
     return start + jnp.arange(size) < length
 
 
-def _load(ref, idx, ok, other=0):
-    """ref[idx], the rows where `ok` (a [rows] mask over the view's first axis, or None) is False read as `other`."""
+def _load(ref, idx, ok, other=0, ok_cols=None):
+    """ref[idx], the rows where `ok` (a [rows] mask over the view's first axis, or None) is False, and for a matrix
+    the columns where `ok_cols` is False, read as `other`."""
     view = ref.at[idx] if idx is not None else ref
-    if ok is None:
+    if ok is None and ok_cols is None:
         return view[...]
     from jax.experimental.pallas import triton as plgpu
-    mask = ok if len(view.shape) == 1 else ok.reshape((ok.shape[0],) + (1,) * (len(view.shape) - 1))
+    if len(view.shape) == 1:
+        mask = ok
+    else:
+        mask = None if ok is None else ok.reshape((ok.shape[0],) + (1,) * (len(view.shape) - 1))
+        if ok_cols is not None:
+            mask = ok_cols[None, :] if mask is None else mask & ok_cols[None, :]
     return plgpu.load(view, mask=mask, other=other)
 
 
@@ -275,6 +283,28 @@ def _dkv_group_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref
     _store(dv_ref, None, dv.astype(dv_ref.dtype), kok)
 
 
+def _dkv_tiles_kernel(q_ref, do_ref, p_ref, ds_ref, dk_ref, dv_ref, *, block_q, group, t_len, s_len):
+    """dk, dv of one kv head's key tile from the written probability and logit-gradient tiles (bwd 3): refs
+    q, do [t, group, h], p, ds [group, t, keys]; two products a query step (dv += p^T do, dk += ds^T q), nothing
+    recomputed. Query rows past the sequence end read as zeros; key columns past it give rows not stored."""
+    rows = dk_ref.shape[0]
+    kok = _in_bounds(pl.program_id(0) * rows, rows, s_len)
+    dk = dv = jnp.zeros(dk_ref.shape, jnp.float32)
+    for gi in range(group):
+        def step(i, carry, gi=gi):
+            dk, dv = carry
+            qs = pl.ds(i * block_q, block_q)
+            ok = _in_bounds(i * block_q, block_q, t_len)
+            head = gi if ok is None and kok is None else jnp.int32(gi)
+            q, do = _load(q_ref, (qs, head, _ALL), ok), _load(do_ref, (qs, head, _ALL), ok)
+            p, ds = (_load(r, (head, qs, _ALL), ok, 0, kok) for r in (p_ref, ds_ref))
+            return dk + _dot(ds, q, trans_a=True), dv + _dot(p, do, trans_a=True)
+
+        dk, dv = jax.lax.fori_loop(0, pl.cdiv(t_len, block_q), step, (dk, dv))
+    _store(dk_ref, None, dk.astype(dk_ref.dtype), kok)
+    _store(dv_ref, None, dv.astype(dv_ref.dtype), kok)
+
+
 def _dq_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, *out_refs, scale, softcap,
                block_k, t_len, s_len, dq: bool, tiles: bool):
     """For a query tile: dq (`dq`: out_refs[0]) and / or (`tiles`: the last two out_refs, p_ref and ds_ref, [rows,
@@ -385,6 +415,25 @@ def _dkv_grouped(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks,
     )(q, k, v, valid, do, lse, delta)
 
 
+def _dkv_from_tiles(q, k, v, do, p, ds, blocks: Blocks, params, interpret: bool):
+    """dk, dv [b, s, kv, h] from p, ds [b, n, t, s]: one program per (key tile, batch, kv head)."""
+    b, t, n, h = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    g, rows = n // kv, blocks.k_bwd
+    t_blk, _ = _lengths(t, s, blocks)
+    q_group = pl.BlockSpec((None, t_blk, g, h), lambda i, bi, ki: (bi, 0, ki, 0))
+    tile_group = pl.BlockSpec((None, g, t_blk, rows), lambda i, bi, ki: (bi, ki, 0, i))
+    kv_tile = pl.BlockSpec((None, rows, None, h), lambda i, bi, ki: (bi, i, ki, 0))
+    return pl.pallas_call(
+        functools.partial(_dkv_tiles_kernel, block_q=blocks.q_bwd, group=g, t_len=t, s_len=s),
+        grid=(pl.cdiv(s, rows), b, kv),
+        in_specs=[q_group, q_group, tile_group, tile_group],
+        out_specs=[kv_tile, kv_tile],
+        out_shape=[jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
+        compiler_params=params, interpret=interpret, name="flash_attention_dkv_tiles",
+    )(q, do, p, ds)
+
+
 def _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, interpret: bool, *, dq: bool,
         tiles: bool):
     """[dq [b, t, n, h]] (`dq`) + [p, ds [b, n, t, s] in q's dtype] (`tiles`): one kernel over the query tiles."""
@@ -414,6 +463,10 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
     s, kv = k.shape[1], k.shape[2]
     delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
     params = _compiler_params(blocks.backward(), interpret)
+    if blocks.bwd == 3:
+        dq, p, ds = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret, dq=True,
+                        tiles=True)
+        return (dq, *_dkv_from_tiles(q, k, v, do, p, ds, blocks, params, interpret))
     if blocks.bwd:
         *dq, p, ds = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret,
                          dq=blocks.bwd == 1, tiles=True)
