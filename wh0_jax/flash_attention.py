@@ -309,11 +309,16 @@ def _dq_kernel(q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, *out_
                block_k, t_len, s_len, dq: bool, tiles: bool):
     """For a query tile: dq (`dq`: out_refs[0]) and / or (`tiles`: the last two out_refs, p_ref and ds_ref, [rows,
     s_blk] of [b, heads, t, s]) each key tile's probabilities and logit gradients, in the dtypes the dk / dv
-    products take them."""
+    products take them. delta_ref: the rows' delta = sum(out * do) [rows], or (a [rows, h] ref) the forward's
+    output tile, delta then computed here."""
     rows = q_ref.shape[0]
     ok = _in_bounds(pl.program_id(0) * rows, rows, t_len)
     q, do = _load(q_ref, None, ok), _load(do_ref, None, ok)
-    lse, delta = _load(lse_ref, None, ok, 0.0), _load(delta_ref, None, ok, 0.0)
+    lse = _load(lse_ref, None, ok, 0.0)
+    if len(delta_ref.shape) == 2:
+        delta = jnp.sum(_load(delta_ref, None, ok).astype(jnp.float32) * do.astype(jnp.float32), axis=1)
+    else:
+        delta = _load(delta_ref, None, ok, 0.0)
 
     def step(j, acc):
         ks = pl.ds(j * block_k, block_k)
@@ -436,7 +441,8 @@ def _dkv_from_tiles(q, k, v, do, p, ds, blocks: Blocks, params, interpret: bool)
 
 def _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, interpret: bool, *, dq: bool,
         tiles: bool):
-    """[dq [b, t, n, h]] (`dq`) + [p, ds [b, n, t, s] in q's dtype] (`tiles`): one kernel over the query tiles."""
+    """[dq [b, t, n, h]] (`dq`) + [p, ds [b, n, t, s] in q's dtype] (`tiles`): one kernel over the query tiles.
+    delta: [b, n, t], or the forward's output [b, t, n, h] for the kernel to compute it from."""
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
     sp = _specs(*_lengths(t, s, blocks), n, kv, h, blocks.q_bwd)
@@ -452,7 +458,7 @@ def _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, 
                           tiles=tiles),
         grid=(pl.cdiv(t, blocks.q_bwd), b, n),
         in_specs=[sp["q_tile"], sp["kv_all"], sp["kv_all"], sp["valid_all"], sp["q_tile"], sp["vec_tile"],
-                  sp["vec_tile"]],
+                  sp["q_tile"] if delta.ndim == 4 else sp["vec_tile"]],
         out_specs=out_specs, out_shape=out_shape,
         compiler_params=params, interpret=interpret, name=name,
     )(q, k, v, valid, do, lse, delta)
@@ -461,14 +467,13 @@ def _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks: Blocks, params, 
 def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, interpret: bool):
     b, t, n, h = q.shape
     s, kv = k.shape[1], k.shape[2]
-    delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
     params = _compiler_params(blocks.backward(), interpret)
-    if blocks.bwd == 3:
-        dq, p, ds = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret, dq=True,
+    if blocks.bwd == 3:  # (the kernel computes delta from the output)
+        dq, p, ds = _dq(q, k, v, valid, lse, do, out, scale, softcap, blocks, params, interpret, dq=True,
                         tiles=True)
         return (dq, *_dkv_from_tiles(q, k, v, do, p, ds, blocks, params, interpret))
     if blocks.bwd:
-        *dq, p, ds = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret,
+        *dq, p, ds = _dq(q, k, v, valid, lse, do, out, scale, softcap, blocks, params, interpret,
                          dq=blocks.bwd == 1, tiles=True)
         g = n // kv
         p, ds = (x.reshape(b, kv, g, t, s) for x in (p, ds))
@@ -480,6 +485,7 @@ def _backward(q, k, v, valid, out, lse, do, scale, softcap, blocks: Blocks, inte
             dq = [jnp.einsum("bkgts,bskh->btkgh", ds, k, preferred_element_type=jnp.float32)
                   .astype(q.dtype).reshape(b, t, n, h)]
         return dq[0], kv_grad(ds, q, k.dtype), kv_grad(p, do, v.dtype)
+    delta = jnp.einsum("btnh,btnh->bnt", out.astype(jnp.float32), do.astype(jnp.float32))
     dkv = _dkv_grouped if blocks.gqa == 1 and n > kv else _dkv_per_head
     dk, dv = dkv(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret)
     (dq,) = _dq(q, k, v, valid, lse, do, delta, scale, softcap, blocks, params, interpret, dq=True, tiles=False)
