@@ -139,7 +139,9 @@ def run_one(spec: dict) -> dict:
         upd["policy.backbone.attn_impl"] = spec["attn"]
         if spec["attn"] in ("cudnn", "xla"):  # the fused kernels cannot apply Gemma2's soft-cap: flagged in the row
             upd["policy.backbone.attn_softcap"] = None
-    upd.update(spec.get("set", {}))
+    # The --set values arrive parsed (the JSON records them so); override parses strings again, so a string is
+    # handed over quoted ('none' stays the string "none", not None).
+    upd.update({k: repr(v) if isinstance(v, str) else v for k, v in spec.get("set", {}).items()})
     cfg = configs.override(cfg, upd)
     devices = jax.devices()[:spec["devices"]]
     rng = jax.random.PRNGKey(0)

@@ -93,10 +93,10 @@ class PaliGemmaConfig:
     vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
     # Tiles of the "pallas" kernels (`flash_attention.Blocks`, in its field order): forward q, k; backward q, k;
     # warps; pipeline stages; then optionally the grouped-kv-head mode, the backward's warps and stages, the
-    # backward's form and ragged (no padding). The default: the fastest of the train step on an H100
-    # (bench/RESULTS.md, 2026-12-21's fourteenth session): dq in one kernel that also writes the probability and
-    # logit-gradient tiles for dk, dv as GEMMs, no padding.
-    attn_blocks: tuple[int, ...] = (64, 64, 32, 32, 4, 2, 1, 0, 0, 1, 1)
+    # backward's form and ragged (no padding). The default: the fastest measured (bench/RESULTS.md, 2026-12-21's
+    # fourteenth session): the forward in one pipeline stage, dq in one kernel (4 warps, 2 stages) that also
+    # writes the probability and logit-gradient tiles for dk, dv as GEMMs, no padding.
+    attn_blocks: tuple[int, ...] = (64, 64, 32, 64, 4, 1, 1, 4, 2, 1, 1)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
