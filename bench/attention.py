@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--impl", default="einsum,einsum_head_major,pallas", help="comma list")
     ap.add_argument("--blocks", action="append", default=None,
-                    help="Pallas tiles q,k,q_bwd,k_bwd,warps,stages (repeat for a sweep)")
+                    help="Pallas tiles (flash_attention.Blocks.spec; repeat for a sweep); default: the configs'")
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--profile", action="store_true",
                     help="trace 3 more calls of each Pallas row and print its kernels (time per call by kernel)")
@@ -89,7 +89,8 @@ def main(argv=None) -> int:
     for impl in a.impl.split(","):
         variants = [None]
         if impl == "pallas":
-            variants = [flash_attention.Blocks(*map(int, s.split(","))) for s in (a.blocks or ["64,64,32,32,4,2"])]
+            default = flash_attention.Blocks(*paligemma.PaliGemmaConfig().attn_blocks).spec()
+            variants = [flash_attention.Blocks(*map(int, s.split(","))) for s in (a.blocks or [default])]
         for blocks in variants:
             for ldt in (("float32", "bfloat16") if impl.startswith("einsum") else ("float32",)):
                 label = impl + ("" if blocks is None else " " + blocks.spec())

@@ -115,6 +115,12 @@ def flash_kernels(spec: str, batch: int, config: str = "paligemma2_3b_224", prom
     return triton_modules(grads, (q, k, k, valid))
 
 
+def _default_tiles() -> str:
+    from wh0_jax import flash_attention, paligemma
+
+    return flash_attention.Blocks(*paligemma.PaliGemmaConfig().attn_blocks).spec()
+
+
 def dit_kernels(config: str, attn: str, tiles: str) -> list[dict]:
     """The DiT sampler's kernels (`policy.sample_head` as exported) at batch 1 with attention `attn`."""
     from wh0_jax import configs
@@ -125,7 +131,7 @@ def dit_kernels(config: str, attn: str, tiles: str) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--blocks", action="append", default=None, metavar="Q,K,QB,KB,WARPS,STAGES[,GQA]",
-                    help="(repeat) flash attention tiles; default: the configs' tiles 64,64,32,32,4,2,1")
+                    help="(repeat) flash attention tiles; default: the configs' (PaliGemmaConfig.attn_blocks)")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--dit", default="block", help="comma list of DiT attentions with kernels (block, pallas); "
                                                    "'' for none")
@@ -141,7 +147,7 @@ def main(argv=None) -> int:
         ap.error("needs the `triton` package to compile the kernels (pip install triton)")
     limit = SHARED_LIMIT.get(a.arch, SHARED_LIMIT[90])
     groups = [(f"flash[{s}]", lambda s=s: flash_kernels(s, a.batch, a.config))
-              for s in (a.blocks or ["64,64,32,32,4,2,1"])]
+              for s in (a.blocks or [_default_tiles()])]
     groups += [(attn, lambda attn=attn: dit_kernels(a.config, attn, "")) for attn in a.dit.split(",") if attn]
     groups += [(f"block[{t}]", lambda t=t: dit_kernels(a.config, "block", t)) for t in a.block_tiles]
     rows = []

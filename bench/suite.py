@@ -49,15 +49,13 @@ DEFAULT_STAGES = STAGES[:6]
 # when this much is left.
 USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 300, "dit": 120,
            "variants": 100}
-# The Pallas tile candidates (flash_attention.Blocks.spec); a 7th field is the grouped-kv-head mode (Blocks.gqa).
-# Backward tiles of 64 (q_bwd: the dk/dv loop's rows and the dq programs'; k_bwd: the dk/dv programs' rows) have
-# not been timed before: their float32 accumulators [64, 256] want 8 warps.
-# The last three, from bench/kernel_resources.py for sm_90: the forward at 8 warps (no register spills; 4 spill)
-# before the default backward, and 64-row backward tiles at 8 warps and one stage (every product a Hopper wgmma
-# and almost no spills, where the 32-row backward tiles use mma.sync and the 4-warp dk/dv kernel spills).
-TILES = ("64,64,32,32,4,2", "32,32,32,32,4,2", "64,64,32,32,4,2,1", "64,64,32,32,4,2,2", "64,64,64,32,8,2",
-         "64,64,32,64,8,2", "128,64,32,32,8,2", "64,64,32,32,4,3", "64,64,32,32,8,2,1,4,2", "64,64,64,32,8,2,0,8,1",
-         "64,64,64,32,8,2,2,8,1")
+# The Pallas tile candidates (flash_attention.Blocks.spec: q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,
+# stages_bwd[,bwd,ragged]]]), the fastest of 2026-12-21's fourteenth session first (bench/RESULTS.md): the tile
+# backwards without padding (bwd 1: dq and the probability / logit-gradient tiles in one kernel, dk, dv as GEMMs;
+# bwd 3: dk, dv from the tiles in a kernel of their own), the forward in one or two pipeline stages, and last the
+# two-kernel backward on padded inputs that was the default before (1.42x slower on an H200 that day).
+TILES = ("64,64,32,64,4,1,1,4,2,1,1", "64,64,32,64,4,2,1,0,0,1,1", "64,64,32,32,4,1,1,4,2,3,1",
+         "64,64,32,32,4,2,1,0,0,3,1", "64,64,32,64,4,2,1,8,2,3,1", "64,64,32,32,4,2,1")
 # (The infer stage's second compile with cuBLAS instead of Triton GEMMs, xla_gpu_enable_triton_gemm=false, was
 # slower on an H200 on 2026-12-20 in both layouts, 17.19 vs 16.12 ms and 17.49 vs 16.82 ms: dropped.)
 
@@ -73,7 +71,7 @@ VARIANTS = {
     # intermediates are copied into the scan's stacked buffers (after a zero fill) and sliced back out in the
     # backward, about 75 GB of memory traffic a step at batch 64 for a decoder of 5e12 FLOP (XLA's deviceless
     # compile for an H100, read per fusion: the DiT's kernels move 116 GB scanned, 41 GB unrolled, for 0.64 GiB
-    # more temporaries).
+    # more temporaries). On an H100 (2026-12-21) 1.004x: not taken; the DiT's remat below gave more.
     "dit_unrolled": (["--set", "policy.dit.scan_layers=false"], ""),
     # The DiT's blocks with every intermediate kept (remat "none", the paper configs' DiT before 2026-12-21's
     # fourteenth session): their default keeps only the matmul outputs, the scan stacking those alone (the
@@ -81,13 +79,15 @@ VARIANTS = {
     "dit_remat_none": (["--set", "policy.dit.remat_policy='none'"], ""),  # quoted: a bare none is None
     # The backbone's last layer on all positions (`policy.cognition_only_last_layer=false`): no slice of the first
     # 25 layers out of the stack (a copy of their weights every step, and of their gradients back), for the last
-    # layer's 289 positions that the cognition feature does not need.
+    # layer's 289 positions that the cognition feature does not need. On an H200 (2026-12-21) 0.980x: the pruned
+    # last layer stays.
     "full_last_layer": (["--set", "policy.cognition_only_last_layer=false"], ""),
     # The decoder attention's backward as before 2026-12-21's fourteenth session (a dk/dv and a dq kernel, each
-    # recomputing the probabilities, on q, k, v padded to the tiles): the same run's baseline for the new tiles.
+    # recomputing the probabilities, on q, k, v padded to the tiles): the same run's baseline for the new tiles
+    # (the step with the new ones: 1.018x on an H100, 1.027x on an H200, 2026-12-21).
     "attn_two_kernel_bwd": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,2,1)"], ""),
-    # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x and 1.006x in two runs, at 68.1 GiB instead
-    # of 73.2; kept here for an H100, whose ~75 GiB the base nearly fills.
+    # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
+    # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
     # The step without CUDA-graph command buffers (XLA's default puts most kernels in them).
     "command_buffers_off": ([], "--xla_gpu_enable_command_buffer="),

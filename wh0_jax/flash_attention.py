@@ -3,12 +3,15 @@
 cuDNN's fused attention cannot apply the soft-cap `c * tanh(s / c)` that Gemma2 puts on every attention logit, and
 the einsum path writes the [b, heads, t, s] logits and probabilities to memory and reads them back several times
 in the backward pass. These kernels keep each tile of logits on chip: the forward pass streams over key blocks
-with an online softmax and saves only the output and the row log-sum-exp; the backward pass recomputes the
-probabilities tile by tile (one kernel for dk and dv, one for dq), the soft-cap's derivative included.
+with an online softmax and saves only the output and the row log-sum-exp. The backward (`Blocks.bwd`) recomputes
+the probabilities tile by tile, the soft-cap's derivative included: either in two kernels (dk and dv; dq), or
+once, in the dq kernel, which then writes each tile's probabilities and logit gradients in bf16 (the values the
+dk and dv products take) for dk and dv as two matmuls (XLA's GEMMs, or a third kernel).
 
 Masking: a key-validity vector `kv_valid` [b, s], i.e. full bidirectional attention over the valid tokens, the
 prefix-LM mask of PaliGemma's prefix (every query row must see at least one valid key). Grouped kv heads (GQA).
-Sequences are padded to the block sizes inside; padded query rows are computed and dropped.
+Sequences are padded to the block sizes outside the kernels, or (`Blocks.ragged`) not at all: the kernels mask
+their loads and stores past the end of the sequence.
 
 `interpret=True` runs the same kernels through Pallas' interpreter on any backend (the CPU tests use it); the
 kernels' Triton calls have no jax.export compatibility guarantee, so the exported policy uses the einsum path.
