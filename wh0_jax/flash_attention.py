@@ -73,7 +73,9 @@ class Blocks:
     # [b, heads, t, s]), and dk, dv as two matmuls over them (XLA's GEMMs): the logits and dp computed once; 2 a
     # kernel that only writes those tiles (two products a tile, no [rows, h] accumulator), dq, dk, dv as matmuls;
     # 3 as 1, with dk, dv from the tiles in a kernel of their own (per key tile and kv head, two products a query
-    # step, reading q and do in place: no transposes around GEMMs).
+    # step, reading q and do in place: no transposes around GEMMs). The tiles of 1-3 are two [b, heads, t, s] bf16
+    # arrays held through one layer's backward (86 MB each at the 3B model's 290 tokens, batch 64): quadratic in
+    # the sequence, so for long sequences (a 448 or 896 px tower) the recomputing pair (0) needs less memory.
     bwd: int = 0
     # 0: q, k, v padded to the tiles before the kernels (and the results sliced back); 1: no padding, the kernels
     # mask their loads and stores past the sequence end (no pad or slice copies around them).
