@@ -231,22 +231,25 @@ def _pallas_calls(jaxpr, found):
     return found
 
 
-@pytest.mark.parametrize("policy_name,forward_calls", [("dots_with_no_batch_dims_saveable", 2),
-                                                       ("dots_with_no_batch_dims_and_flash", 1)])
-def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_calls):
+@pytest.mark.parametrize("policy_name,forward_calls,bwd", [("dots_with_no_batch_dims_saveable", 2, 0),
+                                                           ("dots_with_no_batch_dims_and_flash", 1, 0),
+                                                           ("dots_with_no_batch_dims_and_flash", 1, 1)])
+def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_calls, bwd):
     """Under a remat'd layer the dots policy runs the forward kernel again in the backward; the "_and_flash"
-    policy keeps its outputs, so the gradient has one forward, one dk/dv and one dq kernel, and the same values."""
-    q, k, v = _qkv(1, 32, 2, 1, 16)
-    valid = jnp.ones((1, 32), bool)
+    policy keeps its outputs, so the gradient has one forward and the backward's kernels (dk/dv and dq; or, bwd 1
+    on ragged inputs as the configs' default, the one dq-and-tiles kernel), and the same values."""
+    q, k, v = _qkv(1, 30, 2, 1, 16)
+    valid = jnp.ones((1, 30), bool)
     w = jnp.asarray(np.random.default_rng(2).normal(0, 0.3, (16, 16)), jnp.float32)
+    blocks = dataclasses.replace(SMALL, bwd=bwd, ragged=bwd)
 
     def layer(x):
-        o = flash_attention.attention(x @ w, k, v, valid, scale=0.25, softcap=5.0, blocks=SMALL, interpret=True)
+        o = flash_attention.attention(x @ w, k, v, valid, scale=0.25, softcap=5.0, blocks=blocks, interpret=True)
         return jnp.sin(o) @ w
 
     grad = jax.grad(lambda x: jax.checkpoint(layer, policy=paligemma.remat_policy(policy_name))(x).sum())
     calls = _pallas_calls(jax.make_jaxpr(grad)(q).jaxpr, [])
-    assert sorted(calls) == sorted(["flash_attention_fwd"] * forward_calls + ["flash_attention_dkv",
-                                                                             "flash_attention_dq"]), calls
+    backward = ["flash_attention_dq_tiles"] if bwd else ["flash_attention_dkv", "flash_attention_dq"]
+    assert sorted(calls) == sorted(["flash_attention_fwd"] * forward_calls + backward), calls
     np.testing.assert_allclose(np.asarray(grad(q)), np.asarray(jax.grad(lambda x: layer(x).sum())(q)),
                                rtol=1e-5, atol=1e-6)
