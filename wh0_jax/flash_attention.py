@@ -154,36 +154,42 @@ def _in_bounds(start, size: int, length: int):
     return start + jnp.arange(size) < length
 
 
+def _tile_mask(ndim: int, ok_rows, ok_cols):
+    """The mask of an ndim-axis tile from its row mask (over the first axis) and, for a matrix, its column mask;
+    None where both are None."""
+    if ndim == 1:
+        return ok_rows
+    mask = None if ok_rows is None else ok_rows.reshape((ok_rows.shape[0],) + (1,) * (ndim - 1))
+    if ok_cols is not None:
+        mask = ok_cols[None, :] if mask is None else mask & ok_cols[None, :]
+    return mask
+
+
+def _masked_view(ref, idx):
+    """ref.at[idx] for a masked load or store, whose view takes array indices (a Python int becomes int32)."""
+    if idx is None:
+        return ref
+    idx = idx if isinstance(idx, tuple) else (idx,)
+    return ref.at[tuple(jnp.int32(i) if isinstance(i, int) else i for i in idx)]
+
+
 def _load(ref, idx, ok, other=0, ok_cols=None):
     """ref[idx], the rows where `ok` (a [rows] mask over the view's first axis, or None) is False, and for a matrix
     the columns where `ok_cols` is False, read as `other`."""
-    view = ref.at[idx] if idx is not None else ref
     if ok is None and ok_cols is None:
-        return view[...]
+        return (ref if idx is None else ref.at[idx])[...]
     from jax.experimental.pallas import triton as plgpu
-    if len(view.shape) == 1:
-        mask = ok
-    else:
-        mask = None if ok is None else ok.reshape((ok.shape[0],) + (1,) * (len(view.shape) - 1))
-        if ok_cols is not None:
-            mask = ok_cols[None, :] if mask is None else mask & ok_cols[None, :]
-    return plgpu.load(view, mask=mask, other=other)
+    view = _masked_view(ref, idx)
+    return plgpu.load(view, mask=_tile_mask(len(view.shape), ok, ok_cols), other=other)
 
 
 def _store(ref, idx, val, ok_rows, ok_cols=None):
     """ref[idx] = val on the rows (and, for a matrix, columns) where the masks hold (None: all)."""
-    view = ref.at[idx] if idx is not None else ref
     if ok_rows is None and ok_cols is None:
-        view[...] = val
+        (ref if idx is None else ref.at[idx])[...] = val
         return
     from jax.experimental.pallas import triton as plgpu
-    if val.ndim == 1:
-        mask = ok_rows
-    else:
-        mask = ok_rows[:, None] if ok_rows is not None else None
-        if ok_cols is not None:
-            mask = ok_cols[None, :] if mask is None else mask & ok_cols[None, :]
-    plgpu.store(view, val, mask=mask)
+    plgpu.store(_masked_view(ref, idx), val, mask=_tile_mask(val.ndim, ok_rows, ok_cols))
 
 
 _ALL = slice(None)
@@ -246,8 +252,6 @@ def _query_tile(q_ref, do_ref, lse_ref, delta_ref, i, block_q, t_len, head=None)
     of [t, group, h] / [group, t] refs), zeros past the sequence end."""
     qs = pl.ds(i * block_q, block_q)
     ok = _in_bounds(i * block_q, block_q, t_len)
-    if head is not None and ok is not None:
-        head = jnp.int32(head)  # a masked load's view takes an array index, not a Python int
     rows = (qs, _ALL) if head is None else (qs, head, _ALL)
     vec = qs if head is None else (head, qs)
     return (_load(q_ref, rows, ok), _load(do_ref, rows, ok), _load(lse_ref, vec, ok, 0.0),
@@ -300,9 +304,8 @@ def _dkv_tiles_kernel(q_ref, do_ref, p_ref, ds_ref, dk_ref, dv_ref, *, block_q, 
             dk, dv = carry
             qs = pl.ds(i * block_q, block_q)
             ok = _in_bounds(i * block_q, block_q, t_len)
-            head = gi if ok is None and kok is None else jnp.int32(gi)
-            q, do = _load(q_ref, (qs, head, _ALL), ok), _load(do_ref, (qs, head, _ALL), ok)
-            p, ds = (_load(r, (head, qs, _ALL), ok, 0, kok) for r in (p_ref, ds_ref))
+            q, do = _load(q_ref, (qs, gi, _ALL), ok), _load(do_ref, (qs, gi, _ALL), ok)
+            p, ds = (_load(r, (gi, qs, _ALL), ok, 0, kok) for r in (p_ref, ds_ref))
             return dk + _dot(ds, q, trans_a=True), dv + _dot(p, do, trans_a=True)
 
         dk, dv = jax.lax.fori_loop(0, pl.cdiv(t_len, block_q), step, (dk, dv))
