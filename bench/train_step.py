@@ -139,10 +139,16 @@ def run_one(spec: dict) -> dict:
         upd["policy.backbone.attn_impl"] = spec["attn"]
         if spec["attn"] in ("cudnn", "xla"):  # the fused kernels cannot apply Gemma2's soft-cap: flagged in the row
             upd["policy.backbone.attn_softcap"] = None
-    # The --set values arrive parsed (the JSON records them so); override parses strings again, so a string is
-    # handed over quoted ('none' stays the string "none", not None).
-    upd.update({k: repr(v) if isinstance(v, str) else v for k, v in spec.get("set", {}).items()})
+    # The --set values as typed: override parses them as the CLI does (a Literal option such as "none" stays a
+    # string, quotes keep one); the row records the values the config took.
+    upd.update(spec.get("set", {}))
     cfg = configs.override(cfg, upd)
+    tree, as_set = configs.to_dict(cfg), {}
+    for key in spec.get("set", {}):
+        node = tree
+        for part in key.split("."):
+            node = node[part]
+        as_set[key] = node
     devices = jax.devices()[:spec["devices"]]
     rng = jax.random.PRNGKey(0)
     batch_np = jax.device_get(policy.example_batch(cfg.policy, cfg.data.batch_size, jax.random.PRNGKey(1),
@@ -181,7 +187,7 @@ def run_one(spec: dict) -> dict:
         **{k: spec[k] for k in ("config", "batch", "devices")},
         "remat": cfg.policy.backbone.remat_policy, "attn": cfg.policy.backbone.attn_impl,
         "softcap_applied": cfg.policy.backbone.attn_softcap is not None,
-        "set": spec["set"], "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "set": as_set, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "step_s_median": med, "step_s_p10": float(q[0]), "step_s_p90": float(q[1]),
         "samples_per_s": spec["batch"] / med, "samples_per_s_per_device": spec["batch"] / med / spec["devices"],
         "peak_mem_gib": None if peak is None else peak / 2 ** 30, "compile_s": compile_s, "loss": loss,
@@ -253,10 +259,7 @@ def main(argv=None):
     if a.one_matmul:
         print("RESULT " + json.dumps(matmul_tflops()), flush=True)
         return 0
-    from wh0_jax import configs
-
     sets = dict(kv.split("=", 1) for kv in a.set)
-    sets = {k: configs.parse_value(v) for k, v in sets.items()}
     batches = [int(x) for x in a.batch.split(",")]
     remats = a.remat.split(",") if a.remat else [None]
     attns = a.attn.split(",") if a.attn else [None]
