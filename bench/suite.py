@@ -86,6 +86,14 @@ VARIANTS = {
     # recomputing the probabilities, on q, k, v padded to the tiles): the same run's baseline for the new tiles
     # (the step with the new ones: 1.018x on an H100, 1.027x on an H200, 2026-12-21).
     "attn_two_kernel_bwd": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,2,1)"], ""),
+    # The decoder's training scan as lax.scan (`policy.backbone.scan_impl=lax`), which zero-fills its residual
+    # buffers (and those of the stacked gradient) before the loop writes every slot; the default ("buffers",
+    # `wh0_jax/layer_scan.py`) allocates them uninitialised: the same run's baseline for that change.
+    "scan_lax": (["--set", "policy.backbone.scan_impl=lax"], ""),
+    # The decoder's (and the tower's) q|k|v and gate|up kernels held packed in the params, as the export holds them
+    # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
+    # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients.
+    "packed_projections": (["--set", "policy.backbone.packed_projections=true"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
     # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),

@@ -36,7 +36,7 @@ import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import flash_attention
+from wh0_jax import flash_attention, layer_scan
 
 RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
@@ -102,6 +102,11 @@ class PaliGemmaConfig:
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
     scan_layers: bool = True
     scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack
+    # How the training forward's scan over the decoder layers keeps its residuals: "buffers" (`layer_scan`: in
+    # buffers it allocates uninitialised and fills, as its gradient's are) or "lax" (`lax.scan`, which zero-fills
+    # each first: about 27 GB a step at batch 64, 1.02x on an H100 without it, bench/RESULTS.md). The same
+    # function and gradient either way; "buffers" needs scan_unroll 1 (else "lax" is used).
+    scan_impl: Literal["lax", "buffers"] = "buffers"
     # One matmul for q, k, v (and one for the MLP's gate and up) on kernels concatenated per use; the params stay
     # as checkpoints hold them (separate q, k, v, gate, up). Fewer, wider matmuls, and no sum of three input
     # gradients in the backward. The same function (`test_fused_projections_are_the_same_function`).
@@ -547,9 +552,9 @@ class Decoder(nn.Module):
         stacked = self.variables["params"]["layers"]
         block = DecoderBlock(cfg, parent=None)  # unbound: applied to each layer's slice of the stack
 
-        def layer(x, p_sliding):
+        def layer(x, p_sliding, inputs):
             p, sliding = p_sliding
-            return block.apply({"params": p}, x, inputs, sliding)
+            return block.apply({"params": p}, x, inputs, sliding)[0]
 
         if cfg.remat_policy != "none":
             layer = jax.checkpoint(layer, policy=remat_policy(cfg.remat_policy), prevent_cse=False)
@@ -559,7 +564,12 @@ class Decoder(nn.Module):
         dt = jnp.dtype(cfg.dtype)
         head = jax.tree_util.tree_map_with_path(
             lambda path, a: a[:n].astype(dt) if getattr(path[-1], "key", None) == "kernel" else a[:n], stacked)
-        x, _ = jax.lax.scan(layer, x, (head, is_sliding[:n]), unroll=max(1, min(cfg.scan_unroll, n)))
+        unroll = max(1, min(cfg.scan_unroll, n))
+        if cfg.scan_impl == "buffers" and unroll == 1:
+            x = layer_scan.scan_layers(layer, x, (head, is_sliding[:n]), inputs)
+        else:
+            x, _ = jax.lax.scan(lambda x, ps: (layer(x, ps, inputs), None), x, (head, is_sliding[:n]),
+                                unroll=unroll)
         last = jax.tree.map(lambda a: a[n], stacked)
         return block.apply({"params": last}, x, inputs, is_sliding[n], keep_last)[0]
 
