@@ -8,7 +8,7 @@
 Stages, in this order (each a child process: one that fails or overruns ends only itself):
   attention     bench/attention.py over --tiles; picks the fastest Pallas tiles whose gradients match the float32
                 einsum path (max rel err < --max-rel-err)
-  train_pallas  bench/train_step.py: attn pallas, remat dots_with_no_batch_dims_and_flash, those tiles, the
+  train_pallas  bench/train_step.py: attn pallas, remat projections_and_flash (the paper configs'), those tiles, the
                 vision tower's attention through cuDNN (SigLIP has no soft-cap)
   train_einsum  bench/train_step.py: the fastest configuration measured before the kernels (einsum, bf16 attention
                 logits saved through remat, weights cast once): the baseline of the same run
@@ -94,6 +94,14 @@ VARIANTS = {
     # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
     # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients.
     "packed_projections": (["--set", "policy.backbone.packed_projections=true"], ""),
+    # The decoder's remat policy before 2026-12-22's fifteenth session, "dots_with_no_batch_dims_and_flash": the
+    # matmuls' outputs (q and k before RoPE) and the attention kernel's, so the backward recomputes RoPE on q and k
+    # and each RMSNorm's reduction; "projections_and_flash" (the base) keeps q, k after RoPE and the mean squares.
+    # On an H100 (2026-12-22) the base was 1.003x it.
+    "remat_dots_flash": (["--set", "policy.backbone.remat_policy=dots_with_no_batch_dims_and_flash"], ""),
+    # The attention's dk, dv from the probability and logit-gradient tiles in a Pallas kernel of its own (bwd 3),
+    # which reads q and do in place, where the default's two XLA GEMMs need both transposed first.
+    "attn_bwd3": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,1,1,4,2,3,1)"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
     # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
@@ -124,7 +132,7 @@ def base_args(impl: str, tiles: str = "") -> list[str]:
     if impl == "pallas":
         if not tiles:
             raise ValueError("the pallas base needs its tiles")
-        return ["--attn", "pallas", "--remat", "dots_with_no_batch_dims_and_flash",
+        return ["--attn", "pallas", "--remat", "projections_and_flash",
                 "--set", f"policy.backbone.attn_blocks=({tiles})", "--set", "policy.backbone.vision_attn_impl=cudnn"]
     if impl == "einsum":
         return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",

@@ -43,9 +43,11 @@ _DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="floa
 # tower, which has no soft-cap. Off a GPU (CPU, TPU) both take XLA's paths, the same function; exports swap them
 # for einsum. On a GPU without cuDNN's fused attention (before sm80): `--set policy.backbone.vision_attn_impl=einsum`.
 # The DiT's blocks keep only their weight matmuls' outputs through remat (the scan stacks those, not every
-# intermediate): 0.9 % faster in 3.9 GiB less on an H200 (2026-12-21's fourteenth session).
+# intermediate): 0.9 % faster in 3.9 GiB less on an H200 (2026-12-21's fourteenth session). The decoder's remat
+# policy keeps q and k after RoPE and each RMSNorm's mean square besides the matmul and kernel outputs, so its
+# backward redoes neither (2026-12-22's fifteenth session).
 _PAPER_POLICY = PolicyConfig(backbone=PaliGemmaConfig(
-    attn_impl="pallas", remat_policy="dots_with_no_batch_dims_and_flash", vision_attn_impl="cudnn"),
+    attn_impl="pallas", remat_policy="projections_and_flash", vision_attn_impl="cudnn"),
     dit=DiTConfig(remat_policy="dots_with_no_batch_dims_saveable"))
 
 _REGISTRY: dict[str, Config] = {

@@ -156,7 +156,7 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     assert st["attention"]["picked_tiles"] == "16,16,16,16,4,2"
     row = st["train_pallas"]["row"]
     assert st["train_pallas"]["tiles"] == "16,16,16,16,4,2" and row["attn"] == "pallas" and row["samples_per_s"] > 0
-    assert row["remat"] == "dots_with_no_batch_dims_and_flash" and row["softcap_applied"]
+    assert row["remat"] == "projections_and_flash" and row["softcap_applied"]
     assert st["peer_step"] == {"skipped": "no --peer-dir"}
     assert "train_pallas  | ok" in r.stdout
     # The variants stage: each option alone on the base that ran (pallas, the same tiles).

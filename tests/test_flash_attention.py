@@ -233,7 +233,8 @@ def _pallas_calls(jaxpr, found):
 
 @pytest.mark.parametrize("policy_name,forward_calls,bwd", [("dots_with_no_batch_dims_saveable", 2, 0),
                                                            ("dots_with_no_batch_dims_and_flash", 1, 0),
-                                                           ("dots_with_no_batch_dims_and_flash", 1, 1)])
+                                                           ("dots_with_no_batch_dims_and_flash", 1, 1),
+                                                           ("projections_and_flash", 1, 1)])
 def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_calls, bwd):
     """Under a remat'd layer the dots policy runs the forward kernel again in the backward; the "_and_flash"
     policy keeps its outputs, so the gradient has one forward and the backward's kernels (dk/dv and dq; or, bwd 1

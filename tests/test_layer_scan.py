@@ -75,7 +75,7 @@ def test_needs_one_layer_axis():
         layer_scan.scan_layers(_layer, c, dict(xs, flag=jnp.zeros(L + 1, bool)), consts)
 
 
-@pytest.mark.parametrize("remat", ["none", "dots_with_no_batch_dims_and_flash"])
+@pytest.mark.parametrize("remat", ["none", "projections_and_flash"])
 def test_policy_loss_and_gradients_match_lax_scan(remat):
     """The tiny policy's loss and every gradient are the same with either scan over the decoder layers
     (float32; the training path: the last layer on the cognition position only)."""

@@ -240,7 +240,8 @@ def _remat_calls(jaxpr) -> int:
 
 @pytest.mark.parametrize("policy,scan", [("nothing_saveable", True), ("dots_with_no_batch_dims_saveable", True),
                                          ("dots_with_no_batch_dims_and_attn_logits", True),
-                                         ("save_dots_except_mlp", True), ("nothing_saveable", False),
+                                         ("save_dots_except_mlp", True), ("projections_and_flash", True),
+                                         ("nothing_saveable", False),
                                          ("dots_with_no_batch_dims_saveable", False)])
 def test_remat_policies_give_the_same_gradient(policy, scan):
     """Every remat policy is a memory/recompute trade only: the decoder's gradient is the one without remat,
@@ -267,6 +268,32 @@ def test_remat_policies_give_the_same_gradient(policy, scan):
         assert _remat_calls(fwd(dataclasses.replace(cfg, remat_policy=policy))) == cfg.depth + cfg.vision_depth
     with pytest.raises(ValueError, match="unknown remat_policy"):
         paligemma.remat_policy("dots_and_everything")
+
+
+def test_projections_policy_recomputes_no_norm_statistics_or_rope():
+    """Under "projections_and_flash" the decoder's backward computes no RMSNorm reduction and no RoPE rotation
+    (its concatenate) again: it has as many of them as without remat, where the dots policy recomputes both."""
+    cfg = dataclasses.replace(TINY, scan_layers=True)
+    params = paligemma.init_params(cfg, jax.random.key(1))
+    pix, tok, mask = _inputs(cfg, b=2, l=5)
+
+    def count(policy):
+        c = dataclasses.replace(cfg, remat_policy=policy)
+        loss = lambda llm: jnp.sum(paligemma.encode({**params, "llm": llm}, c, pix, tok, mask))  # noqa: E731
+        eqns = list(all_eqns(jax.make_jaxpr(jax.grad(loss))(params["llm"]).jaxpr))
+        n = {p: sum(e.primitive.name == p for e in eqns) for p in ("concatenate", "dot_general")}
+        # the decoder norms' reductions: over the last axis of a [b, s, width] input
+        n["norm_sums"] = sum(e.primitive.name == "reduce_sum" and e.params["axes"] == (2,)
+                             and e.invars[0].aval.shape[-1] == cfg.width for e in eqns)
+        return n
+
+    none, dots, ours = count("none"), count("dots_with_no_batch_dims_saveable"), count("projections_and_flash")
+    assert cfg.width != cfg.vision_width
+    assert dots["norm_sums"] > none["norm_sums"] and dots["concatenate"] > none["concatenate"]  # it sees them
+    assert ours["norm_sums"] == none["norm_sums"] and ours["concatenate"] == none["concatenate"]
+    # no weight matmul run again either (both recompute the einsum attention's two products, which the
+    # "_and_flash" half of the policy keeps on a GPU as the fused kernel's outputs)
+    assert ours["dot_general"] == dots["dot_general"] == none["dot_general"] + 2
 
 
 def test_head_major_attention_is_the_einsum_attention():

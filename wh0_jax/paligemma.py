@@ -41,7 +41,7 @@ from wh0_jax import flash_attention, layer_scan
 RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
     "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp", "dots_with_no_batch_dims_and_attn_logits",
-    "dots_with_no_batch_dims_and_flash",
+    "dots_with_no_batch_dims_and_flash", "projections_and_flash",
 ]
 AttnImpl = Literal["einsum", "einsum_head_major", "pallas", "cudnn", "xla"]
 
@@ -149,6 +149,13 @@ def remat_policy(name: str):
         # so the backward runs no forward kernel again (under the policies above it does).
         "dots_with_no_batch_dims_and_flash": cp.save_from_both_policies(
             cp.dots_with_no_batch_dims_saveable, flash_attention.saves_forward),
+        # The same set by name, with q and k taken after RoPE (the attention kernels' inputs) in place of the
+        # projections' outputs, and each RMSNorm's mean square (a scalar a row): the backward then recomputes
+        # neither RoPE on q and k nor any norm's reduction, which under the policy above are each a pass over the
+        # layer's activations. The same residual bytes, but for 4 floats a position.
+        "projections_and_flash": cp.save_from_both_policies(
+            cp.save_only_these_names("q", "k", "v", "attn_out", "gate", "up", "mlp_out", "rms_mean_square"),
+            flash_attention.saves_forward),
     }
     if name not in policies:
         raise ValueError(f"unknown remat_policy {name!r}; choose from {sorted(policies) + ['none']}")
@@ -222,7 +229,9 @@ def packed_projection(x, kernel, bias, sizes, dtype):
 def rms_normalize(x, eps: float):
     """x / rms(x) over the last axis, in float32 (callers apply their own weight and cast back)."""
     x32 = x.astype(jnp.float32)
-    return x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + eps)
+    # The mean square is named: a remat policy that saves it spares the backward the reduction over the row.
+    mean_square = checkpoint_name(jnp.mean(x32 * x32, axis=-1, keepdims=True), "rms_mean_square")
+    return x32 * jax.lax.rsqrt(mean_square + eps)
 
 
 class RMSNorm(nn.Module):
@@ -489,6 +498,7 @@ class DecoderBlock(nn.Module):
         else:
             gate = dense(cfg.mlp, "gate")(y)
             up = dense(cfg.mlp, "up")(y)
+        gate, up = checkpoint_name(gate, "gate"), checkpoint_name(up, "up")
         y = dense(cfg.width, "down")(nn.gelu(gate, approximate=True) * up)
         y = checkpoint_name(y, "mlp_out")
         x = x + RMSNorm(cfg.rms_eps, name="post_mlp_norm")(y)
