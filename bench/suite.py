@@ -50,11 +50,12 @@ DEFAULT_STAGES = STAGES[:6]
 USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 300, "dit": 120,
            "variants": 100}
 # The Pallas tile candidates (flash_attention.Blocks.spec: q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,
-# stages_bwd[,bwd,ragged]]]), the fastest of 2026-12-21's fourteenth session first (bench/RESULTS.md): the tile
-# backwards without padding (bwd 1: dq and the probability / logit-gradient tiles in one kernel, dk, dv as GEMMs;
-# bwd 3: dk, dv from the tiles in a kernel of their own), the forward in one or two pipeline stages, and last the
+# stages_bwd[,bwd,ragged]]]), the configs' default first (the fastest in the H100's step, 2026-12-22; the first
+# is the train stages' tiles without an attention stage): the tile backwards without padding (bwd 3: dk, dv from
+# the probability / logit-gradient tiles in a kernel of their own; bwd 1: dq and the tiles in one kernel, dk, dv
+# as GEMMs, the fastest alone on an H200 on 2026-12-21), the forward in one or two pipeline stages, and last the
 # two-kernel backward on padded inputs that was the default before (1.42x slower on an H200 that day).
-TILES = ("64,64,32,64,4,1,1,4,2,1,1", "64,64,32,64,4,2,1,0,0,1,1", "64,64,32,32,4,1,1,4,2,3,1",
+TILES = ("64,64,32,32,4,1,1,4,2,3,1", "64,64,32,64,4,1,1,4,2,1,1", "64,64,32,64,4,2,1,0,0,1,1",
          "64,64,32,32,4,2,1,0,0,3,1", "64,64,32,64,4,2,1,8,2,3,1", "64,64,32,32,4,2,1")
 # (The infer stage's second compile with cuBLAS instead of Triton GEMMs, xla_gpu_enable_triton_gemm=false, was
 # slower on an H200 on 2026-12-20 in both layouts, 17.19 vs 16.12 ms and 17.49 vs 16.82 ms: dropped.)
@@ -99,9 +100,10 @@ VARIANTS = {
     # and each RMSNorm's reduction; "projections_and_flash" (the base) keeps q, k after RoPE and the mean squares.
     # On an H100 (2026-12-22) the base was 1.003x it.
     "remat_dots_flash": (["--set", "policy.backbone.remat_policy=dots_with_no_batch_dims_and_flash"], ""),
-    # The attention's dk, dv from the probability and logit-gradient tiles in a Pallas kernel of its own (bwd 3),
-    # which reads q and do in place, where the default's two XLA GEMMs need both transposed first.
-    "attn_bwd3": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,1,1,4,2,3,1)"], ""),
+    # The attention's dk, dv as two XLA GEMMs over the probability and logit-gradient tiles (bwd 1, the default
+    # before 2026-12-22), which need q and do transposed first; the default (bwd 3) computes them from the tiles in
+    # a Pallas kernel of its own that reads q and do in place: 1.008x and 1.005x bwd 1 in two calls on an H100.
+    "attn_bwd1": (["--set", "policy.backbone.attn_blocks=(64,64,32,64,4,1,1,4,2,1,1)"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
     # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),

@@ -234,15 +234,17 @@ def _pallas_calls(jaxpr, found):
 @pytest.mark.parametrize("policy_name,forward_calls,bwd", [("dots_with_no_batch_dims_saveable", 2, 0),
                                                            ("dots_with_no_batch_dims_and_flash", 1, 0),
                                                            ("dots_with_no_batch_dims_and_flash", 1, 1),
-                                                           ("projections_and_flash", 1, 1)])
+                                                           ("projections_and_flash", 1, 1),
+                                                           ("projections_and_flash", 1, 3)])
 def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_calls, bwd):
     """Under a remat'd layer the dots policy runs the forward kernel again in the backward; the "_and_flash"
-    policy keeps its outputs, so the gradient has one forward and the backward's kernels (dk/dv and dq; or, bwd 1
-    on ragged inputs as the configs' default, the one dq-and-tiles kernel), and the same values."""
+    policy keeps its outputs, so the gradient has one forward and the backward's kernels (dk/dv and dq; bwd 1 on
+    ragged inputs, the one dq-and-tiles kernel; bwd 3, the configs' default, that and the dk/dv-from-tiles
+    kernel), and the same values."""
     q, k, v = _qkv(1, 30, 2, 1, 16)
     valid = jnp.ones((1, 30), bool)
     w = jnp.asarray(np.random.default_rng(2).normal(0, 0.3, (16, 16)), jnp.float32)
-    blocks = dataclasses.replace(SMALL, bwd=bwd, ragged=bwd)
+    blocks = dataclasses.replace(SMALL, bwd=bwd, ragged=int(bwd > 0))
 
     def layer(x):
         o = flash_attention.attention(x @ w, k, v, valid, scale=0.25, softcap=5.0, blocks=blocks, interpret=True)
@@ -250,7 +252,8 @@ def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_call
 
     grad = jax.grad(lambda x: jax.checkpoint(layer, policy=paligemma.remat_policy(policy_name))(x).sum())
     calls = _pallas_calls(jax.make_jaxpr(grad)(q).jaxpr, [])
-    backward = ["flash_attention_dq_tiles"] if bwd else ["flash_attention_dkv", "flash_attention_dq"]
+    backward = {0: ["flash_attention_dkv", "flash_attention_dq"], 1: ["flash_attention_dq_tiles"],
+                3: ["flash_attention_dq_tiles", "flash_attention_dkv_tiles"]}[bwd]
     assert sorted(calls) == sorted(["flash_attention_fwd"] * forward_calls + backward), calls
     np.testing.assert_allclose(np.asarray(grad(q)), np.asarray(jax.grad(lambda x: layer(x).sum())(q)),
                                rtol=1e-5, atol=1e-6)

@@ -93,10 +93,12 @@ class PaliGemmaConfig:
     vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
     # Tiles of the "pallas" kernels (`flash_attention.Blocks`, in its field order): forward q, k; backward q, k;
     # warps; pipeline stages; then optionally the grouped-kv-head mode, the backward's warps and stages, the
-    # backward's form and ragged (no padding). The default: the fastest measured (bench/RESULTS.md, 2026-12-21's
-    # fourteenth session): the forward in one pipeline stage, dq in one kernel (4 warps, 2 stages) that also
-    # writes the probability and logit-gradient tiles for dk, dv as GEMMs, no padding.
-    attn_blocks: tuple[int, ...] = (64, 64, 32, 64, 4, 1, 1, 4, 2, 1, 1)
+    # backward's form and ragged (no padding). The default: the fastest measured in the whole step on an H100
+    # (bench/RESULTS.md, 2026-12-22's fifteenth session): the forward in one pipeline stage, dq in one kernel (4
+    # warps, 2 stages) that also writes the probability and logit-gradient tiles, and dk, dv from those tiles in
+    # a kernel of their own (bwd 3), no padding. (The same with dk, dv as two XLA GEMMs over the tiles, bwd 1,
+    # which need q and do transposed, was faster alone on an H200 and 0.99x in the H100's step.)
+    attn_blocks: tuple[int, ...] = (64, 64, 32, 32, 4, 1, 1, 4, 2, 3, 1)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
     attn_logits_dtype: Literal["float32", "bfloat16"] = "float32"
