@@ -10,7 +10,7 @@ import pytest
 from jax import lax
 
 from jaxpr_walk import all_eqns
-from wh0_jax import layer_scan, policy
+from wh0_jax import flash_attention, layer_scan, policy
 from wh0_jax.configs import get
 
 L = 5
@@ -67,6 +67,28 @@ def test_stacks_computed_residuals_only():
     empties = sorted(e.params["shape"] for e in all_eqns(jaxpr.jaxpr) if e.primitive.name == "empty")
     # two residual buffers, and the gradients of w and v
     assert empties == sorted([(L, 4, 3), (L, 4, 6), (L, 3, 6), (L, 6, 3)])
+
+
+def test_zero_filled_under_a_mesh_of_several_devices():
+    """Under the train step's batch-sharded context of a mesh of several devices the buffers are zeros (lax.scan's
+    way, whose partitioning is settled); on a one-device mesh they are uninitialised. The same gradient."""
+    c, xs, consts, flag = _inputs()
+
+    class TwoDevices:  # what the context holds that the scan reads: the mesh's size
+        size = 2
+
+    one = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    for mesh, uninitialised in ((TwoDevices(), False), (one, True)):
+        # a fresh layer function each time, as each trace of the decoder makes (traces are cached per function)
+        f = jax.checkpoint(lambda c, x, k: _layer(c, x, k), policy=jax.checkpoint_policies.nothing_saveable)
+        grad = jax.grad(lambda c: jnp.sum(layer_scan.scan_layers(f, c, dict(xs, flag=flag), consts) ** 2))
+        with flash_attention.batch_sharded(mesh, ("data",)):
+            jaxpr = jax.make_jaxpr(grad)(c)
+            got = grad(c)
+        assert any(e.primitive.name == "empty" for e in all_eqns(jaxpr.jaxpr)) == uninitialised
+        want = jax.grad(lambda c: jnp.sum(lax.scan(lambda c, x: (f(c, x, consts), None), c,
+                                                   dict(xs, flag=flag))[0] ** 2))(c)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
 
 
 def test_needs_one_layer_axis():

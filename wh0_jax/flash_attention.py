@@ -39,6 +39,11 @@ _MASKED = -1e30  # logit of a masked key: finite, so a row's running max never m
 _BATCH_MESH: contextvars.ContextVar = contextvars.ContextVar("flash_attention_batch_mesh", default=None)
 
 
+def batch_mesh():
+    """The (mesh, axes) of the enclosing `batch_sharded` context, or None outside one."""
+    return _BATCH_MESH.get()
+
+
 @contextlib.contextmanager
 def batch_sharded(mesh, axes):
     """While tracing inside this context, `attention` runs its kernels on each device's shard of the batch

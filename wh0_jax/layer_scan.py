@@ -7,7 +7,10 @@ fill is as large as the residuals themselves: about 27 GB a step for PaliGemma2-
 memory traffic on an H100 (bench/RESULTS.md). `scan_layers` is the same function with its own gradient
 (`jax.custom_vjp`): its forward allocates those buffers uninitialised (`lax.empty`) and writes one slot per
 layer, and its backward writes the gradient of each layer's slice the same way. Every slot is written, so no
-value of the uninitialised memory is ever read.
+value of the uninitialised memory is ever read. Under a mesh of several devices (the train step's
+`flash_attention.batch_sharded` context, or more than one device in the process when there is none) the buffers
+are zeros as lax.scan's: how XLA partitions an uninitialised buffer across devices is not established here, and a
+replicated one would cost each device the whole batch's residuals.
 
 The residuals are those of `jax.vjp` of one layer (so the layer's `jax.checkpoint` policy decides them, as for
 `lax.scan`). A residual that is the layer's slice of `xs` (its weights, which the backward needs for the input
@@ -22,6 +25,8 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from wh0_jax import flash_attention
 
 
 @jax.tree_util.register_static
@@ -44,6 +49,16 @@ def _roles(leaves, xs_leaves, const_leaves):
             r, j = ("res", j), j + 1
         roles.append(r)
     return roles
+
+
+def _single_device() -> bool:
+    ctx = flash_attention.batch_mesh()
+    return ctx[0].size == 1 if ctx is not None else jax.device_count() == 1
+
+
+def _buffer(shape, dtype):
+    """An array of `shape` every slot of which the loop writes: uninitialised on one device, zeros on several."""
+    return lax.empty(shape, dtype) if _single_device() else jnp.zeros(shape, dtype)
 
 
 def _slice(xs, i):
@@ -86,7 +101,7 @@ def _scan_fwd(f, carry, xs, consts):
     n = _length(xs)
     # One layer traced abstractly for the buffers' shapes (the loop's own trace below must agree with it).
     _, res0, layout0 = jax.eval_shape(lambda c, x: _layer_vjp(f, c, x, consts), carry, _slice(xs, 0))
-    bufs = [lax.empty((n, *a.shape), a.dtype) for a in res0]
+    bufs = [_buffer((n, *a.shape), a.dtype) for a in res0]
     layouts = []
 
     # The slot index is scanned over, not the loop's counter: with an offset XLA reads as the counter's, it
@@ -108,7 +123,7 @@ def _scan_bwd(f, saved, g):
     bufs, xs, consts, layout = saved
     xs_leaves, xs_tree = jax.tree.flatten(xs)
     const_leaves = jax.tree.leaves(consts)
-    grads = [lax.empty(a.shape, a.dtype) if _is_float(a) else None for a in xs_leaves]
+    grads = [_buffer(a.shape, a.dtype) if _is_float(a) else None for a in xs_leaves]
 
     def body(state, i):
         g, grads = state
