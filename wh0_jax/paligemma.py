@@ -106,8 +106,9 @@ class PaliGemmaConfig:
     scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack
     # How the training forward's scan over the decoder layers keeps its residuals: "buffers" (`layer_scan`: in
     # buffers it allocates uninitialised and fills, as its gradient's are) or "lax" (`lax.scan`, which zero-fills
-    # each first: about 27 GB a step at batch 64, 1.02x on an H100 without it, bench/RESULTS.md). The same
-    # function and gradient either way; "buffers" needs scan_unroll 1 (else "lax" is used).
+    # each first: about 27 GB a step at batch 64; 1.014x and 1.023x on an H100 without it, bench/RESULTS.md). The
+    # same function and gradient either way; "buffers" needs scan_unroll 1 (else "lax" is used) and zero-fills too
+    # under a mesh of several devices.
     scan_impl: Literal["lax", "buffers"] = "buffers"
     # One matmul for q, k, v (and one for the MLP's gate and up) on kernels concatenated per use; the params stay
     # as checkpoints hold them (separate q, k, v, gate, up). Fewer, wider matmuls, and no sum of three input
@@ -154,7 +155,8 @@ def remat_policy(name: str):
         # The same set by name, with q and k taken after RoPE (the attention kernels' inputs) in place of the
         # projections' outputs, and each RMSNorm's mean square (a scalar a row): the backward then recomputes
         # neither RoPE on q and k nor any norm's reduction, which under the policy above are each a pass over the
-        # layer's activations. The same residual bytes, but for 4 floats a position.
+        # layer's activations. The same residual bytes, but for 4 floats a position. The names are the decoder
+        # blocks': a vision tower trained too (freeze_vision off) keeps nothing under it, as under nothing_saveable.
         "projections_and_flash": cp.save_from_both_policies(
             cp.save_only_these_names("q", "k", "v", "attn_out", "gate", "up", "mlp_out", "rms_mean_square"),
             flash_attention.saves_forward),
