@@ -89,11 +89,13 @@ VARIANTS = {
     "attn_two_kernel_bwd": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,2,1)"], ""),
     # The decoder's training scan as lax.scan (`policy.backbone.scan_impl=lax`), which zero-fills its residual
     # buffers (and those of the stacked gradient) before the loop writes every slot; the default ("buffers",
-    # `wh0_jax/layer_scan.py`) allocates them uninitialised: the same run's baseline for that change.
+    # `wh0_jax/layer_scan.py`) allocates them uninitialised: the same run's baseline for that change (the default
+    # was 1.023x and 1.014x it on an H100, 2026-12-22).
     "scan_lax": (["--set", "policy.backbone.scan_impl=lax"], ""),
     # The decoder's (and the tower's) q|k|v and gate|up kernels held packed in the params, as the export holds them
     # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
-    # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients.
+    # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients. On an H100
+    # (2026-12-22) 0.972x too: not taken.
     "packed_projections": (["--set", "policy.backbone.packed_projections=true"], ""),
     # The decoder's remat policy before 2026-12-22's fifteenth session, "dots_with_no_batch_dims_and_flash": the
     # matmuls' outputs (q and k before RoPE) and the attention kernel's, so the backward recomputes RoPE on q and k

@@ -540,7 +540,7 @@ def attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks:
     dtype before the second product). Differentiable in q, k, v (custom VJP with its own backward kernels).
     """
     blocks = blocks or Blocks()
-    ctx = _BATCH_MESH.get()
+    ctx = batch_mesh()
     if ctx is not None:
         mesh, axes = ctx
         axes = tuple(a for a in axes if a in mesh.shape and mesh.shape[a] > 1)

@@ -127,8 +127,7 @@ def _scan_bwd(f, saved, g):
 
     def body(state, i):
         g, grads = state
-        at = lambda a: lax.dynamic_index_in_dim(a, i, 0, keepdims=False)
-        src = {"res": [at(b) for b in bufs], "xs": [at(a) for a in xs_leaves], "const": const_leaves}
+        src = {"res": _slice(bufs, i), "xs": _slice(xs_leaves, i), "const": const_leaves}
         vjp = jax.tree.unflatten(layout.treedef, [src[kind][k] for kind, k in layout.roles])
         g, gx = vjp(g)
         grads = [None if acc is None else lax.dynamic_update_index_in_dim(acc, d.astype(acc.dtype), i, 0)
