@@ -106,6 +106,15 @@ VARIANTS = {
     # before 2026-12-22), which need q and do transposed first; the default (bwd 3) computes them from the tiles in
     # a Pallas kernel of its own that reads q and do in place: 1.008x and 1.005x bwd 1 in two calls on an H100.
     "attn_bwd1": (["--set", "policy.backbone.attn_blocks=(64,64,32,64,4,1,1,4,2,1,1)"], ""),
+    # The decoder's RMSNorms with their backward as one Pallas kernel a norm (`wh0_jax/rms_norm.py`), which also
+    # sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream around it; XLA's
+    # backward is several fusions a norm, each reading the layer's activations again (0.8-0.9 ms of a layer's
+    # 19.5 ms in the H100's step, 2026-12-22), against about 0.4 ms of bytes. Then with other launches.
+    "norm_pallas": (["--set", "policy.backbone.norm_impl=pallas"], ""),
+    "norm_pallas_16_2_4": (["--set", "policy.backbone.norm_impl=pallas", "--set",
+                            "policy.backbone.norm_blocks=(16,2,4)"], ""),
+    "norm_pallas_64_4_4": (["--set", "policy.backbone.norm_impl=pallas", "--set",
+                            "policy.backbone.norm_blocks=(64,4,4)"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
     # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),

@@ -173,10 +173,30 @@ SHARDED_SCRIPT = textwrap.dedent("""
     assert abs(float(val) - float(val0)) < 1e-4 * abs(float(val0)), (val, val0)
     for a, c in zip(g, g0):
         assert float(jnp.abs(a - c).max()) < 1e-4 * float(jnp.abs(c).max())
-    # The train step enters the context: a Pallas config's decoder layers run per shard on the 2 x 4 mesh.
+    # The RMSNorm's backward kernel too: per batch shard in the context, the unsharded gradients.
+    from wh0_jax import rms_norm
+    rms_norm.INTERPRET_OFF_GPU = True
+    x = jnp.asarray(rng.normal(0, 2, (b, t, 48)), jnp.float32)
+    w = jnp.asarray(rng.normal(0, 0.3, (48,)), jnp.float32)
+    nl = lambda x, w: sum(jnp.sum(jnp.sin(y)) for y in rms_norm.rms_norm(x, w, 1e-6, outputs=2, passthrough=True,
+                                                                         impl="pallas"))
+    ngrads = lambda x, w: jax.grad(nl, argnums=(0, 1))(x, w)
+
+    def nsharded(x, w):
+        with flash_attention.batch_sharded(mesh, sharding.BATCH_AXES):
+            return ngrads(x, w)
+
+    xs = jax.device_put(x, sharding.batch_sharding(mesh, 3))
+    text = jax.jit(nsharded).lower(xs, w).as_text()
+    assert "manual_computation" in text and "tensor<1x24x48xf32>" in text
+    for a, c in zip(jax.jit(nsharded)(xs, w), ngrads(x, w)):
+        assert float(jnp.abs(a - c).max()) < 1e-4 * float(jnp.abs(c).max())
+    # The train step enters the context: a Pallas config's decoder layers (attention and norms) run per shard on
+    # the 2 x 4 mesh.
     flash_attention.INTERPRET_OFF_GPU = True
     cfg = configs.override(configs.get("tiny"), {"data.batch_size": 8, "data.prompt_len": 14,
                                                  "policy.backbone.attn_impl": "pallas",
+                                                 "policy.backbone.norm_impl": "pallas",
                                                  "policy.backbone.attn_blocks": (16, 16, 16, 16, 4, 2)})
     batch = jax.device_get(policy.example_batch(cfg.policy, 8, jax.random.PRNGKey(3), prompt_len=14))
     state, shard = create_state(cfg, mesh, jax.random.PRNGKey(0))

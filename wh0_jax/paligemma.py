@@ -36,7 +36,7 @@ import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import flash_attention, layer_scan
+from wh0_jax import flash_attention, layer_scan, rms_norm
 
 RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
@@ -119,6 +119,12 @@ class PaliGemmaConfig:
     # with fuse_projections, and nothing concatenated per call; at batch 1 the narrow k and v matmuls (the tower's
     # 1152 wide, the decoder's 1024) each filled a small part of the GPU's processors.
     packed_projections: bool = False
+    # The decoder's RMSNorms: "xla" (JAX's derivative, fused by XLA) or "pallas", whose backward is one kernel a
+    # norm on a GPU that also sums the gradients of the norm's consumers and of the residual stream around it
+    # (`rms_norm.py`); off a GPU the same function as "xla".
+    norm_impl: Literal["xla", "pallas"] = "xla"
+    # The backward kernel's launch (`rms_norm.Blocks`: rows per program, rows per inner step, warps).
+    norm_blocks: tuple[int, int, int] = (32, 4, 8)
 
     @property
     def num_patches(self) -> int:
@@ -232,20 +238,22 @@ def packed_projection(x, kernel, bias, sizes, dtype):
 
 def rms_normalize(x, eps: float):
     """x / rms(x) over the last axis, in float32 (callers apply their own weight and cast back)."""
-    x32 = x.astype(jnp.float32)
     # The mean square is named: a remat policy that saves it spares the backward the reduction over the row.
-    mean_square = checkpoint_name(jnp.mean(x32 * x32, axis=-1, keepdims=True), "rms_mean_square")
-    return x32 * jax.lax.rsqrt(mean_square + eps)
+    return x.astype(jnp.float32) * jax.lax.rsqrt(rms_norm.mean_square(x) + eps)
 
 
 class RMSNorm(nn.Module):
-    """Gemma RMSNorm: x / rms(x) * (1 + w), computed in float32."""
+    """Gemma RMSNorm: x / rms(x) * (1 + w), computed in float32 (`rms_norm.rms_norm`: `outputs` copies of the
+    result, then x itself if `passthrough`, so their gradients meet in the backward kernel of impl "pallas")."""
     eps: float = 1e-6
+    impl: str = "xla"
+    blocks: tuple[int, int, int] = (32, 4, 8)
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, outputs: int = 1, passthrough: bool = False):
         scale = self.param("scale", nn.initializers.zeros_init(), (x.shape[-1],))
-        return (rms_normalize(x, self.eps) * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+        return rms_norm.rms_norm(x, scale, self.eps, outputs=outputs, passthrough=passthrough, impl=self.impl,
+                                 blocks=rms_norm.Blocks(*self.blocks))
 
 
 def make_attn_mask(input_mask: Bool[Array, "b s"], mask_ar: Int[Array, "b s"] | None = None) -> Bool[Array, "b s s"]:
@@ -448,34 +456,38 @@ class DecoderBlock(nn.Module):
         init = nn.initializers.lecun_normal() if cfg.init_std is None else nn.initializers.normal(cfg.init_std)
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, use_bias=False, dtype=dt,
                                                             param_dtype=pdt, kernel_init=init, name=name)
-        y = RMSNorm(cfg.rms_eps, name="pre_attn_norm")(x)
+        norm = lambda name: RMSNorm(cfg.rms_eps, impl=cfg.norm_impl, blocks=cfg.norm_blocks, name=name)
+        # One copy of the normed x per projection that reads it (q, k, v; fused: q, or q and k|v) and x itself for
+        # the residual stream: the backward kernel of norm_impl "pallas" sums their gradients (rms_norm.py).
+        packed = cfg.packed_projections or cfg.fuse_projections
+        uses = 3 if not packed else 1 if keep_last is None else 2
+        *ys, x = norm("pre_attn_norm")(x, outputs=uses, passthrough=True)
+        y_q, y_k, y_v = ys if uses == 3 else (ys[0], ys[-1], ys[-1])
         q_pos, m = positions, (mask if local_mask is None else jnp.where(is_sliding, local_mask, mask))
         if keep_last is not None:
-            x, y_q, q_pos, m = x[:, -keep_last:], y[:, -keep_last:], positions[:, -keep_last:], m[:, -keep_last:]
-        else:
-            y_q = y
+            x, y_q, q_pos, m = x[:, -keep_last:], y_q[:, -keep_last:], positions[:, -keep_last:], m[:, -keep_last:]
         if cfg.packed_projections:
             nq, nkv = cfg.heads, cfg.kv_heads
             w, _ = DenseParams(cfg.width, (nq + 2 * nkv, cfg.head_dim), use_bias=False, param_dtype=pdt,
                                kernel_init=init, name="qkv")()
             if keep_last is None:
-                q, k, v = packed_projection(y, w, None, (nq, nkv, nkv), dt)
+                q, k, v = packed_projection(y_q, w, None, (nq, nkv, nkv), dt)
             else:  # q on the kept rows only
                 (q,) = packed_projection(y_q, w[:, :nq], None, (nq,), dt)
-                k, v = packed_projection(y, w[:, nq:], None, (nkv, nkv), dt)
+                k, v = packed_projection(y_k, w[:, nq:], None, (nkv, nkv), dt)
         elif cfg.fuse_projections:
             heads_w = lambda heads, name: DenseParams(cfg.width, (heads, cfg.head_dim), use_bias=False,
                                                       param_dtype=pdt, kernel_init=init, name=name)()
             wq, wk, wv = heads_w(cfg.heads, "q"), heads_w(cfg.kv_heads, "k"), heads_w(cfg.kv_heads, "v")
             if keep_last is None:
-                q, k, v = fused_projection(y, [wq, wk, wv], dt)
+                q, k, v = fused_projection(y_q, [wq, wk, wv], dt)
             else:  # q on the kept rows only
                 (q,) = fused_projection(y_q, [wq], dt)
-                k, v = fused_projection(y, [wk, wv], dt)
+                k, v = fused_projection(y_k, [wk, wv], dt)
         else:
             q = dense((cfg.heads, cfg.head_dim), "q")(y_q)
-            k = dense((cfg.kv_heads, cfg.head_dim), "k")(y)
-            v = dense((cfg.kv_heads, cfg.head_dim), "v")(y)
+            k = dense((cfg.kv_heads, cfg.head_dim), "k")(y_k)
+            v = dense((cfg.kv_heads, cfg.head_dim), "v")(y_v)
         q = apply_rope(q, q_pos, cfg.rope_theta)
         k = apply_rope(k, positions, cfg.rope_theta)
         q, k, v = (checkpoint_name(t, n) for t, n in ((q, "q"), (k, "k"), (v, "v")))
@@ -489,23 +501,23 @@ class DecoderBlock(nn.Module):
                            impl=cfg.attn_impl, logits_dtype=cfg.attn_logits_dtype, **flash)
         a = dense(cfg.width, "o", axis=(-2, -1))(a)
         a = checkpoint_name(a, "attn_out")
-        x = x + RMSNorm(cfg.rms_eps, name="post_attn_norm")(a)
-        y = RMSNorm(cfg.rms_eps, name="pre_mlp_norm")(x)
+        x = x + norm("post_attn_norm")(a)
+        *ys, x = norm("pre_mlp_norm")(x, outputs=1 if packed else 2, passthrough=True)
         if cfg.packed_projections:
             w, _ = DenseParams(cfg.width, (2 * cfg.mlp,), use_bias=False, param_dtype=pdt, kernel_init=init,
                                name="gate_up")()
-            gate, up = packed_projection(y, w, None, (cfg.mlp, cfg.mlp), dt)
+            gate, up = packed_projection(ys[0], w, None, (cfg.mlp, cfg.mlp), dt)
         elif cfg.fuse_projections:
             mlp_w = lambda name: DenseParams(cfg.width, (cfg.mlp,), use_bias=False, param_dtype=pdt,
                                              kernel_init=init, name=name)()
-            gate, up = fused_projection(y, [mlp_w("gate"), mlp_w("up")], dt)
+            gate, up = fused_projection(ys[0], [mlp_w("gate"), mlp_w("up")], dt)
         else:
-            gate = dense(cfg.mlp, "gate")(y)
-            up = dense(cfg.mlp, "up")(y)
+            gate = dense(cfg.mlp, "gate")(ys[0])
+            up = dense(cfg.mlp, "up")(ys[1])
         gate, up = checkpoint_name(gate, "gate"), checkpoint_name(up, "up")
         y = dense(cfg.width, "down")(nn.gelu(gate, approximate=True) * up)
         y = checkpoint_name(y, "mlp_out")
-        x = x + RMSNorm(cfg.rms_eps, name="post_mlp_norm")(y)
+        x = x + norm("post_mlp_norm")(y)
         return x, None
 
 
@@ -524,7 +536,7 @@ class Decoder(nn.Module):
             # keep_last static: every call passes it (None but for the last layer of `_layers_keep_last`)
             block = remat_block(DecoderBlock, cfg, static_argnums=(4,))
             self.layer_list = [block(cfg, name=f"layers_{i}") for i in range(cfg.depth)]
-        self.final_norm = RMSNorm(cfg.rms_eps, name="final_norm")
+        self.final_norm = RMSNorm(cfg.rms_eps, impl=cfg.norm_impl, blocks=cfg.norm_blocks, name="final_norm")
 
     def embed(self, tokens: Int[Array, "b l"]) -> Float[Array, "b l d"]:
         # transformers casts sqrt(width) to the weight dtype before multiplying.
