@@ -9,7 +9,7 @@ Stages, in this order (each a child process: one that fails or overruns ends onl
   attention     bench/attention.py over --tiles; picks the fastest Pallas tiles whose gradients match the float32
                 einsum path (max rel err < --max-rel-err)
   train_pallas  bench/train_step.py: attn pallas, remat projections_and_flash (the paper configs'), those tiles, the
-                vision tower's attention through cuDNN (SigLIP has no soft-cap)
+                vision tower's attention through cuDNN (SigLIP has no soft-cap), the decoder's RMSNorm backward kernel
   train_einsum  bench/train_step.py: the fastest configuration measured before the kernels (einsum, bf16 attention
                 logits saved through remat, weights cast once): the baseline of the same run
   peer_step     PEER_DIR/peer_torch_step.py --batch B --compile --optim-impl fused --grad-ckpt (the peer's best)
@@ -106,15 +106,16 @@ VARIANTS = {
     # before 2026-12-22), which need q and do transposed first; the default (bwd 3) computes them from the tiles in
     # a Pallas kernel of its own that reads q and do in place: 1.008x and 1.005x bwd 1 in two calls on an H100.
     "attn_bwd1": (["--set", "policy.backbone.attn_blocks=(64,64,32,64,4,1,1,4,2,1,1)"], ""),
-    # The decoder's RMSNorms with their backward as one Pallas kernel a norm (`wh0_jax/rms_norm.py`), which also
-    # sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream around it; XLA's
-    # backward is several fusions a norm, each reading the layer's activations again (0.8-0.9 ms of a layer's
-    # 19.5 ms in the H100's step, 2026-12-22), against about 0.4 ms of bytes. Then with other launches.
-    "norm_pallas": (["--set", "policy.backbone.norm_impl=pallas"], ""),
-    "norm_pallas_16_2_4": (["--set", "policy.backbone.norm_impl=pallas", "--set",
-                            "policy.backbone.norm_blocks=(16,2,4)"], ""),
-    "norm_pallas_64_4_4": (["--set", "policy.backbone.norm_impl=pallas", "--set",
-                            "policy.backbone.norm_blocks=(64,4,4)"], ""),
+    # The decoder's RMSNorms through XLA's derivative (`policy.backbone.norm_impl=xla`): several fusions a norm,
+    # each reading the layer's activations again (0.8-0.9 ms of a layer's backward in the H100's step,
+    # 2026-12-22); the base's (the paper configs') backward is one Pallas kernel a norm (`wh0_jax/rms_norm.py`),
+    # which also sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream.
+    "norm_xla": (["--set", "policy.backbone.norm_impl=xla"], ""),
+    # The kernel for the norms before the attention and the MLP only, and for the one before the MLP only: a
+    # kernel reads a stacked residual (the post-sublayer norms' inputs, the layer's input) as a copy of the
+    # layer's slice, which XLA's fusions read in place (2026-12-22: a 262 us fusion a layer of such copies).
+    "norm_pallas_pre": (["--set", "policy.backbone.norm_impl=pallas_pre"], ""),
+    "norm_pallas_mlp": (["--set", "policy.backbone.norm_impl=pallas_mlp"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
     # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
@@ -146,11 +147,12 @@ def base_args(impl: str, tiles: str = "") -> list[str]:
         if not tiles:
             raise ValueError("the pallas base needs its tiles")
         return ["--attn", "pallas", "--remat", "projections_and_flash",
-                "--set", f"policy.backbone.attn_blocks=({tiles})", "--set", "policy.backbone.vision_attn_impl=cudnn"]
+                "--set", f"policy.backbone.attn_blocks=({tiles})", "--set", "policy.backbone.vision_attn_impl=cudnn",
+                "--set", "policy.backbone.norm_impl=pallas"]
     if impl == "einsum":
         return ["--attn", "einsum", "--remat", "dots_with_no_batch_dims_and_attn_logits",
                 "--set", "policy.backbone.attn_logits_dtype=bfloat16", "--set", "optim.cast_weights_once=true",
-                "--set", "policy.backbone.vision_attn_impl=einsum"]
+                "--set", "policy.backbone.vision_attn_impl=einsum", "--set", "policy.backbone.norm_impl=xla"]
     raise ValueError(f"base {impl!r}: expected 'pallas' or 'einsum'")
 
 

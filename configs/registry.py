@@ -45,9 +45,10 @@ _DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="floa
 # The DiT's blocks keep only their weight matmuls' outputs through remat (the scan stacks those, not every
 # intermediate): 0.9 % faster in 3.9 GiB less on an H200 (2026-12-21's fourteenth session). The decoder's remat
 # policy keeps q and k after RoPE and each RMSNorm's mean square besides the matmul and kernel outputs, so its
-# backward redoes neither (2026-12-22's fifteenth session).
+# backward redoes neither (2026-12-22's fifteenth session). The decoder's RMSNorms take their backward as one Pallas
+# kernel a norm (`wh0_jax/rms_norm.py`; 2026-12-22's sixteenth session).
 _PAPER_POLICY = PolicyConfig(backbone=PaliGemmaConfig(
-    attn_impl="pallas", remat_policy="projections_and_flash", vision_attn_impl="cudnn"),
+    attn_impl="pallas", remat_policy="projections_and_flash", vision_attn_impl="cudnn", norm_impl="pallas"),
     dit=DiTConfig(remat_policy="dots_with_no_batch_dims_saveable"))
 
 _REGISTRY: dict[str, Config] = {

@@ -97,11 +97,13 @@ def test_bad_arguments_are_refused():
         rms_norm.backward(x, jnp.ones((2, 1)), w, (x, x[:1]), eps=1e-6, interpret=True)
 
 
-@pytest.mark.parametrize("packed", [False, True])
-def test_decoder_gradient_is_the_same_under_the_kernel(interpret, packed):
+@pytest.mark.parametrize("packed,impl,per_layer", [(False, "pallas", 4), (True, "pallas", 4),
+                                                   (False, "pallas_pre", 2), (False, "pallas_mlp", 1)])
+def test_decoder_gradient_is_the_same_under_the_kernel(interpret, packed, impl, per_layer):
     """The tiny decoder (bf16, scanned through layer_scan, the paper configs' remat policy): its loss and every
-    parameter's gradient with norm_impl "pallas" are "xla"'s up to bf16 rounding, and the backward runs one norm
-    kernel for each of a layer's four norms and the final norm, and no reduction over the width of its own."""
+    parameter's gradient with the norm kernels are "xla"'s up to bf16 rounding; the backward runs one kernel for
+    each norm that takes it (all four of a layer's and the final norm under "pallas", with no reduction over the
+    width of its own left; the two before the sublayers under "pallas_pre"; the one before the MLP)."""
     cfg = dataclasses.replace(TINY, scan_layers=True, dtype="bfloat16", remat_policy="projections_and_flash",
                               packed_projections=packed)
     params = paligemma.init_params(cfg, jax.random.key(1))
@@ -117,7 +119,7 @@ def test_decoder_gradient_is_the_same_under_the_kernel(interpret, packed):
         return jax.jit(jax.value_and_grad(loss))(params["llm"]), jax.make_jaxpr(jax.grad(loss))(params["llm"])
 
     (v0, g0), _ = grads(cfg)
-    (v1, g1), jaxpr = grads(dataclasses.replace(cfg, norm_impl="pallas"))
+    (v1, g1), jaxpr = grads(dataclasses.replace(cfg, norm_impl=impl))
     assert abs(float(v1) - float(v0)) <= 1e-6 * abs(float(v0))  # the forward is the same
     for (path, a), c in zip(jax.tree_util.tree_leaves_with_path(g0), jax.tree.leaves(g1)):
         a, c = np.asarray(a, np.float32), np.asarray(c, np.float32)
@@ -127,7 +129,10 @@ def test_decoder_gradient_is_the_same_under_the_kernel(interpret, packed):
                                         g0, g1))
     assert min(flat) > 0.999, min(flat)
     eqns = list(all_eqns(jaxpr.jaxpr))
-    assert sum(e.primitive.name == "pallas_call" for e in eqns) == 4 + 4 + 1  # scanned body, last layer, final
+    # the scanned body's, the last layer's, the final norm's
+    assert sum(e.primitive.name == "pallas_call" for e in eqns) == 2 * per_layer + (impl == "pallas")
+    if impl != "pallas":
+        return
     # no reduction over the width in the backward: the norms' reductions are the forward's alone
     fwd = jax.make_jaxpr(lambda llm: paligemma.PaliGemma(cfg).apply({"params": {**params, "llm": llm}}, pix, tok,
                                                                       mask, keep_last=2))

@@ -122,9 +122,13 @@ class PaliGemmaConfig:
     # The decoder's RMSNorms: "xla" (JAX's derivative, fused by XLA) or "pallas", whose backward is one kernel a
     # norm on a GPU that also sums the gradients of the norm's consumers and of the residual stream around it
     # (`rms_norm.py`); off a GPU the same function as "xla".
-    norm_impl: Literal["xla", "pallas"] = "xla"
-    # The backward kernel's launch (`rms_norm.Blocks`: rows per program, rows per inner step, warps).
-    norm_blocks: tuple[int, int, int] = (32, 4, 8)
+    # "pallas_pre": only the norms before the attention and the MLP (the post-sublayer norms' inputs are residuals
+    # the scan stacks, which a kernel can only read as a copy of the layer's slice; XLA's fusions read in place);
+    # "pallas_mlp": only the norm before the MLP (its input, the residual stream mid-layer, is recomputed anyway).
+    norm_impl: Literal["xla", "pallas", "pallas_pre", "pallas_mlp"] = "xla"
+    # The backward kernel's launch (`rms_norm.Blocks`: rows per program, rows per inner step, warps): the fastest
+    # of ten on an H100 for each of the decoder's three kinds of norm (bench/rms_norm.py, bench/RESULTS.md).
+    norm_blocks: tuple[int, int, int] = (16, 1, 4)
 
     @property
     def num_patches(self) -> int:
@@ -247,7 +251,7 @@ class RMSNorm(nn.Module):
     result, then x itself if `passthrough`, so their gradients meet in the backward kernel of impl "pallas")."""
     eps: float = 1e-6
     impl: str = "xla"
-    blocks: tuple[int, int, int] = (32, 4, 8)
+    blocks: tuple[int, int, int] = (16, 1, 4)
 
     @nn.compact
     def __call__(self, x, outputs: int = 1, passthrough: bool = False):
@@ -456,7 +460,10 @@ class DecoderBlock(nn.Module):
         init = nn.initializers.lecun_normal() if cfg.init_std is None else nn.initializers.normal(cfg.init_std)
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, use_bias=False, dtype=dt,
                                                             param_dtype=pdt, kernel_init=init, name=name)
-        norm = lambda name: RMSNorm(cfg.rms_eps, impl=cfg.norm_impl, blocks=cfg.norm_blocks, name=name)
+        kernel = {"pallas": ("pre_attn_norm", "post_attn_norm", "pre_mlp_norm", "post_mlp_norm"),
+                  "pallas_pre": ("pre_attn_norm", "pre_mlp_norm"), "pallas_mlp": ("pre_mlp_norm",)}
+        norm = lambda name: RMSNorm(cfg.rms_eps, impl="pallas" if name in kernel.get(cfg.norm_impl, ()) else "xla",
+                                    blocks=cfg.norm_blocks, name=name)
         # One copy of the normed x per projection that reads it (q, k, v; fused: q, or q and k|v) and x itself for
         # the residual stream: the backward kernel of norm_impl "pallas" sums their gradients (rms_norm.py).
         packed = cfg.packed_projections or cfg.fuse_projections
@@ -536,7 +543,8 @@ class Decoder(nn.Module):
             # keep_last static: every call passes it (None but for the last layer of `_layers_keep_last`)
             block = remat_block(DecoderBlock, cfg, static_argnums=(4,))
             self.layer_list = [block(cfg, name=f"layers_{i}") for i in range(cfg.depth)]
-        self.final_norm = RMSNorm(cfg.rms_eps, impl=cfg.norm_impl, blocks=cfg.norm_blocks, name="final_norm")
+        self.final_norm = RMSNorm(cfg.rms_eps, impl="pallas" if cfg.norm_impl == "pallas" else "xla",
+                                  blocks=cfg.norm_blocks, name="final_norm")
 
     def embed(self, tokens: Int[Array, "b l"]) -> Float[Array, "b l d"]:
         # transformers casts sqrt(width) to the weight dtype before multiplying.

@@ -40,9 +40,9 @@ INTERPRET_OFF_GPU = False
 @dataclasses.dataclass(frozen=True)
 class Blocks:
     """The backward kernel's launch: rows per program, rows per inner step (held in registers), warps."""
-    rows: int = 32
-    sub: int = 4
-    warps: int = 8
+    rows: int = 16
+    sub: int = 1
+    warps: int = 4
 
     def __post_init__(self):
         for name in ("rows", "sub", "warps"):
@@ -139,82 +139,76 @@ def _backward_rows(x, ms, scale, dys, dpass, *, eps, blocks: Blocks, interpret: 
         if g.shape != shape:
             raise ValueError(f"rms_norm backward: gradient {i} has shape {g.shape}, expected x's {shape}")
     rows = min(blocks.rows, max(blocks.sub, 1 << max(0, (n - 1).bit_length())))
-    chunk = math.gcd(d, 256)  # column tiles: Triton's tiles are powers of two, d need not be one
+    # Whole rows in one tile each: Triton's tiles are powers of two, so a row of d is loaded as the next power of
+    # two, the columns past d masked (they move no memory). One wide load per array and step keeps many bytes in
+    # flight; a row cut into narrow column tiles was loaded one tile after another, at a quarter of the speed.
+    width = 1 << max(0, (d - 1).bit_length())
     flat = lambda a: a.reshape(n, d)
     ins = [flat(x), ms.reshape(n).astype(jnp.float32), scale.astype(jnp.float32)]
     ins += [flat(g) for g in dys] + ([] if dpass is None else [flat(dpass)])
-    row_block = pl.BlockSpec((rows, d), lambda i: (i, 0))
-    in_specs = [row_block, pl.BlockSpec((rows,), lambda i: (i,)), pl.BlockSpec((d,), lambda i: (0,))]
+    row_block = pl.BlockSpec((rows, width), lambda i: (i, 0))
+    in_specs = [row_block, pl.BlockSpec((rows,), lambda i: (i,)), pl.BlockSpec((width,), lambda i: (0,))]
     in_specs += [row_block] * (len(ins) - 3)
     programs = pl.cdiv(n, rows)
     kernel = functools.partial(_backward_kernel, eps=eps, n_dy=len(dys), has_pass=dpass is not None, rows=rows,
-                               sub=min(blocks.sub, rows), chunk=chunk, n_rows=n)
+                               sub=min(blocks.sub, rows), d=d, n_rows=n)
     params = None
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
         params = plgpu.CompilerParams(num_warps=blocks.warps, num_stages=1)
     dx, partial = pl.pallas_call(
         kernel, grid=(programs,), in_specs=in_specs,
-        out_specs=[row_block, pl.BlockSpec((None, d), lambda i: (i, 0))],
+        out_specs=[row_block, pl.BlockSpec((None, width), lambda i: (i, 0))],
         out_shape=[jax.ShapeDtypeStruct((n, d), x.dtype), jax.ShapeDtypeStruct((programs, d), jnp.float32)],
         compiler_params=params, interpret=interpret, name="rms_norm_bwd",
     )(*ins)
     return dx.reshape(shape), partial
 
 
-def _backward_kernel(x_ref, ms_ref, w_ref, *refs, eps, n_dy, has_pass, rows, sub, chunk, n_rows):
+def _backward_kernel(x_ref, ms_ref, w_ref, *refs, eps, n_dy, has_pass, rows, sub, d, n_rows):
+    from jax.experimental.pallas import triton as plgpu
     dy_refs = refs[:n_dy]
     pass_ref = refs[n_dy] if has_pass else None
     dx_ref, dw_ref = refs[-2], refs[-1]
-    d = x_ref.shape[-1]
-    cols = [pl.ds(c * chunk, chunk) for c in range(d // chunk)]
-    w1 = [1.0 + w_ref[c].astype(jnp.float32) for c in cols]
+    width = x_ref.shape[-1]
+    cols = None if width == d else jnp.arange(width) < d
+    w1 = 1.0 + (w_ref[...] if cols is None else plgpu.load(w_ref, mask=cols, other=0.0)).astype(jnp.float32)
     first = pl.program_id(0) * rows
     ragged = n_rows % rows != 0
 
-    def load(ref, idx, ok, other=0.0):
+    def mask(ok):
         if ok is None:
-            return ref[idx].astype(jnp.float32)
-        from jax.experimental.pallas import triton as plgpu
-        return plgpu.load(ref.at[idx], mask=_bcast(ok, len(idx)), other=other).astype(jnp.float32)
+            return None if cols is None else cols[None, :]
+        return ok[:, None] if cols is None else ok[:, None] & cols[None, :]
+
+    def load(ref, r, ok):
+        m = mask(ok)
+        view = ref.at[r, :]
+        return (view[...] if m is None else plgpu.load(view, mask=m, other=0.0)).astype(jnp.float32)
 
     def step(i, dw):
         r = pl.ds(pl.multiple_of(i * sub, sub), sub)
         ok = (first + i * sub + jnp.arange(sub) < n_rows) if ragged else None
-        inv = jax.lax.rsqrt(load(ms_ref, (r,), ok, 1.0) + eps)[:, None]  # [sub, 1]
-        ns, gs, dots = [], [], 0.0
-        dw = list(dw)
-        for j, c in enumerate(cols):
-            dy = load(dy_refs[0], (r, c), ok)
-            for ref in dy_refs[1:]:
-                dy = dy + load(ref, (r, c), ok)
-            nrm = load(x_ref, (r, c), ok) * inv
-            g = dy * w1[j][None, :]
-            dots = dots + jnp.sum(g * nrm, axis=1)
-            dw[j] = dw[j] + jnp.sum(dy * nrm, axis=0)
-            ns.append(nrm)
-            gs.append(g)
-        mean = (dots / d)[:, None]
-        for j, c in enumerate(cols):
-            dx = inv * (gs[j] - ns[j] * mean)
-            if pass_ref is not None:
-                dx = dx + load(pass_ref, (r, c), ok)
-            _store(dx_ref, (r, c), dx.astype(dx_ref.dtype), ok)
-        return tuple(dw)
+        ms = ms_ref[r] if ok is None else plgpu.load(ms_ref.at[r], mask=ok, other=1.0)
+        inv = jax.lax.rsqrt(ms + eps)[:, None]  # [sub, 1]
+        dy = load(dy_refs[0], r, ok)
+        for ref in dy_refs[1:]:
+            dy = dy + load(ref, r, ok)
+        nrm = load(x_ref, r, ok) * inv
+        g = dy * w1[None, :]
+        mean = (jnp.sum(g * nrm, axis=1) / d)[:, None]
+        dx = inv * (g - nrm * mean)
+        if pass_ref is not None:
+            dx = dx + load(pass_ref, r, ok)
+        m = mask(ok)
+        if m is None:
+            dx_ref[r, :] = dx.astype(dx_ref.dtype)
+        else:
+            plgpu.store(dx_ref.at[r, :], dx.astype(dx_ref.dtype), mask=m)
+        return dw + jnp.sum(dy * nrm, axis=0)
 
-    zero = tuple(jnp.zeros((chunk,), jnp.float32) for _ in cols)
-    dw = jax.lax.fori_loop(0, rows // sub, step, zero)
-    for j, c in enumerate(cols):
-        dw_ref[c] = dw[j]
-
-
-def _bcast(ok, ndim):
-    return ok if ndim == 1 else ok[:, None]
-
-
-def _store(ref, idx, val, ok):
-    if ok is None:
-        ref[idx] = val
-        return
-    from jax.experimental.pallas import triton as plgpu
-    plgpu.store(ref.at[idx], val, mask=_bcast(ok, len(idx)))
+    dw = jax.lax.fori_loop(0, rows // sub, step, jnp.zeros((width,), jnp.float32))
+    if cols is None:
+        dw_ref[...] = dw
+    else:
+        plgpu.store(dw_ref, dw, mask=cols)
