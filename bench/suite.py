@@ -92,6 +92,9 @@ VARIANTS = {
     # `wh0_jax/layer_scan.py`) allocates them uninitialised: the same run's baseline for that change (the default
     # was 1.023x and 1.014x it on an H100, 2026-12-22).
     "scan_lax": (["--set", "policy.backbone.scan_impl=lax"], ""),
+    # The DiT's blocks through flax's scan (`lax.scan`), as before 2026-12-22's sixteenth session; the default
+    # scans them through `layer_scan` too (no zero fill of their residual and gradient buffers, about 1 ms).
+    "dit_scan_lax": (["--set", "policy.dit.scan_impl=lax"], ""),
     # The decoder's (and the tower's) q|k|v and gate|up kernels held packed in the params, as the export holds them
     # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
     # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients. On an H100

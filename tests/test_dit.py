@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxpr_walk import all_eqns
 from wh0_jax import dit
 from wh0_jax.paligemma import count_params
 from wh0_jax.policy_config import DiTConfig
@@ -110,6 +111,29 @@ def test_scanned_equals_unrolled(params, apply):
     inp = _inputs()
     out = jax.jit(lambda q, x: unrolled.apply({"params": q}, **x))(flat, inp)
     np.testing.assert_allclose(np.asarray(out), np.asarray(apply(p, inp)), atol=1e-5)
+
+
+@pytest.mark.parametrize("remat", ["none", "dots_with_no_batch_dims_saveable"])
+def test_buffer_scan_is_the_same_function_and_gradient(params, remat):
+    """scan_impl "buffers" (`layer_scan`, the default) and "lax" (flax's scan): the same eps and the same gradient
+    in every parameter and in the conditioning; only "buffers" allocates its buffers uninitialised (lax.empty),
+    one of them the stacked gradient of each block weight."""
+    p, inp = _perturb(params), _inputs()
+
+    def grads(impl):
+        m = _model(dataclasses.replace(CFG, scan_impl=impl, remat_policy=remat))
+        loss = lambda q, cog: jnp.sum(jnp.sin(m.apply({"params": q}, **{**inp, "cog": cog})))  # noqa: E731
+        jaxpr = jax.make_jaxpr(jax.grad(loss, argnums=(0, 1)))(p, inp["cog"])
+        empties = [tuple(e.params["shape"]) for e in all_eqns(jaxpr.jaxpr) if e.primitive.name == "empty"]
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(p, inp["cog"]), empties
+
+    (v0, g0), empty0 = grads("lax")
+    (v1, g1), empty1 = grads("buffers")
+    assert not empty0 and set(map(tuple, jax.tree.map(lambda a: a.shape, jax.tree.leaves(p["blocks"])))) <= set(empty1)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6, err_msg=str(path))
+    assert float(jnp.abs(g0[0]["blocks"]["fc1"]["kernel"]).max()) > 0
 
 
 def test_reduce_attention_is_the_same_function(params, apply):

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import dit_attention, dit_block
-from wh0_jax.paligemma import remat_block, rms_normalize, stack_layers
+from wh0_jax import dit_attention, dit_block, layer_scan
+from wh0_jax.paligemma import remat_block, remat_policy, rms_normalize, stack_layers
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
 
@@ -244,12 +244,29 @@ class DiT(nn.Module):
             else:
                 layers = [p[f"blocks_{i}"] for i in range(self.cfg.depth)]
             return dit_block.blocks(h, mod, layers, self.cfg, max_rows=self.cfg.attn_max_rows)
+        if self.cfg.scan_layers and self.cfg.scan_impl == "buffers" and self.cfg.scan_unroll <= 1 \
+                and not self.is_initializing():
+            return self._scan_buffers(h, c, mod)
         if self.cfg.scan_layers:
             h, _ = self.blocks(h, c, mod)
         else:
             for i, block in enumerate(self.blocks):
                 h, _ = block(h, c, None if mod is None else mod[i])
         return h
+
+    def _scan_buffers(self, h, c, mod):
+        """The scanned blocks through `layer_scan.scan_layers` (each block's slice of the stacked params, and of
+        `mod` when given), rematerialised per the config as `stack_layers` does."""
+        block = DiTBlock(self.cfg, parent=None)  # unbound: applied to each block's slice of the stack
+
+        # c rides in the carry, unchanged: the scan's consts get no gradient, and c's comes from every block.
+        def layer(h_c, p_mod, _):
+            (h, c), (p, m) = h_c, p_mod
+            return block.apply({"params": p}, h, c, m)[0], c
+
+        if self.cfg.remat_policy != "none":
+            layer = jax.checkpoint(layer, policy=remat_policy(self.cfg.remat_policy), prevent_cse=False)
+        return layer_scan.scan_layers(layer, (h, c), (self.variables["params"]["blocks"], mod))[0]
 
     def output(self, h: Float[Array, "n s d"], final_mod: Float[Array, "n 2d"]) -> Float[Array, "n t a"]:
         """The last `chunk` tokens through the modulated final layer (final_mod = final_adaLN(silu(c))) -> f32."""

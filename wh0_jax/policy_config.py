@@ -24,6 +24,10 @@ class DiTConfig:
     remat_policy: str = "none"
     scan_layers: bool = True
     scan_unroll: int = 1
+    # The scan over the blocks, as the decoder's (`PaliGemmaConfig.scan_impl`): "buffers" (`layer_scan`, whose
+    # residual and gradient buffers are not zero-filled first) or "lax" (flax's scan, `lax.scan`). The same
+    # function and gradient; "buffers" needs scan_unroll 1 (else "lax" is used).
+    scan_impl: Literal["lax", "buffers"] = "buffers"
     # The blocks' attention over their 18 tokens: "einsum" (two batched matmuls around a softmax) or "reduce" (the
     # same sums as broadcast multiplies reduced over head_dim and over the keys: XLA fuses each, with the QK norm
     # and the softmax's scaling, into one reduction kernel; at inference a block's attention is a few microsecond
