@@ -93,7 +93,8 @@ VARIANTS = {
     # was 1.023x and 1.014x it on an H100, 2026-12-22).
     "scan_lax": (["--set", "policy.backbone.scan_impl=lax"], ""),
     # The DiT's blocks through flax's scan (`lax.scan`), as before 2026-12-22's sixteenth session; the default
-    # scans them through `layer_scan` too (no zero fill of their residual and gradient buffers, about 1 ms).
+    # scans them through `layer_scan` too (no zero fill of their residual and gradient buffers, about 1 ms): on an
+    # H100 (2026-12-22) the base was 1.000x this.
     "dit_scan_lax": (["--set", "policy.dit.scan_impl=lax"], ""),
     # The decoder's (and the tower's) q|k|v and gate|up kernels held packed in the params, as the export holds them
     # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
@@ -112,11 +113,13 @@ VARIANTS = {
     # The decoder's RMSNorms through XLA's derivative (`policy.backbone.norm_impl=xla`): several fusions a norm,
     # each reading the layer's activations again (0.8-0.9 ms of a layer's backward in the H100's step,
     # 2026-12-22); the base's (the paper configs') backward is one Pallas kernel a norm (`wh0_jax/rms_norm.py`),
-    # which also sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream.
+    # which also sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream. The
+    # base was 1.010x this on an H100 (2026-12-22).
     "norm_xla": (["--set", "policy.backbone.norm_impl=xla"], ""),
     # The kernel for the norms before the attention and the MLP only, and for the one before the MLP only: a
     # kernel reads a stacked residual (the post-sublayer norms' inputs, the layer's input) as a copy of the
-    # layer's slice, which XLA's fusions read in place (2026-12-22: a 262 us fusion a layer of such copies).
+    # layer's slice, which XLA's fusions read in place (2026-12-22: a 262 us fusion a layer of such copies). On an
+    # H100 (2026-12-22) 0.998x and 0.995x the base: not taken.
     "norm_pallas_pre": (["--set", "policy.backbone.norm_impl=pallas_pre"], ""),
     "norm_pallas_mlp": (["--set", "policy.backbone.norm_impl=pallas_mlp"], ""),
     # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on

@@ -237,6 +237,22 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
         "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
 
 
+def test_rms_norm_bench_runs_and_writes_json(tmp_path):
+    """bench/rms_norm.py at a tiny shape: a row per norm kind and implementation (the kernel in the interpreter),
+    each timed, the kernel's gradients within bf16 rounding of XLA's."""
+    out = tmp_path / "norm.json"
+    r = subprocess.run([sys.executable, "bench/rms_norm.py", "--batch", "2", "--seq", "9", "--width", "48",
+                        "--iters", "2", "--blocks", "8,1,4", "--blocks", "16,4,4", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [(row["kind"], row["impl"]) for row in res["rows"]] == [
+        (k, i) for k in ("pre_attn", "pre_mlp", "post") for i in ("xla", "pallas 8,1,4", "pallas 16,4,4")]
+    assert all("error" not in row and row["ms"] > 0 for row in res["rows"]), res["rows"]
+    assert all(row["max_rel_err"] < 2e-2 for row in res["rows"]), res["rows"]
+    assert res["shape"] == [2, 9, 48] and "GB/s" in r.stdout
+
+
 def test_every_suite_variant_names_real_config_keys_and_xla_flags():
     """Each entry of the suite's VARIANTS overrides keys the paper config has (with values it takes) and passes
     XLA_FLAGS in --flag=value form, so no variant fails on the GPU for a typo."""
