@@ -73,7 +73,7 @@ def test_off_a_gpu_pallas_is_the_xla_function():
     """Without the interpreter flag, impl "pallas" off a GPU is the "xla" function: no kernel, same gradient."""
     x = jax.random.normal(jax.random.key(1), (2, 3, 32))
     w = jnp.linspace(-0.5, 0.5, 32)
-    cts = (jnp.ones((2, 2, 3, 32)),)[0]
+    cts = jnp.ones((2, 2, 3, 32))
     f = lambda impl: jax.grad(_loss(impl, cts, 1, True), (0, 1))  # noqa: E731
     jaxpr = jax.make_jaxpr(f("pallas"))(x, w).jaxpr
     assert not any(e.primitive.name == "pallas_call" for e in all_eqns(jaxpr))

@@ -44,6 +44,19 @@ def batch_mesh():
     return _BATCH_MESH.get()
 
 
+def batch_shards(batch: int):
+    """(mesh, axes) to run a kernel per batch shard over, inside `batch_sharded`: the context's axes of more than
+    one device, when they divide `batch`; None outside the context or where they do not (XLA's placement then)."""
+    ctx = batch_mesh()
+    if ctx is None:
+        return None
+    mesh, axes = ctx
+    axes = tuple(a for a in axes if a in mesh.shape and mesh.shape[a] > 1)
+    if not axes or batch % math.prod(mesh.shape[a] for a in axes):
+        return None
+    return mesh, axes
+
+
 @contextlib.contextmanager
 def batch_sharded(mesh, axes):
     """While tracing inside this context, `attention` runs its kernels on each device's shard of the batch
@@ -540,16 +553,13 @@ def attention(q, k, v, kv_valid, *, scale: float, softcap: float | None, blocks:
     dtype before the second product). Differentiable in q, k, v (custom VJP with its own backward kernels).
     """
     blocks = blocks or Blocks()
-    ctx = batch_mesh()
-    if ctx is not None:
-        mesh, axes = ctx
-        axes = tuple(a for a in axes if a in mesh.shape and mesh.shape[a] > 1)
-        shards = math.prod(mesh.shape[a] for a in axes)
-        if axes and q.shape[0] % shards == 0:  # else XLA's (gathered) placement: the same numbers
-            local = functools.partial(_attention, scale=scale, softcap=softcap, blocks=blocks, interpret=interpret)
-            spec = P(axes)
-            return jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 4, out_specs=spec, check_vma=False)(
-                q, k, v, kv_valid)
+    shards = batch_shards(q.shape[0])  # None: XLA's (gathered) placement, the same numbers
+    if shards is not None:
+        mesh, axes = shards
+        local = functools.partial(_attention, scale=scale, softcap=softcap, blocks=blocks, interpret=interpret)
+        spec = P(axes)
+        return jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 4, out_specs=spec, check_vma=False)(
+            q, k, v, kv_valid)
     return _attention(q, k, v, kv_valid, scale=scale, softcap=softcap, blocks=blocks, interpret=interpret)
 
 

@@ -240,12 +240,6 @@ def packed_projection(x, kernel, bias, sizes, dtype):
     return jnp.split(y, np.cumsum(sizes)[:-1].tolist(), axis=x.ndim - 1)
 
 
-def rms_normalize(x, eps: float):
-    """x / rms(x) over the last axis, in float32 (callers apply their own weight and cast back)."""
-    # The mean square is named: a remat policy that saves it spares the backward the reduction over the row.
-    return x.astype(jnp.float32) * jax.lax.rsqrt(rms_norm.mean_square(x) + eps)
-
-
 class RMSNorm(nn.Module):
     """Gemma RMSNorm: x / rms(x) * (1 + w), computed in float32 (`rms_norm.rms_norm`: `outputs` copies of the
     result, then x itself if `passthrough`, so their gradients meet in the backward kernel of impl "pallas")."""
@@ -445,6 +439,17 @@ def apply_rope(x: Float[Array, "b t n h"], positions: Int[Array, "b t"], theta: 
     return out.astype(x.dtype)
 
 
+# The decoder's norms that take the backward kernel under each `norm_impl` (the others take XLA's derivative).
+_NORM_KERNELS = {"pallas": ("pre_attn_norm", "post_attn_norm", "pre_mlp_norm", "post_mlp_norm", "final_norm"),
+                 "pallas_pre": ("pre_attn_norm", "pre_mlp_norm"), "pallas_mlp": ("pre_mlp_norm",)}
+
+
+def _rms_norm(cfg: PaliGemmaConfig, name: str) -> RMSNorm:
+    """The decoder's RMSNorm `name`, with the backward `cfg.norm_impl` gives it."""
+    impl = "pallas" if name in _NORM_KERNELS.get(cfg.norm_impl, ()) else "xla"
+    return RMSNorm(cfg.rms_eps, impl=impl, blocks=cfg.norm_blocks, name=name)
+
+
 class DecoderBlock(nn.Module):
     cfg: PaliGemmaConfig
 
@@ -460,10 +465,7 @@ class DecoderBlock(nn.Module):
         init = nn.initializers.lecun_normal() if cfg.init_std is None else nn.initializers.normal(cfg.init_std)
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, use_bias=False, dtype=dt,
                                                             param_dtype=pdt, kernel_init=init, name=name)
-        kernel = {"pallas": ("pre_attn_norm", "post_attn_norm", "pre_mlp_norm", "post_mlp_norm"),
-                  "pallas_pre": ("pre_attn_norm", "pre_mlp_norm"), "pallas_mlp": ("pre_mlp_norm",)}
-        norm = lambda name: RMSNorm(cfg.rms_eps, impl="pallas" if name in kernel.get(cfg.norm_impl, ()) else "xla",
-                                    blocks=cfg.norm_blocks, name=name)
+        norm = lambda name: _rms_norm(cfg, name)
         # One copy of the normed x per projection that reads it (q, k, v; fused: q, or q and k|v) and x itself for
         # the residual stream: the backward kernel of norm_impl "pallas" sums their gradients (rms_norm.py).
         packed = cfg.packed_projections or cfg.fuse_projections
@@ -543,8 +545,7 @@ class Decoder(nn.Module):
             # keep_last static: every call passes it (None but for the last layer of `_layers_keep_last`)
             block = remat_block(DecoderBlock, cfg, static_argnums=(4,))
             self.layer_list = [block(cfg, name=f"layers_{i}") for i in range(cfg.depth)]
-        self.final_norm = RMSNorm(cfg.rms_eps, impl="pallas" if cfg.norm_impl == "pallas" else "xla",
-                                  blocks=cfg.norm_blocks, name="final_norm")
+        self.final_norm = _rms_norm(cfg, "final_norm")
 
     def embed(self, tokens: Int[Array, "b l"]) -> Float[Array, "b l d"]:
         # transformers casts sqrt(width) to the weight dtype before multiplying.

@@ -62,8 +62,18 @@ def mean_square(x):
     return checkpoint_name(jnp.mean(x32 * x32, axis=-1, keepdims=True), "rms_mean_square")
 
 
-def _normalize(x, scale, eps, ms):
-    return (x.astype(jnp.float32) * jax.lax.rsqrt(ms + eps) * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+def rms_normalize(x, eps: float, ms=None):
+    """x / rms(x) over the last axis, in float32 (callers apply their own weight and cast back); ms: x's
+    `mean_square`, when the caller has it."""
+    # The mean square is named: a remat policy that saves it spares the backward the reduction over the row.
+    return x.astype(jnp.float32) * jax.lax.rsqrt((mean_square(x) if ms is None else ms) + eps)
+
+
+def _forward(x, scale, eps, outputs, passthrough):
+    """-> (the outputs: `outputs` copies of the normed x, then x if passthrough; x's mean square)."""
+    ms = mean_square(x)
+    y = (rms_normalize(x, eps, ms) * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+    return (y,) * outputs + ((x,) if passthrough else ()), ms
 
 
 def rms_norm(x, scale, eps: float, *, outputs: int = 1, passthrough: bool = False, impl: str = "xla",
@@ -84,21 +94,18 @@ def rms_norm(x, scale, eps: float, *, outputs: int = 1, passthrough: bool = Fals
     if impl == "pallas" and (on_gpu or INTERPRET_OFF_GPU):
         res = _norm(x, scale, float(eps), outputs, passthrough, blocks or Blocks(), not on_gpu)
     else:
-        y = _normalize(x, scale, eps, mean_square(x))
-        res = (y,) * outputs + ((x,) if passthrough else ())
+        res = _forward(x, scale, eps, outputs, passthrough)[0]
     return res[0] if len(res) == 1 else res
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
 def _norm(x, scale, eps, outputs, passthrough, blocks, interpret):
-    y = _normalize(x, scale, eps, mean_square(x))
-    return (y,) * outputs + ((x,) if passthrough else ())
+    return _forward(x, scale, eps, outputs, passthrough)[0]
 
 
 def _norm_fwd(x, scale, eps, outputs, passthrough, blocks, interpret):
-    ms = mean_square(x)
-    y = _normalize(x, scale, eps, ms)
-    return (y,) * outputs + ((x,) if passthrough else ()), (x, ms, scale)
+    res, ms = _forward(x, scale, eps, outputs, passthrough)
+    return res, (x, ms, scale)
 
 
 def _norm_bwd(eps, outputs, passthrough, blocks, interpret, res, cts):
@@ -117,19 +124,16 @@ def backward(x, ms, scale, dys, dpass=None, *, eps: float, blocks: Blocks | None
     blocks = blocks or Blocks()
     dys = tuple(dys)
     run = functools.partial(_backward_rows, eps=eps, blocks=blocks, interpret=interpret)
-    ctx = flash_attention.batch_mesh()
-    if ctx is not None and x.ndim >= 2:
-        mesh, axes = ctx
-        axes = tuple(a for a in axes if a in mesh.shape and mesh.shape[a] > 1)
-        shards = math.prod(mesh.shape[a] for a in axes)
-        if axes and x.shape[0] % shards == 0:
-            spec = P(axes)
-            extra = () if dpass is None else (dpass,)
-            local = lambda x, ms, scale, dys, *extra: run(x, ms, scale, dys, extra[0] if extra else None)
-            dx, partial = jax.shard_map(
-                local, mesh=mesh, in_specs=(spec, spec, P(), (spec,) * len(dys)) + (spec,) * len(extra),
-                out_specs=(spec, spec), check_vma=False)(x, ms, scale, dys, *extra)
-            return dx, partial.sum(axis=0)
+    shards = flash_attention.batch_shards(x.shape[0]) if x.ndim >= 2 else None
+    if shards is not None:
+        mesh, axes = shards
+        spec = P(axes)
+        extra = () if dpass is None else (dpass,)
+        local = lambda x, ms, scale, dys, *extra: run(x, ms, scale, dys, extra[0] if extra else None)
+        dx, partial = jax.shard_map(
+            local, mesh=mesh, in_specs=(spec, spec, P(), (spec,) * len(dys)) + (spec,) * len(extra),
+            out_specs=(spec, spec), check_vma=False)(x, ms, scale, dys, *extra)
+        return dx, partial.sum(axis=0)
     dx, partial = run(x, ms, scale, dys, dpass)
     return dx, partial.sum(axis=0)
 
