@@ -227,24 +227,58 @@ def profile_breakdown(lowered, compiled, state, batch, steps: int = 3, top: int 
     return pr
 
 
-def matmul_tflops() -> float | None:
-    """Measured bf16 dense matmul rate of device 0 (8192^3, median of 20)."""
+# Dense bf16 tensor-core peak from the vendors' datasheets (TFLOP/s, no sparsity), by `device_kind` prefix.
+DATASHEET_BF16_TFLOPS = {
+    "NVIDIA H100 80GB HBM3": 989.4,  # H100 SXM
+    "NVIDIA H100 PCIe": 756.0,
+    "NVIDIA H100 NVL": 835.0,
+    "NVIDIA H200": 989.4,
+    "NVIDIA A100": 312.0,
+}
+
+
+def datasheet_tflops(device_kind: str) -> float | None:
+    for k, v in DATASHEET_BF16_TFLOPS.items():
+        if device_kind.startswith(k):
+            return v
+    return None
+
+
+def matmul_tflops(n: int = 8192, chain: int = 32, reps: int = 5) -> float | None:
+    """Sustained bf16 matmul rate of device 0: `chain` dependent n^3 products in one program, best of `reps`.
+
+    One product per dispatch times launch gaps and the clock ramp with it; a chain inside one jit keeps the
+    card busy for about `chain` x 1.4 ms (n = 8192) per measurement, after a warm-up of the same length.
+    """
     import jax
     import jax.numpy as jnp
 
     if jax.devices()[0].platform == "cpu":
         return None
-    n = 8192
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
-    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
-    f = jax.jit(lambda x, y: x @ y)
-    f(a, b).block_until_ready()
+    x = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
+    # Scaled so that repeated products keep unit variance (no overflow to inf, which would change the work).
+    w = (jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32) / n ** 0.5).astype(jnp.bfloat16)
+
+    @jax.jit
+    def f(x, w):
+        return jax.lax.fori_loop(0, chain, lambda _, y: y @ w, x)
+
+    f(x, w).block_until_ready()
+    f(x, w).block_until_ready()
     ts = []
-    for _ in range(20):
+    for _ in range(reps):
         t0 = time.perf_counter()
-        f(a, b).block_until_ready()
+        f(x, w).block_until_ready()
         ts.append(time.perf_counter() - t0)
-    return 2 * n ** 3 / statistics.median(ts) / 1e12
+    return 2 * n ** 3 * chain / min(ts) / 1e12
+
+
+def device_peak() -> dict:
+    """The device's datasheet bf16 peak and its measured sustained matmul rate (None on CPU)."""
+    import jax
+
+    kind = jax.devices()[0].device_kind
+    return {"device_kind": kind, "datasheet_tflops": datasheet_tflops(kind), "matmul_tflops": matmul_tflops()}
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -257,18 +291,21 @@ def main(argv=None):
         print("RESULT " + json.dumps(run_one(json.loads(a.one))), flush=True)
         return 0
     if a.one_matmul:
-        print("RESULT " + json.dumps(matmul_tflops()), flush=True)
+        print("RESULT " + json.dumps(device_peak()), flush=True)
         return 0
     sets = dict(kv.split("=", 1) for kv in a.set)
     batches = [int(x) for x in a.batch.split(",")]
     remats = a.remat.split(",") if a.remat else [None]
     attns = a.attn.split(",") if a.attn else [None]
-    peak = a.peak_tflops
-    if peak is None and not a.no_matmul:
+    dev = {"device_kind": None, "datasheet_tflops": None, "matmul_tflops": None}
+    if not a.no_matmul:
         # In a subprocess: a JAX client in this process would hold most of the card during the sweep.
         out = subprocess.run([sys.executable, __file__, "--one-matmul"], capture_output=True, text=True)
         lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
-        peak = json.loads(lines[-1][7:]) if lines else None
+        dev = json.loads(lines[-1][7:]) if lines else dev
+    # MFU's denominator: --peak-tflops, else the datasheet's dense bf16 peak, else the measured matmul rate.
+    peak = a.peak_tflops or dev["datasheet_tflops"] or dev["matmul_tflops"]
+    peak_src = "given" if a.peak_tflops else "datasheet" if dev["datasheet_tflops"] else "measured matmul"
     rows = []
     for remat, attn, batch in itertools.product(remats, attns, batches):
         spec = dict(config=a.config, batch=batch, remat=remat, attn=attn, prompt_len=a.prompt_len,
@@ -290,29 +327,38 @@ def main(argv=None):
         except subprocess.TimeoutExpired:
             row = {**spec, "error": f"timeout after {a.timeout}s"}
         row["wall_s"] = time.perf_counter() - t0
-        if peak and "model_flops" in row:
-            row["peak_tflops"] = peak
-            row["mfu"] = row["model_flops"] / row["step_s_median"] / (peak * 1e12)
+        if "model_flops" in row and "step_s_median" in row:
+            achieved = row["model_flops"] / row["step_s_median"] / 1e12
+            row["model_tflops"] = achieved
+            if peak:
+                row["peak_tflops"], row["peak_source"] = peak, peak_src
+                row["mfu"] = achieved / peak
+            if dev["matmul_tflops"]:
+                row["of_matmul_rate"] = achieved / dev["matmul_tflops"]
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "flop_terms"}), file=sys.stderr, flush=True)
-    print_table(rows, peak)
+    print_table(rows, peak, peak_src, dev)
     for r in rows:
         if isinstance(r.get("profile"), dict):
             print_profile(r["profile"], f"kernel time per step, batch {r['batch']} {r['remat']} {r['attn']}")
     if a.json_out:
-        write_json(a.json_out, {"peak_tflops_measured": peak, "rows": rows}, indent=2)
+        write_json(a.json_out, {"device": dev, "peak_tflops": peak, "peak_source": peak_src, "rows": rows},
+                   indent=2)
     return 0 if all("error" not in r for r in rows) else 1
 
 
-def print_table(rows, peak):
+def print_table(rows, peak, peak_src, dev):
     ok = [r for r in rows if "flop_terms" in r]
     if ok:
         print("\nmodel FLOPs per step, term by term (first row):")
         for k, v in ok[0]["flop_terms"].items():
             print(f"  {k:<40} {v:.4g}")
         print(f"  {'total':<40} {ok[0]['model_flops']:.4g}")
-    print(f"\nbf16 matmul peak measured: {peak:.1f} TFLOP/s" if peak else "\nbf16 matmul peak: not measured")
-    hdr = ["batch", "remat", "attn", "softcap", "step_med_s", "p10", "p90", "samples/s", "MFU", "mem_GiB", "compile_s"]
+    if dev.get("device_kind"):
+        print(f"\ndevice: {dev['device_kind']}; datasheet bf16 peak: {dev['datasheet_tflops'] or 'unknown'} TFLOP/s; "
+              f"sustained bf16 matmul measured: {dev['matmul_tflops'] or 0:.1f} TFLOP/s")
+    print(f"MFU against {peak:.1f} TFLOP/s ({peak_src})" if peak else "MFU: no peak (--no-matmul)")
+    hdr = ["batch", "remat", "attn", "softcap", "step_med_s", "p10", "p90", "samples/s", "TFLOP/s", "MFU", "mem_GiB", "compile_s"]
     print(" | ".join(f"{h:>11}" for h in hdr))
     for r in rows:
         if "error" in r:
@@ -320,7 +366,7 @@ def print_table(rows, peak):
             continue
         vals = [r["batch"], r["remat"], r["attn"], r["softcap_applied"], f"{r['step_s_median']:.4f}",
                 f"{r['step_s_p10']:.4f}", f"{r['step_s_p90']:.4f}", f"{r['samples_per_s']:.1f}",
-                f"{r['mfu']:.1%}" if "mfu" in r else "-",
+                f"{r['model_tflops']:.1f}" if "model_tflops" in r else "-", f"{r['mfu']:.1%}" if "mfu" in r else "-",
                 f"{r['peak_mem_gib']:.1f}" if r["peak_mem_gib"] is not None else "-", f"{r['compile_s']:.1f}"]
         print(" | ".join(f"{str(v):>11}" for v in vals))
 

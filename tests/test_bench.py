@@ -16,7 +16,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_train_step_bench_runs_and_writes_json(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "wh0_jax.cli", "bench", "train", "--config", "tiny", "--batch", "2",
-                        "--steps", "2", "--warmup", "1", "--no-matmul", "--profile", "--json-out", str(out)],
+                        "--steps", "2", "--warmup", "1", "--no-matmul", "--peak-tflops", "100", "--profile",
+                        "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     rows = json.loads(out.read_text())["rows"]
@@ -25,6 +26,9 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
     assert row["batch"] == 2 and row["step_s_median"] > 0 and row["softcap_applied"]
     assert abs(row["samples_per_s"] - 2 / row["step_s_median"]) < 1e-6
     assert row["model_flops"] == sum(row["flop_terms"].values()) > 0
+    # MFU: the achieved model rate over the given peak (the datasheet's when none is given, on a GPU)
+    assert row["model_tflops"] == pytest.approx(row["model_flops"] / row["step_s_median"] / 1e12)
+    assert row["peak_source"] == "given" and row["mfu"] == pytest.approx(row["model_tflops"] / 100)
     assert "samples/s" in r.stdout and "lm_fwd_bwd" in r.stdout  # the table and the FLOP terms are printed
     # --profile: the trace is read back (the CPU has no GPU kernels; the timed executable is the traced one)
     assert row["profile"]["compiler_options"] == "default" and row["profile"]["wall_ms"] > 0
