@@ -13,13 +13,25 @@ def _demo(args) -> int:
     return 0
 
 
+def _json_arg(text: str | None, flag: str):
+    if not text:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{flag}: not valid JSON ({e}): {text}") from e
+    if not isinstance(value, dict):
+        raise ValueError(f"{flag}: expected a JSON object, got {text}")
+    return value
+
+
 def _convert(args, source: str) -> int:
     from wh0_jax.data.convert import convert
 
     lerobot = None
     if args.format == "lerobot":
-        lerobot = {"columns": json.loads(args.columns) if args.columns else None, "camera": args.camera,
-                   "meta": json.loads(args.meta) if args.meta else None}
+        lerobot = {"columns": _json_arg(args.columns, "--columns"), "camera": args.camera,
+                   "meta": _json_arg(args.meta, "--meta"), "wrist_hook": args.wrist_hook}
     convert(args.inputs, args.out, source=source, fmt=args.format, split=args.split, image_size=args.image_size,
             stats=args.stats, tokenizer=args.tokenizer, shard_size=args.shard_size, video_root=args.video_root,
             lerobot=lerobot, verbose=True)
@@ -67,9 +79,12 @@ def main(argv: list[str] | None = None) -> int:
         c.add_argument("--tokenizer", default=None, help="tokenizer directory to copy into the dataset")
         c.add_argument("--shard-size", type=int, default=4096)
         c.add_argument("--video-root", default=None, help="vitra: folder of <video_name>.mp4 files")
-        c.add_argument("--columns", default=None, help='lerobot: JSON {"right_transl": "<column>", ...}')
+        c.add_argument("--columns", default=None,
+                       help='lerobot: JSON {"right_transl": "<column>" or "<column>[a:b]", ...}')
         c.add_argument("--camera", default=None, help="lerobot: video feature key (default: the first)")
         c.add_argument("--meta", default=None, help='lerobot: JSON like a meta.json ({"intrinsics": ...})')
+        c.add_argument("--wrist-hook", default=None, help="lerobot: module:function (or file.py:function) "
+                                                          "computing the wrist pose per frame (data/README.md)")
         c.set_defaults(fn=lambda a, s=source: _convert(a, s))
 
     s = sub.add_parser("stats", help="compute normalisation stats from a dataset's human data (no image decode)")

@@ -91,7 +91,34 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
     Every frame with an image becomes a sample (make_sample, unnormalised). Stats: `stats` (e.g. VITRA's file)
     is copied in; otherwise they are recomputed from the dataset's WM-H samples. Returns out.
     """
+    created = not os.path.exists(out)
     os.makedirs(out, exist_ok=True)
+    writers: dict[str, records.ShardWriter] = {}
+    try:
+        n_eps, n_samples = _convert_into(inputs, out, writers, source=source, fmt=fmt, split=split,
+                                         image_size=image_size, stats=stats, tokenizer=tokenizer,
+                                         shard_size=shard_size, video_root=video_root, lerobot=lerobot)
+    except BaseException:
+        # Nothing half-written: this call's shards go, and so does the folder if this call made it.
+        for w in writers.values():
+            w.abort()
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    if not stats:
+        try:
+            compute_dataset_stats(out, split=split)
+        except ValueError as e:
+            print(f"warning: no normalisation stats written: {e}")
+    if verbose:
+        print(f"{out}: {n_eps} episodes, {n_samples} samples added to split {split!r}")
+    return out
+
+
+def _convert_into(inputs, out: str, writers: dict, *, source: str, fmt: str, split: str, image_size: int,
+                  stats: str | None, tokenizer: str | None, shard_size: int, video_root: str | None,
+                  lerobot: dict | None) -> tuple[int, int]:
+    """The shards, tokenizer and manifest of `convert`; -> (episodes, samples) added."""
     path = os.path.join(out, records.MANIFEST)
     manifest = records.read_manifest(out) if os.path.exists(path) else None
     if manifest and manifest["image_size"] != image_size:
@@ -102,7 +129,6 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
         with open(os.path.join(out, manifest["instructions"])) as f:
             old_texts = json.load(f)
     existing = splits.get(split, [])
-    writers: dict[str, records.ShardWriter] = {}
     n_eps, n_samples = 0, 0
     for ep, frames in iter_episodes(inputs, fmt, source, video_root, lerobot):
         src = ep["source"]
@@ -133,14 +159,7 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
     keep = {k: v for k, v in (manifest or {}).items() if k in ("episodes",)}
     records.write_manifest(out, splits, image_size=image_size, stats=stats_name if stats else None,
                            tokenizer=tok, extra=keep, instructions={sp: sorted(t) for sp, t in texts.items()})
-    if not stats:
-        try:
-            compute_dataset_stats(out, split=split)
-        except ValueError as e:
-            print(f"warning: no normalisation stats written: {e}")
-    if verbose:
-        print(f"{out}: {n_eps} episodes, {n_samples} samples added to split {split!r}")
-    return out
+    return n_eps, n_samples
 
 
 def _ensure_tokenizer(out: str, tokenizer: str | None, manifest: dict | None, texts: dict) -> str:

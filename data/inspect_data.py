@@ -11,6 +11,7 @@ from wh0_jax.data import records
 from wh0_jax.types import HANDS, hand_slice
 
 TILE = 192
+BAR = (160, 90, 30)  # BGR colour of histogram bars
 
 
 def _trajectory_uv(sample: dict, hand: str, size: int) -> np.ndarray | None:
@@ -57,6 +58,17 @@ def contact_sheet(samples: list[dict], cols: int = 4) -> np.ndarray:
     return np.concatenate(rows, 0)
 
 
+def histogram_counts(v: np.ndarray, bins: int) -> tuple[np.ndarray, bool]:
+    """Counts [bins] of finite values v, and whether v is constant up to float32 rounding (then all counts sit
+    in the middle bin: np.histogram cannot split a range narrower than the dtype's spacing into bins)."""
+    lo, hi = float(v.min()), float(v.max())
+    if hi - lo <= 8 * float(np.spacing(np.float32(max(abs(lo), abs(hi))))):
+        cnt = np.zeros(bins, np.int64)
+        cnt[bins // 2] = v.size
+        return cnt, True
+    return np.histogram(v.astype(np.float64), bins=bins, range=(lo, hi))[0], False
+
+
 def histograms(values: np.ndarray, names: list[str], cols: int = 12, bins: int = 30) -> np.ndarray:
     """BGR grid of per-dimension histograms. values [n, d]."""
     w, h = 110, 70
@@ -68,15 +80,15 @@ def histograms(values: np.ndarray, names: list[str], cols: int = 12, bins: int =
         v = v[np.isfinite(v)]
         if v.size == 0:
             continue
-        cnt, _ = np.histogram(v, bins=bins)
+        cnt, constant = histogram_counts(v, bins)
         x0, y0 = (j % cols) * w, (j // cols) * h
         top = cnt.max() or 1
         for b, c in enumerate(cnt):
             bh = int((h - 24) * c / top)
-            cv2.rectangle(out, (x0 + 4 + b * 3, y0 + h - 12 - bh), (x0 + 5 + b * 3, y0 + h - 12), (160, 90, 30), -1)
+            cv2.rectangle(out, (x0 + 4 + b * 3, y0 + h - 12 - bh), (x0 + 5 + b * 3, y0 + h - 12), BAR, -1)
         cv2.putText(out, names[j], (x0 + 3, y0 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
-        cv2.putText(out, f"{v.min():.2g}..{v.max():.2g}", (x0 + 3, y0 + h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.27,
-                    (80, 80, 80), 1)
+        label = f"= {v[0]:.3g}" if constant else f"{v.min():.2g}..{v.max():.2g}"
+        cv2.putText(out, label, (x0 + 3, y0 + h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.27, (80, 80, 80), 1)
     return out
 
 

@@ -193,6 +193,19 @@ class ShardWriter:
         self._finish()
         return self.shards
 
+    def abort(self) -> None:
+        """Removes every shard this writer wrote (finished or not): a failed conversion leaves none behind."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+            if os.path.exists(self._tmp):
+                os.remove(self._tmp)
+        for sh in self.shards:
+            path = os.path.join(self.out_dir, sh["path"])
+            if os.path.exists(path):
+                os.remove(path)
+        self.shards = []
+
 
 def write_manifest(out_dir: str, splits: dict[str, list[dict]], *, image_size: int, stats: str | None,
                    tokenizer: str | None, extra: dict | None = None, instructions: dict | None = None) -> str:

@@ -181,7 +181,8 @@ def test_convert_rejects_nan_and_missing_fields(tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, "ds", "manifest.json"))
 
 
-def test_convert_lerobot(tmp_path):
+@pytest.mark.parametrize("version", ["v2.0", "v2.1"])
+def test_convert_lerobot_v2(tmp_path, version):
     pa = pytest.importorskip("pyarrow")
     import pyarrow.parquet as pq
 
@@ -192,18 +193,21 @@ def test_convert_lerobot(tmp_path):
     vdir = root / "videos" / "chunk-000" / "observation.images.head"
     vdir.mkdir(parents=True)
     n = ep["extrinsics"].shape[0]
-    info = {"total_episodes": 1, "chunks_size": 1000, "fps": 30,
+    info = {"codebase_version": version, "total_episodes": 1, "chunks_size": 1000, "fps": 30,
             "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
             "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
             "features": {"observation.images.head": {"dtype": "video", "shape": [64, 64, 3],
                                                      "names": ["height", "width", "channel"]}}}
     (root / "meta" / "info.json").write_text(json.dumps(info))
     (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": ep["instruction"]}) + "\n")
+    (root / "meta" / "episodes.jsonl").write_text(json.dumps({"episode_index": 0, "tasks": [ep["instruction"]],
+                                                              "length": n}) + "\n")
     table = pa.table({"wrist_pos": [list(x) for x in ep["right_transl"]],
                       "wrist_rotvec": [list(x) for x in axis_angle_from_matrix(ep["right_rot"])],
                       "mano_pose": [list(x) for x in axis_angle_from_matrix(ep["right_pose"]).reshape(n, 45)],
                       "extrinsics": [list(x) for x in ep["extrinsics"].reshape(n, 16)],
-                      "frame_index": list(range(n)), "task_index": [0] * n})
+                      "timestamp": [t / 30 for t in range(n)], "frame_index": list(range(n)),
+                      "episode_index": [0] * n, "index": list(range(n)), "task_index": [0] * n})
     pq.write_table(table, root / "data" / "chunk-000" / "episode_000000.parquet")
     writer = cv2.VideoWriter(str(vdir / "episode_000000.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 64))
     for t in range(n):
