@@ -466,12 +466,17 @@ def _episode_rows(ep: dict, cache: dict):
     return table
 
 
-def _video_duration_s(path: str) -> float | None:
+def _video_duration_s(path: str, codec: str | None = None) -> float | None:
+    """The container's duration (None when it does not say); raises when OpenCV cannot decode the first frame."""
     cap = cv2.VideoCapture(path)
     try:
         if not cap.isOpened():
             raise ValueError(f"{path}: cannot open video")
         n, fps = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
+        if not cap.read()[0]:
+            raise ValueError(f"{path}: OpenCV {cv2.__version__} decodes no frame of this video (codec "
+                             f"{codec or 'unknown'}); LeRobot's default AV1 needs an OpenCV wheel that bundles the dav1d "
+                             f"decoder: pip install 'wh0-jax[lerobot]' (opencv-python-headless >= 4.14, not 5.0)")
         return n / fps if n > 0 and fps > 0 else None
     finally:
         cap.release()
@@ -571,12 +576,13 @@ def read_lerobot_episodes(root: str, *, columns: dict | None = None, camera: str
     tasks = _tasks_table(root, version) if "instruction" not in meta else {}
     # Every file the episodes point at exists, and the mp4s are as long as the spans, before anything is yielded.
     durations = {}
+    codec = (features[camera].get("info") or {}).get("video.codec")
     for ep in episodes:
         for key in ("data", "video"):
             if not os.path.isfile(ep[key]):
                 raise FileNotFoundError(f"episode {ep['index']}: {ep[key]}: missing (named by {ep['where']})")
         if ep["video"] not in durations:
-            durations[ep["video"]] = _video_duration_s(ep["video"])
+            durations[ep["video"]] = _video_duration_s(ep["video"], codec)
         end, dur = ep["span"][1], durations[ep["video"]]
         if end is not None and dur is not None and end > dur + 1.5 / float(info.get("fps", 30)):
             raise ValueError(f"episode {ep['index']}: {ep['video']}: video lasts {dur:.4f} s, but the episode's span "

@@ -157,7 +157,7 @@ def _edit_episodes(root, **changes):
     pq.write_table(table, path)
 
 
-def test_v3_bad_input_names_episode_and_file(tmp_path):
+def test_v3_bad_input_names_episode_and_file(tmp_path, monkeypatch):
     # Metadata points episode 1 at a data file that does not exist.
     root = _copy(tmp_path)
     _edit_episodes(root, **{"data/file_index": lambda e, v: 7 if e == 1 else v})
@@ -176,27 +176,22 @@ def test_v3_bad_input_names_episode_and_file(tmp_path):
     # Where the container reports no duration, decoding counts the frames of each span.
     import wh0_jax.data.readers as readers
 
-    orig = readers._video_duration_s
-    readers._video_duration_s = lambda path: None
-    try:
-        eps = read_lerobot_episodes(root, columns=COLUMNS, meta=META)
-        for _ in range(2):
-            ep, frames = next(eps)
-            list(frames)
+    monkeypatch.setattr(readers, "_video_duration_s", lambda path, codec=None: None)
+    eps = read_lerobot_episodes(root, columns=COLUMNS, meta=META)
+    for _ in range(2):
         ep, frames = next(eps)
-        with pytest.raises(ValueError, match=f"episode 2: .*{VIDEO}: 3 frames decoded in \\[1.1667, 1.4667\\) s"):
-            list(frames)
-        # ... and a failed conversion leaves no shards and no manifest in an existing dataset.
-        out = str(tmp_path / "ds")
-        convert([ROOT], out, source="teleop", fmt="lerobot", image_size=48, lerobot={"columns": COLUMNS,
-                                                                                     "meta": META})
-        before = sorted(os.listdir(out)), open(os.path.join(out, "manifest.json")).read()
-        with pytest.raises(ValueError, match="episode 2"):
-            convert([root], out, source="teleop", fmt="lerobot", image_size=48, split="eval",
-                    lerobot={"columns": COLUMNS, "meta": META})
-        assert (sorted(os.listdir(out)), open(os.path.join(out, "manifest.json")).read()) == before
-    finally:
-        readers._video_duration_s = orig
+        assert len(list(frames)) == ep["extrinsics"].shape[0]
+    ep, frames = next(eps)
+    with pytest.raises(ValueError, match=f"episode 2: .*{VIDEO}: 3 frames decoded in \\[1.1667, 1.4667\\) s"):
+        list(frames)
+    # ... and a failed conversion leaves no shards and no manifest change in an existing dataset.
+    out = str(tmp_path / "ds")
+    convert([ROOT], out, source="teleop", fmt="lerobot", image_size=48, lerobot={"columns": COLUMNS, "meta": META})
+    before = sorted(os.listdir(out)), open(os.path.join(out, "manifest.json")).read()
+    with pytest.raises(ValueError, match="episode 2"):
+        convert([root], out, source="teleop", fmt="lerobot", image_size=48, split="eval",
+                lerobot={"columns": COLUMNS, "meta": META})
+    assert (sorted(os.listdir(out)), open(os.path.join(out, "manifest.json")).read()) == before
 
 
 def test_lerobot_versions(tmp_path):
