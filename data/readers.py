@@ -272,6 +272,8 @@ def _select(columns: dict[str, np.ndarray], spec: str, where: str) -> np.ndarray
         raise ValueError(f"{where}: column {m['name']!r} is a scalar per row; {spec!r} cannot index it")
     a = int(m["a"]) if m["a"] else None
     b = int(m["b"]) if m["b"] else None
+    if not m["colon"] and a is None:
+        raise ValueError(f"{where}: column spec {spec!r}: expected 'name', 'name[a:b]' or 'name[k]'")
     out = v[:, a:b] if m["colon"] else v[:, a:a + 1 if a != -1 else None]
     if out.shape[1] == 0:
         raise ValueError(f"{where}: {spec!r} selects nothing of column {m['name']!r} (width {v.shape[1]})")
@@ -327,9 +329,9 @@ def _missing_message(where: str, missing: list[str], columns: dict, features: di
             f"frame with 'extrinsics' [T,16] base->camera) and its fingers ({{hand}}_pose, MANO [T,45], or "
             f"{{hand}}_inspire_q, 6 Inspire joint angles). The dataset's numeric columns: {cols}"
             + (f" (feature names: {'; '.join(named)})" if named else "")
-            + ". Supply them with a column mapping, e.g. columns={'right_transl': 'observation.state[0:3]', ...} "
-              "(--columns JSON), or compute them per frame with a wrist hook (wrist_hook=fn, --wrist-hook "
-              "module:function; see data/README.md).")
+            + ". Supply them with a column mapping (--columns '{\"right_transl\": \"<column>\" or "
+              "\"<column>[a:b]\", ...}', or columns= in Python), or compute them per frame with a wrist hook "
+              "(--wrist-hook module:function or file.py:function, or wrist_hook=fn); see data/README.md.")
 
 
 def _lerobot_arrays(columns: dict, cols: dict, hook, context: dict, where: str, features: dict) -> dict:
@@ -351,8 +353,8 @@ def _lerobot_arrays(columns: dict, cols: dict, hook, context: dict, where: str, 
     if "extrinsics" in arrays and arrays["extrinsics"].ndim == 2:
         arrays["extrinsics"] = arrays["extrinsics"].reshape(-1, 4, 4)
     present = [h for h in HANDS if f"{h}_transl" in arrays]
-    missing = [] if present else ["both hands: 'right_transl', 'right_rot' and 'right_pose' or 'right_inspire_q' "
-                                  "(or the same for 'left_')"]
+    missing = [] if present else ["a wrist pose for either hand ('right_transl' and 'right_rot', with 'right_pose' "
+                                  "or 'right_inspire_q' for the fingers; or the same for 'left_')"]
     for h in present:
         missing += [f"'{h}_rot'"] if f"{h}_rot" not in arrays else []
         if f"{h}_pose" not in arrays and f"{h}_inspire_q" not in arrays:
