@@ -59,10 +59,11 @@ def contact_sheet(samples: list[dict], cols: int = 4) -> np.ndarray:
 
 
 def histogram_counts(v: np.ndarray, bins: int) -> tuple[np.ndarray, bool]:
-    """Counts [bins] of finite values v, and whether v is constant up to float32 rounding (then all counts sit
-    in the middle bin: np.histogram cannot split a range narrower than the dtype's spacing into bins)."""
+    """Counts [bins] of finite values v, and whether v is constant up to float32 rounding: a span of fewer than
+    `bins` float32 steps, which has no `bins` distinct float32 bin edges (np.histogram refuses it). Such a
+    column's counts all sit in the middle bin."""
     lo, hi = float(v.min()), float(v.max())
-    if hi - lo <= 8 * float(np.spacing(np.float32(max(abs(lo), abs(hi))))):
+    if hi - lo <= bins * float(np.spacing(np.float32(max(abs(lo), abs(hi))))):
         cnt = np.zeros(bins, np.int64)
         cnt[bins // 2] = v.size
         return cnt, True
@@ -143,6 +144,10 @@ def inspect_dataset(data_dir: str, split: str = "train", out_dir: str = "inspect
         names = _dim_names("left") + _dim_names("right")
         cv2.imwrite(os.path.join(out_dir, "histograms.png"), histograms(vals[:, keep], [names[j] for j in keep]))
         report["histograms"] = os.path.join(out_dir, "histograms.png")
+        # Constant (up to float32 rounding) action dims: drawn as one bar, listed here since they often mean a
+        # sensor or column that never changed.
+        report["constant_action_dims"] = [names[j] for j in keep
+                                          if histogram_counts(vals[np.isfinite(vals[:, j]), j], 30)[1]]
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=1)
     return report

@@ -477,8 +477,9 @@ def _video_duration_s(path: str, codec: str | None = None) -> float | None:
         n, fps = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
         if not cap.read()[0]:
             raise ValueError(f"{path}: OpenCV {cv2.__version__} decodes no frame of this video (codec "
-                             f"{codec or 'unknown'}); LeRobot's default AV1 needs an OpenCV wheel that bundles the dav1d "
-                             f"decoder: pip install 'wh0-jax[lerobot]' (opencv-python-headless >= 4.14, not 5.0)")
+                             f"{codec or 'unknown'}); LeRobot's default AV1 needs an OpenCV wheel that bundles "
+                             f"the dav1d decoder: pip install 'wh0-jax[lerobot]' (opencv-python-headless >= 4.14, "
+                             f"not 5.0)")
         return n / fps if n > 0 and fps > 0 else None
     finally:
         cap.release()

@@ -108,7 +108,8 @@ def test_convert_v3_then_inspect(tmp_path):
                     f"{os.path.join(FIXTURES, 'make_lerobot_v3.py')!r})\nfx = importlib.util.module_from_spec(spec)\n"
                     "spec.loader.exec_module(fx)\n\n\ndef wrist(columns, context):\n"
                     "    pos, rot = fx.arm_fk(columns['observation.arm_joints'])\n"
-                    "    return {'right_transl': pos, 'right_rot': rot, 'right_inspire_q': columns['observation.state']}\n")
+                    "    q = columns['observation.state']\n"
+                    "    return {'right_transl': pos, 'right_rot': rot, 'right_inspire_q': q}\n")
     assert cli.main(["convert-teleop", ROOT, "--format", "lerobot", "--out", out, "--image-size", "48",
                      "--stats", stats, "--wrist-hook", f"{hook}:wrist", "--meta", json.dumps(META)]) == 0
     samples = [s for _, s in iter_samples(out)]
@@ -120,9 +121,22 @@ def test_convert_v3_then_inspect(tmp_path):
         img = cv2.imdecode(np.frombuffer(s["image_jpeg"], np.uint8), cv2.IMREAD_COLOR)   # centre 48 x 48 crop
         assert fx.decode_frame(img, x0=0) == (e, hd["t"]) and hd["instruction"] == fx.TASKS[e]
         np.testing.assert_allclose(s["state"], make_sample(eps[hd["episode_id"]], hd["t"])["state"], atol=1e-4)
-    # The pinky's Inspire angle never moves: its MANO columns are constant, and inspect draws them.
+    # The pinky's Inspire angle moves by float32 ulps only: its MANO action columns are constant up to rounding
+    # (np.histogram refuses them), and inspect draws and lists them.
     assert cli.main(["inspect", out, "--out", str(tmp_path / "insp"), "--num", "4"]) == 0
     assert cv2.imread(str(tmp_path / "insp" / "histograms.png")) is not None
+    report = json.load(open(tmp_path / "insp" / "report.json"))
+    from wh0_jax.data.inspect_data import _dim_names
+
+    names = _dim_names("left") + _dim_names("right")
+    first = np.array([s["actions"][0, :102] for s in samples if s["action_mask"][0, 51] > 0], np.float32)
+    refused = []
+    for j in range(51, 102):
+        try:
+            np.histogram(first[:, j], bins=30)
+        except ValueError:
+            refused.append(names[j])
+    assert refused and set(refused) <= set(report["constant_action_dims"])
 
 
 def test_missing_wrist_pose_says_what_and_how(tmp_path):
@@ -221,6 +235,9 @@ def test_inspect_draws_constant_columns():
         cnt, flag = histogram_counts(vals[:, j], 30)
         assert flag == const and cnt.sum() == 200
         assert (np.count_nonzero(cnt) == 1) == const
+    wide = x + np.arange(200, dtype=np.float32) * np.spacing(x)       # 199 float32 steps: a real spread
+    cnt, flag = histogram_counts(wide, 30)
+    assert not flag and np.count_nonzero(cnt) == 30
     img = histograms(vals, ["n", "c", "near"], cols=3)
     bars = np.all(img[:70 - 12] == BAR, -1)                          # above the baseline every bin draws on
     lit = [np.count_nonzero(bars[:, 110 * j:110 * (j + 1)].any(0)) for j in range(3)]
