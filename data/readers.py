@@ -575,6 +575,9 @@ def read_lerobot_episodes(root: str, *, columns: dict | None = None, camera: str
         raise KeyError(f"{info_path}: no video feature; pass camera=")
     if camera not in videos:
         raise KeyError(f"{info_path}: no video feature {camera!r} (has {videos})")
+    if not ({"intrinsics", "fov"} & set(meta)):
+        raise KeyError(f"{root}: a LeRobot dataset does not hold the camera intrinsics; pass meta={{'intrinsics': "
+                       f"3x3}} or {{'fov': [h, v] radians}} (--meta JSON)")
     episodes = (_v3_episodes if version == "v3.0" else _v2_episodes)(root, info, camera)
     tasks = _tasks_table(root, version) if "instruction" not in meta else {}
     # Every file the episodes point at exists, and the mp4s are as long as the spans, before anything is yielded.
@@ -613,15 +616,9 @@ def read_lerobot_episodes(root: str, *, columns: dict | None = None, camera: str
             if ep["tasks"] and instruction not in ep["tasks"]:
                 raise ValueError(f"{where}: task {instruction!r} of its rows is not among the episode's tasks "
                                  f"{ep['tasks']} ({ep['where']})")
-        try:
-            hands, _ = hands_from_arrays(arrays, meta, where)
-        except KeyError as err:
-            raise LeRobotColumnsError(_missing_message(where, [str(err.args[0])], columns_np, features)) from err
+        hands, _ = hands_from_arrays(arrays, meta, where)
         hw = _image_hw(info, camera, ep["video"])
-        if "intrinsics" not in arrays and "intrinsics" not in meta and "fov" not in meta:
-            raise KeyError(f"{root}: the camera intrinsics are not in a LeRobot dataset; pass meta={{'intrinsics': "
-                           f"3x3}} or {{'fov': [h, v] radians}} (--meta JSON)")
-        k = intrinsics_from(meta, arrays, hw, info_path)
+        k = intrinsics_from(meta, {}, hw, info_path)
         ep_meta = {"lerobot_episode": e, "lerobot_version": version}
         if len(ep["tasks"]) > 1:
             ep_meta["lerobot_tasks"] = ep["tasks"]

@@ -157,6 +157,8 @@ def test_missing_wrist_pose_says_what_and_how(tmp_path):
         next(read_lerobot_episodes(ROOT, columns={"right_transl": COLUMNS["right_transl"]}, meta=META))
     with pytest.raises(ValueError, match="wrist hook .*returned 'right_transl' of shape \\(3,\\)"):
         next(read_lerobot_episodes(ROOT, wrist_hook=lambda c, x: {"right_transl": np.zeros(3)}, meta=META))
+    with pytest.raises(KeyError, match="does not hold the camera intrinsics; pass meta="):
+        next(read_lerobot_episodes(ROOT, columns=COLUMNS))
     with pytest.raises(ValueError, match="has no function 'nope'"):
         read_lerobot_episodes(ROOT, wrist_hook="json:nope", meta=META).__next__()
 
