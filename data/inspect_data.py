@@ -11,6 +11,7 @@ from wh0_jax.data import records
 from wh0_jax.types import HANDS, hand_slice
 
 TILE = 192
+BAR = (160, 90, 30)  # BGR colour of histogram bars
 
 
 def _trajectory_uv(sample: dict, hand: str, size: int) -> np.ndarray | None:
@@ -57,6 +58,18 @@ def contact_sheet(samples: list[dict], cols: int = 4) -> np.ndarray:
     return np.concatenate(rows, 0)
 
 
+def histogram_counts(v: np.ndarray, bins: int) -> tuple[np.ndarray, bool]:
+    """Counts [bins] of finite values v, and whether v is constant up to float32 rounding: a span of fewer than
+    `bins` float32 steps, which has no `bins` distinct float32 bin edges (np.histogram refuses it). Such a
+    column's counts all sit in the middle bin."""
+    lo, hi = float(v.min()), float(v.max())
+    if hi - lo <= bins * float(np.spacing(np.float32(max(abs(lo), abs(hi))))):
+        cnt = np.zeros(bins, np.int64)
+        cnt[bins // 2] = v.size
+        return cnt, True
+    return np.histogram(v.astype(np.float64), bins=bins, range=(lo, hi))[0], False
+
+
 def histograms(values: np.ndarray, names: list[str], cols: int = 12, bins: int = 30) -> np.ndarray:
     """BGR grid of per-dimension histograms. values [n, d]."""
     w, h = 110, 70
@@ -68,15 +81,15 @@ def histograms(values: np.ndarray, names: list[str], cols: int = 12, bins: int =
         v = v[np.isfinite(v)]
         if v.size == 0:
             continue
-        cnt, _ = np.histogram(v, bins=bins)
+        cnt, constant = histogram_counts(v, bins)
         x0, y0 = (j % cols) * w, (j // cols) * h
         top = cnt.max() or 1
         for b, c in enumerate(cnt):
             bh = int((h - 24) * c / top)
-            cv2.rectangle(out, (x0 + 4 + b * 3, y0 + h - 12 - bh), (x0 + 5 + b * 3, y0 + h - 12), (160, 90, 30), -1)
+            cv2.rectangle(out, (x0 + 4 + b * 3, y0 + h - 12 - bh), (x0 + 5 + b * 3, y0 + h - 12), BAR, -1)
         cv2.putText(out, names[j], (x0 + 3, y0 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
-        cv2.putText(out, f"{v.min():.2g}..{v.max():.2g}", (x0 + 3, y0 + h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.27,
-                    (80, 80, 80), 1)
+        label = f"= {v[0]:.3g}" if constant else f"{v.min():.2g}..{v.max():.2g}"
+        cv2.putText(out, label, (x0 + 3, y0 + h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.27, (80, 80, 80), 1)
     return out
 
 
@@ -131,6 +144,10 @@ def inspect_dataset(data_dir: str, split: str = "train", out_dir: str = "inspect
         names = _dim_names("left") + _dim_names("right")
         cv2.imwrite(os.path.join(out_dir, "histograms.png"), histograms(vals[:, keep], [names[j] for j in keep]))
         report["histograms"] = os.path.join(out_dir, "histograms.png")
+        # Constant (up to float32 rounding) action dims: drawn as one bar, listed here since they often mean a
+        # sensor or column that never changed.
+        report["constant_action_dims"] = [names[j] for j in keep
+                                          if histogram_counts(vals[np.isfinite(vals[:, j]), j], 30)[1]]
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=1)
     return report
