@@ -26,7 +26,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import _common  # noqa: E402
-from wh0_jax import flash_attention, paligemma  # noqa: E402
+from wh0_jax import paligemma  # noqa: E402
+from wh0_jax.kernels import flash_attention  # noqa: E402
 
 
 def _fn(impl: str, blocks, mask, valid, scale, softcap, logits_dtype):

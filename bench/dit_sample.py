@@ -54,7 +54,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from wh0_jax import configs, dit_block, policy
+    from wh0_jax import configs, policy
+    from wh0_jax.kernels import dit_block
     from wh0_jax.infer import export as ex
     from wh0_jax.infer.runtime import parse_compiler_options
 

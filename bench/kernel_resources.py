@@ -98,7 +98,7 @@ def flash_kernels(spec: str, batch: int, config: str = "paligemma2_3b_224", prom
     import jax.numpy as jnp
 
     from wh0_jax import configs
-    from wh0_jax import flash_attention as fa
+    from wh0_jax.kernels import flash_attention as fa
 
     bb = configs.get(config).policy.backbone
     t, n, kv, h = bb.num_patches + prompt_len + 2, bb.heads, bb.kv_heads, bb.head_dim
@@ -116,7 +116,8 @@ def flash_kernels(spec: str, batch: int, config: str = "paligemma2_3b_224", prom
 
 
 def _default_tiles() -> str:
-    from wh0_jax import flash_attention, paligemma
+    from wh0_jax import paligemma
+    from wh0_jax.kernels import flash_attention
 
     return flash_attention.Blocks(*paligemma.PaliGemmaConfig().attn_blocks).spec()
 

@@ -25,7 +25,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import _common  # noqa: E402
-from wh0_jax import rms_norm  # noqa: E402
+from wh0_jax.kernels import rms_norm  # noqa: E402
 
 KINDS = {"pre_attn": (3, True), "pre_mlp": (2, True), "post": (1, False)}
 

@@ -199,7 +199,7 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
 def test_dit_rows_name_the_block_tiles():
     """A dit row of the block kernels with other tiles -> the export's attn_impl and block_tiles; the tiles parse
     into dit_block.Tiles, and a bad field or value is named."""
-    from wh0_jax import dit_block
+    from wh0_jax.kernels import dit_block
 
     dit_sample = _bench("dit_sample")
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax import export
 
-from wh0_jax import dit_attention as da
+from wh0_jax.kernels import dit_attention as da
 
 CHECKS = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
 

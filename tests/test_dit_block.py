@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from jax import export
 
-from wh0_jax import dit_block as db
+from wh0_jax.kernels import dit_block as db
 from wh0_jax.dit import DiTBlock
 from wh0_jax.policy_config import DiTConfig
 

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from jaxpr_walk import all_eqns
-from wh0_jax import flash_attention, paligemma, policy
+from wh0_jax import paligemma, policy
+from wh0_jax.kernels import flash_attention
 from wh0_jax.configs import get
 
 SMALL = flash_attention.Blocks(q=16, k=16, q_bwd=16, k_bwd=16)
@@ -144,7 +145,8 @@ def test_kernels_lower_for_the_gpu(gqa, bwd, ragged):
 
 SHARDED_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
-    from wh0_jax import configs, flash_attention, policy, sharding
+    from wh0_jax import configs, policy, sharding
+    from wh0_jax.kernels import flash_attention
     from wh0_jax.train.step import create_state, jit_train_step
     assert len(jax.devices()) == 8
     mesh = sharding.make_mesh(2, 4)
@@ -174,7 +176,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
     for a, c in zip(g, g0):
         assert float(jnp.abs(a - c).max()) < 1e-4 * float(jnp.abs(c).max())
     # The RMSNorm's backward kernel too: per batch shard in the context, the unsharded gradients.
-    from wh0_jax import rms_norm
+    from wh0_jax.kernels import rms_norm
     rms_norm.INTERPRET_OFF_GPU = True
     x = jnp.asarray(rng.normal(0, 2, (b, t, 48)), jnp.float32)
     w = jnp.asarray(rng.normal(0, 0.3, (48,)), jnp.float32)

@@ -463,7 +463,7 @@ def test_fused_block_export(tmp_path, monkeypatch):
     """dit_attn="block": each DiT block as four Triton kernels in the CUDA branch; the kernels themselves, run in
     Pallas' interpreter inside a CPU export (symbolic batch, rows padded to attn_max_rows), sample the reduce
     export's actions (float32, to rounding)."""
-    from wh0_jax import dit_block
+    from wh0_jax.kernels import dit_block
 
     cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4})
     params = _live_head(policy.init(cfg.policy, jax.random.key(0)))

@@ -10,7 +10,8 @@ import pytest
 from jax import lax
 
 from jaxpr_walk import all_eqns
-from wh0_jax import flash_attention, layer_scan, policy
+from wh0_jax import policy
+from wh0_jax.kernels import flash_attention, layer_scan
 from wh0_jax.configs import get
 
 L = 5

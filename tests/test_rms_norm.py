@@ -8,7 +8,8 @@ import pytest
 from hf_tiny import TINY
 from jaxpr_walk import all_eqns
 
-from wh0_jax import paligemma, rms_norm
+from wh0_jax import paligemma
+from wh0_jax.kernels import rms_norm
 
 
 @pytest.fixture

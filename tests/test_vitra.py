@@ -364,7 +364,7 @@ def test_errors_name_the_keys(converted):
 
 def test_convert_cli_load_and_init_vitra(tmp_path):
     torch = pytest.importorskip("torch")
-    from wh0_jax import convert_cli
+    from wh0_jax.train import convert_cli
     from wh0_jax.data.stats import read_stats
     from wh0_jax.train.loop import init_params_from, with_init_stats
 

@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from wh0_jax import flash_attention, policy, sharding
+from wh0_jax import policy, sharding
+from wh0_jax.kernels import flash_attention
 from wh0_jax.configs import Config
 from wh0_jax.types import SOURCES
 

@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("wh0_jax.train.eval_cli", "hand-object distance and action MSE of a run or artifact"),
     "bench": ("wh0_jax.bench_cli", "benchmarks: train, loader, infer, retarget"),
     "wmh": ("wh0_jax.data.wmh_cli", "WM-H construction tooling: instructions, stats, prompts, ingest"),
-    "convert": ("wh0_jax.convert_cli", "convert checkpoints (hf, vitra) to our params"),
+    "convert": ("wh0_jax.train.convert_cli", "convert checkpoints (hf, vitra) to our params"),
     "plot": ("wh0_jax.train.plot", "render a run's loss curves to a PNG"),
     "config": ("wh0_jax.configs.cli", "print a named config (or list them)"),
 }

@@ -28,9 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import dit_attention, dit_block, layer_scan
+from wh0_jax.kernels import dit_attention, dit_block, layer_scan
 from wh0_jax.paligemma import remat_block, remat_policy, stack_layers
-from wh0_jax.rms_norm import rms_normalize
+from wh0_jax.kernels.rms_norm import rms_normalize
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
 

@@ -36,7 +36,7 @@ import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax import flash_attention, layer_scan, rms_norm
+from wh0_jax.kernels import flash_attention, layer_scan, rms_norm
 
 RematPolicy = Literal[
     "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",

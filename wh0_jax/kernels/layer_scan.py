@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from wh0_jax import flash_attention
+from wh0_jax.kernels import flash_attention
 
 
 @jax.tree_util.register_static

@@ -29,7 +29,7 @@ from jax.experimental import pallas as pl
 from jax.interpreters import mlir
 from jaxtyping import Array, Float
 
-from wh0_jax.dit_attention import Primitive, ShapedArray, attend, padded_tokens
+from wh0_jax.kernels.dit_attention import Primitive, ShapedArray, attend, padded_tokens
 from wh0_jax.policy_config import DiTConfig
 
 LN_EPS = 1e-6   # dit._layer_norm

@@ -35,7 +35,7 @@ from jax.ad_checkpoint import checkpoint_name
 from jax.experimental import pallas as pl
 from jax.sharding import PartitionSpec as P
 
-from wh0_jax import flash_attention
+from wh0_jax.kernels import flash_attention
 
 INTERPRET_OFF_GPU = False
 
