@@ -13,7 +13,7 @@ import pytest
 from jax import export
 
 from wh0_jax.kernels import dit_block as db
-from wh0_jax.dit import DiTBlock
+from wh0_jax.dit import DiTBlock, blocks_reference
 from wh0_jax.policy_config import DiTConfig
 
 CHECKS = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
@@ -52,7 +52,7 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, g
     computes the flax blocks."""
     cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass)
     h, mod, layers = _layers(cfg, 2, 3)
-    want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=cfg), np.float32)
+    want = np.asarray(blocks_reference(h, mod, layers, cfg), np.float32)
     # the reference is the flax block itself, layer after layer
     x = h
     for i, p in enumerate(layers):
@@ -77,7 +77,7 @@ def test_symbolic_rows_are_padded_and_skipped(row_loop, group):
     exp = export.export(f, platforms=["cpu"])(jax.ShapeDtypeStruct((2 * b, 18, 128), jnp.float32),
                                               jax.ShapeDtypeStruct((2, 2 * b, 768), jnp.float32))
     for n in (2, 6):
-        want = np.asarray(db.reference(h[:n], mod[:, :n], *leaves, cfg=CFG))
+        want = np.asarray(blocks_reference(h[:n], mod[:, :n], layers, CFG))
         np.testing.assert_allclose(np.asarray(exp.call(h[:n], mod[:, :n])), want, rtol=1e-5,
                                    atol=1e-5 * np.abs(want).max())
     with pytest.raises(ValueError, match="max_rows"):
@@ -90,7 +90,7 @@ def test_config_tiles_reach_the_kernels():
     """policy.dit.block_tiles ("K=V,...") are the kernels' tiles when none are passed: they compute the flax
     blocks, and a bad one is the kernels' error."""
     h, mod, layers = _layers(CFG, 2, 3)
-    want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=CFG))
+    want = np.asarray(blocks_reference(h, mod, layers, CFG))
     cfg = dataclasses.replace(CFG, block_tiles="qkv=32,proj=32,fc1=64,fc2=32,k_step=64,fc2_k_step=256,group=4")
     got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, interpret=True))(h, mod, *_leaves(layers))
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
@@ -114,7 +114,7 @@ def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match="parameter arrays"):
         db.pallas_blocks(h, mod, *_leaves(layers)[:-1], cfg=CFG, tiles=SMALL, interpret=True)
     with pytest.raises(ValueError, match="param trees"):
-        db.blocks(h, mod, layers[:1], CFG)
+        db.blocks(h, mod, layers[:1], CFG, xla=blocks_reference)
 
 
 def test_primitive_lowers_per_platform(monkeypatch):
@@ -123,7 +123,7 @@ def test_primitive_lowers_per_platform(monkeypatch):
     (b,) = export.symbolic_shape("b", constraints=("b <= 4",))
     cfg = DiTConfig(width=768, depth=2, heads=12, dtype="bfloat16", scan_layers=False)
     _, _, layers = _layers(cfg, 2, 2)
-    f = jax.jit(lambda x, m, ls: db.blocks(x, m, ls, cfg, max_rows=8))
+    f = jax.jit(lambda x, m, ls: db.blocks(x, m, ls, cfg, max_rows=8, xla=blocks_reference))
     spec = (jax.ShapeDtypeStruct((2 * b, 18, 768), jnp.bfloat16),
             jax.ShapeDtypeStruct((2, 2 * b, 6 * 768), jnp.bfloat16),
             jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, jnp.bfloat16), layers))
@@ -137,7 +137,7 @@ def test_primitive_lowers_per_platform(monkeypatch):
     assert "triton" not in export.export(f, platforms=["cpu"])(*spec).mlir_module()
     for row_loop in (True, False):
         monkeypatch.setattr(db, "TILES", db.Tiles(row_loop=row_loop, fuse_attention=False))
-        f = jax.jit(lambda x, m, ls: db.blocks(x, m, ls, cfg, max_rows=8))
+        f = jax.jit(lambda x, m, ls: db.blocks(x, m, ls, cfg, max_rows=8, xla=blocks_reference))
         exp = export.export(f, platforms=["cuda"], disabled_checks=CHECKS)(*spec)
         assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 5 * 2
 
@@ -145,4 +145,4 @@ def test_primitive_lowers_per_platform(monkeypatch):
 def test_no_gradient():
     h, mod, layers = _layers(CFG, 2, 2)
     with pytest.raises(NotImplementedError, match="dit_blocks"):
-        jax.grad(lambda x: db.blocks(x, mod, layers, CFG).sum())(h)
+        jax.grad(lambda x: db.blocks(x, mod, layers, CFG, xla=blocks_reference).sum())(h)

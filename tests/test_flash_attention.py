@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxpr_walk import all_eqns
-from wh0_jax import paligemma, policy
+from wh0_jax import paligemma, policy, remat
 from wh0_jax.kernels import flash_attention
 from wh0_jax.configs import get
 
@@ -272,7 +272,7 @@ def test_remat_policy_keeps_the_forward_kernel_outputs(policy_name, forward_call
         o = flash_attention.attention(x @ w, k, v, valid, scale=0.25, softcap=5.0, blocks=blocks, interpret=True)
         return jnp.sin(o) @ w
 
-    grad = jax.grad(lambda x: jax.checkpoint(layer, policy=paligemma.remat_policy(policy_name))(x).sum())
+    grad = jax.grad(lambda x: jax.checkpoint(layer, policy=remat.remat_policy(policy_name))(x).sum())
     calls = _pallas_calls(jax.make_jaxpr(grad)(q).jaxpr, [])
     backward = {0: ["flash_attention_dkv", "flash_attention_dq"], 1: ["flash_attention_dq_tiles"],
                 3: ["flash_attention_dq_tiles", "flash_attention_dkv_tiles"]}[bwd]

@@ -12,7 +12,7 @@ import pytest
 
 from hf_tiny import IMAGE_TOKEN, TINY, save_tiny_hf
 from jaxpr_walk import all_eqns
-from wh0_jax import hf, paligemma
+from wh0_jax import hf, paligemma, remat
 from wh0_jax.configs import get
 
 
@@ -267,7 +267,7 @@ def test_remat_policies_give_the_same_gradient(policy, scan):
         assert _remat_calls(fwd(cfg)) == 0
         assert _remat_calls(fwd(dataclasses.replace(cfg, remat_policy=policy))) == cfg.depth + cfg.vision_depth
     with pytest.raises(ValueError, match="unknown remat_policy"):
-        paligemma.remat_policy("dots_and_everything")
+        remat.remat_policy("dots_and_everything")
 
 
 def test_projections_policy_recomputes_no_norm_statistics_or_rope():

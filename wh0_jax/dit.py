@@ -20,6 +20,7 @@ Together they are `DiT.__call__`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import flax.linen as nn
@@ -29,9 +30,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from wh0_jax.kernels import dit_attention, dit_block, layer_scan
-from wh0_jax.paligemma import remat_block, remat_policy, stack_layers
 from wh0_jax.kernels.rms_norm import rms_normalize
 from wh0_jax.policy_config import DiTConfig
+from wh0_jax.remat import remat_block, remat_policy, stack_layers
 from wh0_jax.types import ACTION_DIM, CHUNK, STATE_DIM
 
 # timm / DiT conventions.
@@ -130,7 +131,7 @@ class DiTBlock(nn.Module):
         qkv = qkv.reshape(qkv.shape[:2] + (3, n_heads, h))  # timm layout: [3, heads, head_dim] on the output
         w_q, w_k = NormScale(h, name="q_norm")(), NormScale(h, name="k_norm")()
         if cfg.attn_impl == "pallas":  # QK norm and attention in one kernel on CUDA (inference only)
-            a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows)
+            a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows, xla=attention_reference)
         else:
             q, k = qk_norm(qkv[:, :, :2], w_q, w_k)
             impl = "reduce" if cfg.attn_impl == "block" else cfg.attn_impl  # "block": fused at sampling only
@@ -142,6 +143,25 @@ class DiTBlock(nn.Module):
         y = _dense(cfg, d, "fc2")(nn.gelu(y, approximate=True))
         x = x + g2[:, None, :] * y
         return x, None
+
+
+def attention_reference(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
+                        eps: float = 1e-6) -> Float[Array, "n s d"]:
+    """The blocks' QK norm, then the "reduce" attention -> [n, s, H * h]: what attn_impl "pallas" computes in one
+    kernel on CUDA (`kernels.dit_attention`), and runs on every other platform."""
+    q, k = qk_norm(qkv[:, :, :2], w_q, w_k, eps)
+    n, s, _, heads, h = qkv.shape
+    return causal_attention(q, k, qkv[:, :, 2], "reduce").reshape(n, s, heads * h)
+
+
+def blocks_reference(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], layers: list[dict],
+                     cfg: DiTConfig) -> Float[Array, "n s d"]:
+    """`DiTBlock` (attention "reduce") with layers[l] and its adaLN output mod[l], layer by layer: what attn_impl
+    "block" computes as fused kernels on CUDA (`kernels.dit_block`), and runs on every other platform."""
+    block = DiTBlock(dataclasses.replace(cfg, attn_impl="reduce", scan_layers=False, remat_policy="none"))
+    for layer, p in enumerate(layers):
+        h, _ = block.apply({"params": p}, h, None, mod[layer])
+    return h
 
 
 def _stacked_linear(p: dict, x: Float[Array, "m d"], dtype) -> Float[Array, "L m k"]:
@@ -244,7 +264,7 @@ class DiT(nn.Module):
                 layers = [jax.tree.map(lambda a, i=i: a[i], p["blocks"]) for i in range(self.cfg.depth)]
             else:
                 layers = [p[f"blocks_{i}"] for i in range(self.cfg.depth)]
-            return dit_block.blocks(h, mod, layers, self.cfg, max_rows=self.cfg.attn_max_rows)
+            return dit_block.blocks(h, mod, layers, self.cfg, max_rows=self.cfg.attn_max_rows, xla=blocks_reference)
         if self.cfg.scan_layers and self.cfg.scan_impl == "buffers" and self.cfg.scan_unroll <= 1 \
                 and not self.is_initializing():
             return self._scan_buffers(h, c, mod)

@@ -37,12 +37,8 @@ from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
 from wh0_jax.kernels import flash_attention, layer_scan, rms_norm
+from wh0_jax.remat import RematPolicy, remat_block, remat_policy, stack_layers
 
-RematPolicy = Literal[
-    "none", "nothing_saveable", "dots_saveable", "dots_with_no_batch_dims_saveable", "everything_saveable",
-    "save_attn_out", "save_qkv_attn_out", "save_dots_except_mlp", "dots_with_no_batch_dims_and_attn_logits",
-    "dots_with_no_batch_dims_and_flash", "projections_and_flash",
-]
 AttnImpl = Literal["einsum", "einsum_head_major", "pallas", "cudnn", "xla"]
 
 
@@ -75,17 +71,18 @@ class PaliGemmaConfig:
     sliding_window: int | None = 4096  # on even layers, as Gemma2 (layer_types "sliding_attention")
     # Std of the decoder's weight init (Gemma's 0.02, about 1/sqrt(2304)); None: 1/sqrt(fan_in) (LeCun normal), for
     # narrow decoders trained from scratch, where 0.02 is several times too small and keeps the attention close to
-    # uniform for thousands of steps (the demo: README, "Proof of learning on the demo task").
+    # uniform for thousands of steps (the demo: docs/demo.md).
     init_std: float | None = 0.02
     # How the FoV / cognition tokens inserted into the prefix are scaled (see the module docstring).
     extra_embed_scale: Literal["sqrt_width", "none"] = "sqrt_width"
     # Numerics and memory.
     dtype: str = "bfloat16"
     param_dtype: str = "float32"
-    # The weight matmuls' outputs are kept, everything else recomputed: the fastest exact policy measured on an
-    # H100 (105.7 samples/s at batch 64 in 71 GiB; nothing_saveable 89.1 in 45 GiB: bench/RESULTS.md).
+    # What the layers keep for the backward (`remat.remat_policy`); here the weight matmuls' outputs, everything
+    # else recomputed. The paper configs keep more ("projections_and_flash"); "nothing_saveable" needs the least
+    # memory (bench/RESULTS.md, "Step options").
     remat_policy: RematPolicy = "dots_with_no_batch_dims_saveable"
-    # "pallas": the decoder's attention as fused kernels with the soft-cap (`flash_attention.py`) on a GPU, the
+    # "pallas": the decoder's attention as fused kernels with the soft-cap (`kernels/flash_attention.py`) on a GPU, the
     # einsum path elsewhere; the vision tower (head dim 72) and the one-query last layer keep the einsum path.
     attn_impl: AttnImpl = "einsum"
     # The vision tower's attention. SigLIP has no soft-cap, so the fused "cudnn" kernel is exact there (the export
@@ -93,11 +90,10 @@ class PaliGemmaConfig:
     vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
     # Tiles of the "pallas" kernels (`flash_attention.Blocks`, in its field order): forward q, k; backward q, k;
     # warps; pipeline stages; then optionally the grouped-kv-head mode, the backward's warps and stages, the
-    # backward's form and ragged (no padding). The default: the fastest measured in the whole step on an H100
-    # (bench/RESULTS.md, 2026-12-22's fifteenth session): the forward in one pipeline stage, dq in one kernel (4
-    # warps, 2 stages) that also writes the probability and logit-gradient tiles, and dk, dv from those tiles in
-    # a kernel of their own (bwd 3), no padding. (The same with dk, dv as two XLA GEMMs over the tiles, bwd 1,
-    # which need q and do transposed, was faster alone on an H200 and 0.99x in the H100's step.)
+    # backward's form and ragged (no padding). The default, the fastest in the whole step (bench/RESULTS.md, "Step
+    # options"): the forward in one pipeline stage, dq in one kernel (4 warps, 2 stages) that also writes the
+    # probability and logit-gradient tiles, and dk, dv from those tiles in a kernel of their own (bwd 3), which
+    # reads q and do in place where bwd 1's two XLA GEMMs need them transposed; no padding.
     attn_blocks: tuple[int, ...] = (64, 64, 32, 32, 4, 1, 1, 4, 2, 3, 1)
     # dtype of the einsum path's q.k product; the soft-cap and softmax run in float32 either way. "bfloat16" is
     # what transformers' eager Gemma2 computes in a bf16 model, at half the memory traffic of the logits.
@@ -106,7 +102,7 @@ class PaliGemmaConfig:
     scan_unroll: int = 1  # layers per scan iteration; >= depth unrolls the stack
     # How the training forward's scan over the decoder layers keeps its residuals: "buffers" (`layer_scan`: in
     # buffers it allocates uninitialised and fills, as its gradient's are) or "lax" (`lax.scan`, which zero-fills
-    # each first: about 27 GB a step at batch 64; 1.014x and 1.023x on an H100 without it, bench/RESULTS.md). The
+    # each first: about 27 GB a step for the 3B decoder at batch 64; bench/RESULTS.md, "Step options"). The
     # same function and gradient either way; "buffers" needs scan_unroll 1 (else "lax" is used) and zero-fills too
     # under a mesh of several devices.
     scan_impl: Literal["lax", "buffers"] = "buffers"
@@ -121,13 +117,14 @@ class PaliGemmaConfig:
     packed_projections: bool = False
     # The decoder's RMSNorms: "xla" (JAX's derivative, fused by XLA) or "pallas", whose backward is one kernel a
     # norm on a GPU that also sums the gradients of the norm's consumers and of the residual stream around it
-    # (`rms_norm.py`); off a GPU the same function as "xla".
+    # (`kernels/rms_norm.py`); off a GPU the same function as "xla".
     # "pallas_pre": only the norms before the attention and the MLP (the post-sublayer norms' inputs are residuals
     # the scan stacks, which a kernel can only read as a copy of the layer's slice; XLA's fusions read in place);
     # "pallas_mlp": only the norm before the MLP (its input, the residual stream mid-layer, is recomputed anyway).
     norm_impl: Literal["xla", "pallas", "pallas_pre", "pallas_mlp"] = "xla"
     # The backward kernel's launch (`rms_norm.Blocks`: rows per program, rows per inner step, warps): the fastest
-    # of ten on an H100 for each of the decoder's three kinds of norm (bench/rms_norm.py, bench/RESULTS.md).
+    # measured for each of the decoder's three kinds of norm (bench/rms_norm.py; bench/RESULTS.md, "RMSNorm kernel
+    # alone").
     norm_blocks: tuple[int, int, int] = (16, 1, 4)
 
     @property
@@ -142,60 +139,6 @@ class PaliGemmaConfig:
 # --------------------------------------------------------------------------------------------------------------
 # Shared pieces
 # --------------------------------------------------------------------------------------------------------------
-
-def remat_policy(name: str):
-    cp = jax.checkpoint_policies
-    policies = {
-        "nothing_saveable": cp.nothing_saveable,
-        "dots_saveable": cp.dots_saveable,
-        "dots_with_no_batch_dims_saveable": cp.dots_with_no_batch_dims_saveable,
-        "everything_saveable": cp.everything_saveable,
-        # Names tagged with `checkpoint_name` inside the blocks.
-        "save_attn_out": cp.save_only_these_names("attn_out"),
-        "save_qkv_attn_out": cp.save_only_these_names("q", "k", "v", "attn_out"),
-        "save_dots_except_mlp": cp.save_only_these_names("q", "k", "v", "attn_out", "mlp_out"),
-        # The weight matmuls' outputs and the attention logits (q.k, in `attn_logits_dtype`): the backward then
-        # re-runs no matmul at all, only elementwise work (RoPE, soft-cap, softmax, norms).
-        "dots_with_no_batch_dims_and_attn_logits": cp.save_from_both_policies(
-            cp.dots_with_no_batch_dims_saveable, cp.save_only_these_names("attn_logits")),
-        # With attn_impl="pallas": the weight matmuls' outputs and the fused attention's output and log-sum-exp,
-        # so the backward runs no forward kernel again (under the policies above it does).
-        "dots_with_no_batch_dims_and_flash": cp.save_from_both_policies(
-            cp.dots_with_no_batch_dims_saveable, flash_attention.saves_forward),
-        # The same set by name, with q and k taken after RoPE (the attention kernels' inputs) in place of the
-        # projections' outputs, and each RMSNorm's mean square (a scalar a row): the backward then recomputes
-        # neither RoPE on q and k nor any norm's reduction, which under the policy above are each a pass over the
-        # layer's activations. The same residual bytes, but for 4 floats a position. The names are the decoder
-        # blocks': a vision tower trained too (freeze_vision off) keeps nothing under it, as under nothing_saveable.
-        "projections_and_flash": cp.save_from_both_policies(
-            cp.save_only_these_names("q", "k", "v", "attn_out", "gate", "up", "mlp_out", "rms_mean_square"),
-            flash_attention.saves_forward),
-    }
-    if name not in policies:
-        raise ValueError(f"unknown remat_policy {name!r}; choose from {sorted(policies) + ['none']}")
-    return policies[name]
-
-
-def remat_block(block_cls, cfg, static_argnums=(), prevent_cse: bool = True):
-    """`block_cls` rematerialised per `cfg.remat_policy` (itself when "none"): what every layer of a stack is,
-    scanned (`stack_layers`, where the scan keeps XLA from merging the recomputation, so no CSE guard) or unscanned
-    (one block per layer, with the guard). static_argnums count `self` as 0, as nn.remat's."""
-    if cfg.remat_policy == "none":
-        return block_cls
-    return nn.remat(block_cls, policy=remat_policy(cfg.remat_policy), prevent_cse=prevent_cse,
-                    static_argnums=static_argnums)
-
-
-def stack_layers(block_cls, cfg, length: int, name: str, in_axes=nn.broadcast):
-    """Returns a module applying `length` copies of `block_cls`, scanned and rematerialised per the config.
-
-    `cfg` needs `remat_policy`, `scan_layers` and `scan_unroll`; the block is `block(x, *inputs) -> (x, None)`.
-    """
-    cls = remat_block(block_cls, cfg, prevent_cse=not cfg.scan_layers)
-    return nn.scan(cls, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=in_axes,
-                   length=length, unroll=max(1, min(cfg.scan_unroll, length)),
-                   metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
-
 
 class DenseParams(nn.Module):
     """The parameters of an `nn.DenseGeneral` of `features` (output dims) on the last input axis, unapplied.

@@ -1,11 +1,13 @@
 """The DiT blocks' QK-norm + causal attention as one fused kernel on CUDA, for inference; XLA's path elsewhere.
 
-`attention(qkv, w_q, w_k)` is a primitive with one lowering per platform:
+`attention(qkv, w_q, w_k, xla=...)` is a primitive with one lowering per platform:
 - CUDA: one Pallas (Triton) kernel, one program per (row, head): the RMSNorm of q and k over head_dim, the causal
   softmax in float32 and the product with v, where XLA's path is about five kernels of a few microseconds each
   (the DiT's 10 steps x 12 blocks at batch 1 are launch-bound: bench/RESULTS.md);
-- every other platform: `dit.qk_norm` then `dit.causal_attention(..., "reduce")`, the same function.
-So a multi-platform `jax.export` holds both, and each platform runs its own.
+- every other platform: the caller's XLA path `xla(qkv, w_q, w_k, eps)`, the function the kernel computes (the
+  DiT passes `dit.attention_reference`: its QK norm, then its "reduce" attention).
+So a multi-platform `jax.export` holds both, and each platform runs its own. The kernel takes plain arrays; the
+model that calls it owns the reference.
 
 Triton kernels take static shapes: the tokens are padded to a power of two, and a symbolic row count (an export's
 2 x batch) to `max_rows`, so such an export's batch is bounded (`export.symbolic_shape(..., constraints=...)`).
@@ -34,24 +36,14 @@ except ImportError:  # where jax.core no longer names it
 EPS = 1e-6
 
 
-def reference(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
-              eps: float = EPS) -> Float[Array, "n s d"]:
-    """XLA's path: `dit.qk_norm` of q and k, then `dit.causal_attention(..., "reduce")` -> [n, s, H * h]."""
-    from wh0_jax.dit import causal_attention, qk_norm
-
-    q, k = qk_norm(qkv[:, :, :2], w_q, w_k, eps)
-    n, s, _, heads, h = qkv.shape
-    return causal_attention(q, k, qkv[:, :, 2], "reduce").reshape(n, s, heads * h)
-
-
 def padded_tokens(n: int) -> int:
     """The token count a kernel takes for n tokens: a power of two, at least 16 (Triton's dot)."""
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
 def attend(q, k, v, w_q, w_k, keep, eps: float):
-    """Inside a kernel: q, k, v [S, h] (qkv's dtype) -> the attention output [S, h] in v's dtype, as `reference`
-    computes it: the RMSNorm of q and k over h in float32, weighted by w_q / w_k and back to the input dtype; the
+    """Inside a kernel: q, k, v [S, h] (qkv's dtype) -> the attention output [S, h] in v's dtype, as the DiT's XLA
+    path computes it: the RMSNorm of q and k over h in float32, weighted by w_q / w_k and back to the input dtype; the
     logits q.k / sqrt(h) in float32 where keep [S, S] holds, the softmax in float32, the probabilities in v's dtype
     times v."""
     f32, dt = jnp.float32, v.dtype
@@ -117,29 +109,30 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
     return jax.lax.slice_in_dim(jax.lax.slice_in_dim(out, 0, n, axis=0), 0, s, axis=1).reshape(n, s, heads * h)
 
 
-# ---- the primitive: the kernel on CUDA, XLA's path on every other platform -------------------------------------
+# ---- the primitive: the kernel on CUDA, the caller's XLA path on every other platform ---------------------------
 
 attention_p = Primitive("dit_attention")
 
 
-def _abstract(qkv, w_q, w_k, *, eps, max_rows):
+def _abstract(qkv, w_q, w_k, *, eps, max_rows, xla):
     n, s, _, heads, h = qkv.shape
     return ShapedArray((n, s, heads * h), qkv.dtype)
 
 
 # No differentiation rule: jax.grad through it raises "Differentiation rule for 'dit_attention' not implemented"
 # (training uses "einsum" or "reduce", the same function).
-attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps))
+attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows, xla: xla(qkv, w_q, w_k, eps))
 attention_p.def_abstract_eval(_abstract)
 mlir.register_lowering(attention_p, mlir.lower_fun(
-    lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps), multiple_results=False))
+    lambda qkv, w_q, w_k, *, eps, max_rows, xla: xla(qkv, w_q, w_k, eps), multiple_results=False))
 mlir.register_lowering(attention_p, mlir.lower_fun(
-    lambda qkv, w_q, w_k, *, eps, max_rows: pallas_attention(qkv, w_q, w_k, eps, max_rows),
+    lambda qkv, w_q, w_k, *, eps, max_rows, xla: pallas_attention(qkv, w_q, w_k, eps, max_rows),
     multiple_results=False), platform="cuda")
 
 
 def attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"], eps: float = EPS,
-              max_rows: int | None = None) -> Float[Array, "n s d"]:
+              max_rows: int | None = None, *, xla) -> Float[Array, "n s d"]:
     """QK-norm + causal attention of qkv ([n, s, 3, heads, head_dim], the timm layout) -> [n, s, heads * head_dim]:
-    the fused kernel on CUDA (a symbolic n padded to max_rows), `reference` elsewhere."""
-    return attention_p.bind(qkv, w_q, w_k, eps=float(eps), max_rows=None if max_rows is None else int(max_rows))
+    the fused kernel on CUDA (a symbolic n padded to max_rows), `xla(qkv, w_q, w_k, eps)` elsewhere."""
+    return attention_p.bind(qkv, w_q, w_k, eps=float(eps), max_rows=None if max_rows is None else int(max_rows),
+                            xla=xla)

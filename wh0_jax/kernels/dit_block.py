@@ -1,9 +1,9 @@
 """The DiT's blocks at sampling time as four fused kernels each on CUDA (Pallas / Triton); XLA's path elsewhere.
 
 At batch 1 a DDIM step's 12 blocks run on 2 x 18 tokens (cond and uncond): every matmul is a few MB of weights
-against a few dozen rows, and XLA's path is about 20 kernels of a few microseconds a block (bench/RESULTS.md: the
-DiT is about 2,500 of the exported function's 3,436 kernels). `blocks(h, mod, layers, cfg)` runs all of one step's
-blocks as one primitive with one lowering per platform:
+against a few dozen rows, and XLA's path is about 20 kernels of a few microseconds a block (most of the exported
+function's kernels are the DiT's). `blocks(h, mod, layers, cfg, xla=...)` runs all of one step's blocks as one
+primitive with one lowering per platform:
 - CUDA: the hidden state is padded once per step to [max_rows, 32, width] (rows: 2 x batch; tokens: 18 -> 32, kept
   zero) and seen as [max_rows * 32, width] lines; each block is four kernels, one program per column tile, each
   looping over the groups of real rows (`Tiles.group` rows, cond and uncond of batch 1 by default, as one matmul
@@ -13,15 +13,18 @@ blocks as one primitive with one lowering per platform:
      projection (+ bias), the gate and the residual;
   3. LayerNorm + modulation + fc1 (+ bias) + tanh-GELU;
   4. fc2 (+ bias), the gate and the residual.
-- every other platform: `dit.DiTBlock` with the "reduce" attention, block by block: the same function.
+- every other platform: the caller's XLA path `xla(h, mod, layers, cfg)`, the function the kernels compute (the
+  DiT passes `dit.blocks_reference`: its flax block with the "reduce" attention, block by block).
 So a multi-platform `jax.export` holds both, and each platform runs its own. Forward only (no differentiation
-rule): the one-step model that training runs is not this path.
+rule): the one-step model that training runs is not this path. The kernels take plain arrays and the DiT's
+config (`DiTConfig`: sizes, dtype, tiles); the model that calls them owns the reference.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +33,9 @@ from jax.interpreters import mlir
 from jaxtyping import Array, Float
 
 from wh0_jax.kernels.dit_attention import Primitive, ShapedArray, attend, padded_tokens
-from wh0_jax.policy_config import DiTConfig
+
+if TYPE_CHECKING:  # the kernels read the config's sizes; the model's modules are not imported here
+    from wh0_jax.policy_config import DiTConfig
 
 LN_EPS = 1e-6   # dit._layer_norm
 QK_EPS = 1e-6   # dit.qk_norm
@@ -92,7 +97,7 @@ def tiles_of(spec: str) -> Tiles:
     return dataclasses.replace(Tiles(), **out)
 
 
-# ---- XLA's path: the flax block ------------------------------------------------------------------------------
+# ---- the param trees ------------------------------------------------------------------------------------------
 
 
 def block_tree(leaves) -> dict:
@@ -103,19 +108,10 @@ def block_tree(leaves) -> dict:
     return tree
 
 
-def _reference_cfg(cfg: DiTConfig) -> DiTConfig:
-    return dataclasses.replace(cfg, attn_impl="reduce", scan_layers=False, remat_policy="none")
-
-
-def reference(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves, cfg: DiTConfig):
-    """XLA's path: `dit.DiTBlock` (attention "reduce") with each layer's leaves and mod[l], layer by layer."""
-    from wh0_jax.dit import DiTBlock
-
-    rcfg, per = _reference_cfg(cfg), len(LEAVES)
-    for layer in range(mod.shape[0]):
-        tree = block_tree(leaves[layer * per:(layer + 1) * per])
-        h, _ = DiTBlock(rcfg).apply({"params": tree}, h, None, mod[layer])
-    return h
+def block_trees(leaves) -> list[dict]:
+    """Every block's leaves, one block after another -> their param trees."""
+    per = len(LEAVES)
+    return [block_tree(leaves[i:i + per]) for i in range(0, len(leaves), per)]
 
 
 # ---- the kernels ---------------------------------------------------------------------------------------------
@@ -389,22 +385,22 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
     return out.astype(h.dtype)
 
 
-# ---- the primitive: the kernels on CUDA, XLA's path on every other platform ------------------------------------
+# ---- the primitive: the kernels on CUDA, the caller's XLA path on every other platform --------------------------
 
 blocks_p = Primitive("dit_blocks")
 
 
-def _abstract(h, mod, *leaves, cfg, max_rows, interpret):
+def _abstract(h, mod, *leaves, cfg, max_rows, interpret, xla):
     return ShapedArray(h.shape, h.dtype)
 
 
-def _xla(h, mod, *leaves, cfg, max_rows, interpret):
+def _xla(h, mod, *leaves, cfg, max_rows, interpret, xla):
     if interpret:
         return pallas_blocks(h, mod, *leaves, cfg=cfg, max_rows=max_rows, interpret=True)
-    return reference(h, mod, *leaves, cfg=cfg)
+    return xla(h, mod, block_trees(leaves), cfg)
 
 
-def _cuda(h, mod, *leaves, cfg, max_rows, interpret):
+def _cuda(h, mod, *leaves, cfg, max_rows, interpret, xla):
     return pallas_blocks(h, mod, *leaves, cfg=cfg, max_rows=max_rows, interpret=interpret)
 
 
@@ -416,13 +412,13 @@ mlir.register_lowering(blocks_p, mlir.lower_fun(_cuda, multiple_results=False), 
 
 
 def blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], layers: list[dict], cfg: DiTConfig,
-           max_rows: int | None = None) -> Float[Array, "n s d"]:
+           max_rows: int | None = None, *, xla) -> Float[Array, "n s d"]:
     """All L DiT blocks of one sampler step on the tokens h, given each block's adaLN output mod[l] and param tree
     layers[l] (a DiTBlock's params; adaLN not read): the fused kernels on CUDA (a symbolic n padded to max_rows),
-    `reference` elsewhere."""
+    `xla(h, mod, layers, cfg)` elsewhere."""
     if len(layers) != mod.shape[0]:
         raise ValueError(f"dit_block: {len(layers)} param trees for {mod.shape[0]} blocks of adaLN outputs")
     leaves = [tree[m][k] for tree in layers for m, k in LEAVES]
     cfg = dataclasses.replace(cfg, scan_layers=False, scan_unroll=1, remat_policy="none")  # what the kernels read
     return blocks_p.bind(h, mod, *leaves, cfg=cfg, max_rows=None if max_rows is None else int(max_rows),
-                         interpret=bool(INTERPRET))
+                         interpret=bool(INTERPRET), xla=xla)
