@@ -9,7 +9,12 @@ import sys
 def _demo(args) -> int:
     from wh0_jax.data.demo import build_demo
 
-    build_demo(args.out, seed=args.seed, image_size=args.image_size, overwrite=True, verbose=True)
+    counts = None
+    if args.episodes is not None:  # a small demo, e.g. for a quick check that training runs
+        if args.episodes < 1:
+            raise SystemExit(f"wh0 data demo: --episodes must be at least 1, got {args.episodes}")
+        counts = {split: {"wmh": args.episodes, "teleop": args.episodes} for split in ("train", "eval")}
+    build_demo(args.out, seed=args.seed, image_size=args.image_size, counts=counts, overwrite=True, verbose=True)
     return 0
 
 
@@ -52,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", required=True, help="dataset directory to write")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--image-size", type=int, default=112, help="stored image side (the demo config's 112)")
+    d.add_argument("--episodes", type=int, default=None, metavar="N",
+                   help="N WM-H and N teleop episodes per split (default: the full demo, 1536 + 384 train, 96 + 32 "
+                        "eval)")
     d.set_defaults(fn=_demo)
 
     for name, source, fmts in (("convert-wmh", "wmh", ("folder", "vitra")),
