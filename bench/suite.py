@@ -50,99 +50,70 @@ DEFAULT_STAGES = STAGES[:6]
 USUAL_S = {"attention": 100, "train_pallas": 150, "train_einsum": 100, "peer_step": 110, "infer": 300, "dit": 120,
            "variants": 100}
 # The Pallas tile candidates (flash_attention.Blocks.spec: q,k,q_bwd,k_bwd,warps,stages[,gqa[,warps_bwd,
-# stages_bwd[,bwd,ragged]]]), the configs' default first (the fastest in the H100's step, 2026-12-22; the first
-# is the train stages' tiles without an attention stage): the tile backwards without padding (bwd 3: dk, dv from
-# the probability / logit-gradient tiles in a kernel of their own; bwd 1: dq and the tiles in one kernel, dk, dv
-# as GEMMs, the fastest alone on an H200 on 2026-12-21), the forward in one or two pipeline stages, and last the
-# two-kernel backward on padded inputs that was the default before (1.42x slower on an H200 that day).
+# stages_bwd[,bwd,ragged]]]), the configs' default first (the train stages' tiles when there is no attention stage):
+# the backwards without padding over the probability / logit-gradient tiles (bwd 3: dk, dv from the tiles in a
+# kernel of their own; bwd 1: dk, dv as two GEMMs over them), the forward in one or two pipeline stages, and last
+# the two-kernel backward on padded inputs. Their times: bench/RESULTS.md, "Attention kernel alone".
 TILES = ("64,64,32,32,4,1,1,4,2,3,1", "64,64,32,64,4,1,1,4,2,1,1", "64,64,32,64,4,2,1,0,0,1,1",
          "64,64,32,32,4,2,1,0,0,3,1", "64,64,32,64,4,2,1,8,2,3,1", "64,64,32,32,4,2,1")
-# (The infer stage's second compile with cuBLAS instead of Triton GEMMs, xla_gpu_enable_triton_gemm=false, was
-# slower on an H200 on 2026-12-20 in both layouts, 17.19 vs 16.12 ms and 17.49 vs 16.82 ms: dropped.)
 
 
-# The step options not yet timed on a GPU, each tried alone on top of the base configuration by the variants stage:
-# name -> (train_step.py arguments, extra XLA_FLAGS).
-# (Timed on an H200 on 2026-12-19 and dropped from this list, bench/RESULTS.md: fuse_projections 0.97x,
-# dynamic-slice fusion 1.00x, scan_unroll=2 0.96x at +24 GiB; the cuDNN vision attention, 1.01x, is in the base.
-# On 2026-12-20: packed_projections 0.986x; no_scan, `policy.backbone.scan_layers=false` with each layer
-# rematerialised, did not finish compiling in 318 s, past the 2-minute compile goal.)
+# The step options the variants stage can time, each alone on top of the base configuration:
+# name -> (train_step.py arguments, extra XLA_FLAGS). What each measured: bench/RESULTS.md, "Step options".
 VARIANTS = {
     # The DiT's 12 blocks unrolled, each with every intermediate kept (its remat policy "none"): scanned, those
-    # intermediates are copied into the scan's stacked buffers (after a zero fill) and sliced back out in the
-    # backward, about 75 GB of memory traffic a step at batch 64 for a decoder of 5e12 FLOP (XLA's deviceless
-    # compile for an H100, read per fusion: the DiT's kernels move 116 GB scanned, 41 GB unrolled, for 0.64 GiB
-    # more temporaries). On an H100 (2026-12-21) 1.004x: not taken; the DiT's remat below gave more.
+    # intermediates are copied into the scan's stacked buffers and sliced back out in the backward.
     "dit_unrolled": (["--set", "policy.dit.scan_layers=false"], ""),
-    # The DiT's blocks with every intermediate kept (remat "none", the paper configs' DiT before 2026-12-21's
-    # fourteenth session): their default keeps only the matmul outputs, the scan stacking those alone (the
-    # deviceless compile: 82 GB of the DiT's traffic against 116 GB, 3 GiB fewer temporaries; 1.009x on an H200).
+    # The DiT's blocks with every intermediate kept (remat "none"), against the paper configs' DiT, which keeps only
+    # the matmul outputs, so that the scan stacks those alone.
     "dit_remat_none": (["--set", "policy.dit.remat_policy='none'"], ""),  # quoted: a bare none is None
     # The backbone's last layer on all positions (`policy.cognition_only_last_layer=false`): no slice of the first
-    # 25 layers out of the stack (a copy of their weights every step, and of their gradients back), for the last
-    # layer's 289 positions that the cognition feature does not need. On an H200 (2026-12-21) 0.980x: the pruned
-    # last layer stays.
+    # 25 layers out of the stack, for the last layer's 289 positions that the cognition feature does not need.
     "full_last_layer": (["--set", "policy.cognition_only_last_layer=false"], ""),
-    # The decoder attention's backward as before 2026-12-21's fourteenth session (a dk/dv and a dq kernel, each
-    # recomputing the probabilities, on q, k, v padded to the tiles): the same run's baseline for the new tiles
-    # (the step with the new ones: 1.018x on an H100, 1.027x on an H200, 2026-12-21).
+    # The decoder attention's two-kernel backward (a dk/dv and a dq kernel, each recomputing the probabilities, on
+    # q, k, v padded to the tiles): the baseline of the tile backwards.
     "attn_two_kernel_bwd": (["--set", "policy.backbone.attn_blocks=(64,64,32,32,4,2,1)"], ""),
     # The decoder's training scan as lax.scan (`policy.backbone.scan_impl=lax`), which zero-fills its residual
     # buffers (and those of the stacked gradient) before the loop writes every slot; the default ("buffers",
-    # `wh0_jax/layer_scan.py`) allocates them uninitialised: the same run's baseline for that change (the default
-    # was 1.023x and 1.014x it on an H100, 2026-12-22).
+    # `wh0_jax/kernels/layer_scan.py`) allocates them uninitialised.
     "scan_lax": (["--set", "policy.backbone.scan_impl=lax"], ""),
-    # The DiT's blocks through flax's scan (`lax.scan`), as before 2026-12-22's sixteenth session; the default
-    # scans them through `layer_scan` too (no zero fill of their residual and gradient buffers, about 1 ms): on an
-    # H100 (2026-12-22) the base was 1.000x this.
+    # The DiT's blocks through flax's scan (`lax.scan`); the default scans them through `layer_scan` too.
     "dit_scan_lax": (["--set", "policy.dit.scan_impl=lax"], ""),
     # The decoder's (and the tower's) q|k|v and gate|up kernels held packed in the params, as the export holds them
-    # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (which
-    # made `fuse_projections` 0.972x on an H200, 2026-12-20) and no sum of three input gradients. On an H100
-    # (2026-12-22) 0.972x too: not taken.
+    # (`policy.pack_projections`): one matmul each, forward and backward, with no per-step concatenation (as
+    # `fuse_projections` has) and no sum of three input gradients.
     "packed_projections": (["--set", "policy.backbone.packed_projections=true"], ""),
-    # The decoder's remat policy before 2026-12-22's fifteenth session, "dots_with_no_batch_dims_and_flash": the
-    # matmuls' outputs (q and k before RoPE) and the attention kernel's, so the backward recomputes RoPE on q and k
-    # and each RMSNorm's reduction; "projections_and_flash" (the base) keeps q, k after RoPE and the mean squares.
-    # On an H100 (2026-12-22) the base was 1.003x it.
+    # The decoder's remat policy "dots_with_no_batch_dims_and_flash": the matmuls' outputs (q and k before RoPE)
+    # and the attention kernel's, so the backward recomputes RoPE on q and k and each RMSNorm's reduction;
+    # "projections_and_flash" (the base) keeps q, k after RoPE and the mean squares.
     "remat_dots_flash": (["--set", "policy.backbone.remat_policy=dots_with_no_batch_dims_and_flash"], ""),
-    # The attention's dk, dv as two XLA GEMMs over the probability and logit-gradient tiles (bwd 1, the default
-    # before 2026-12-22), which need q and do transposed first; the default (bwd 3) computes them from the tiles in
-    # a Pallas kernel of its own that reads q and do in place: 1.008x and 1.005x bwd 1 in two calls on an H100.
+    # The attention's dk, dv as two XLA GEMMs over the probability and logit-gradient tiles (bwd 1), which need q
+    # and do transposed first; the default (bwd 3) computes them from the tiles in a Pallas kernel of its own that
+    # reads q and do in place.
     "attn_bwd1": (["--set", "policy.backbone.attn_blocks=(64,64,32,64,4,1,1,4,2,1,1)"], ""),
     # The decoder's RMSNorms through XLA's derivative (`policy.backbone.norm_impl=xla`): several fusions a norm,
-    # each reading the layer's activations again (0.8-0.9 ms of a layer's backward in the H100's step,
-    # 2026-12-22); the base's (the paper configs') backward is one Pallas kernel a norm (`wh0_jax/rms_norm.py`),
-    # which also sums the gradients of the norm's consumers (q, k, v; gate, up) and of the residual stream. The
-    # base was 1.010x this on an H100 (2026-12-22).
+    # each reading the layer's activations again; the base's (the paper configs') backward is one Pallas kernel a
+    # norm (`wh0_jax/kernels/rms_norm.py`), which also sums the gradients of the norm's consumers (q, k, v; gate,
+    # up) and of the residual stream.
     "norm_xla": (["--set", "policy.backbone.norm_impl=xla"], ""),
     # The kernel for the norms before the attention and the MLP only, and for the one before the MLP only: a
     # kernel reads a stacked residual (the post-sublayer norms' inputs, the layer's input) as a copy of the
-    # layer's slice, which XLA's fusions read in place (2026-12-22: a 262 us fusion a layer of such copies). On an
-    # H100 (2026-12-22) 0.998x and 0.995x the base: not taken.
+    # layer's slice, which XLA's fusions read in place.
     "norm_pallas_pre": (["--set", "policy.backbone.norm_impl=pallas_pre"], ""),
     "norm_pallas_mlp": (["--set", "policy.backbone.norm_impl=pallas_mlp"], ""),
-    # AdamW's first moment in bf16 (optim.mu_dtype): on an H200 1.014x, 1.006x, 1.003x and 1.006x in four runs, on
-    # an H100 1.015x (2026-12-21), in 5.1 GiB less; the default keeps the exact float32 moments.
+    # AdamW's first moment in bf16 (optim.mu_dtype), 5 GiB less; the default keeps the exact float32 moments.
     "mu_bf16": (["--set", "optim.mu_dtype=bfloat16"], ""),
     # The step without CUDA-graph command buffers (XLA's default puts most kernels in them).
     "command_buffers_off": ([], "--xla_gpu_enable_command_buffer="),
     # The decoder and vision stacks unrolled (each layer rematerialised under the same policy), with cuBLAS for
-    # every GEMM. Unrolled, the step has none of the scan's residual stacking (its zero fill and copies, 36.8 ms of
-    # the H100's 557 ms step on 2026-12-21) nor the weights' slices out of the stack (9.7 ms). Its compile with
-    # Triton GEMM fusions did not end in 318 s on an H200 (one Triton kernel to build per unrolled GEMM fusion);
-    # without them XLA's deviceless compile of it takes 68 s on a 2-core CPU, at 43.6 GiB of temporaries (scanned:
-    # 40.6) and the same 31.6 GiB of state (bench/gpu_compile.py). On an H100 (2026-12-21) it did not fit: 43.70
-    # GiB of temporaries, out of memory after a 4-minute compile. For a card with more memory.
+    # every GEMM: none of the scan's residual stacking nor the weights' slices out of the stack, for more
+    # temporaries (bench/gpu_compile.py reads them without a GPU) and a long compile. For a card with more memory.
     "no_scan_cublas": (["--set", "policy.backbone.scan_layers=false"], "--xla_gpu_enable_triton_gemm=false"),
-    # The same with the DiT's 12 blocks unrolled too (its scan stacks 8 samples x 64 examples of residuals). The
-    # whole program unrolled, XLA's deviceless compile needs 30.5 GiB of temporaries (63 s on a 2-core CPU): 10
-    # GiB less than the scanned step, where the DiT alone unrolled changes nothing (40.7). On an H100 (2026-12-21)
-    # its compile did not end within 199 s: past the step's 2-minute compile goal.
+    # The same with the DiT's 12 blocks unrolled too: the whole program unrolled needs fewer temporaries than the
+    # scanned step, and compiles longer.
     "no_scan_dit_cublas": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"],
                            "--xla_gpu_enable_triton_gemm=false"),
-    # The same with XLA's Triton GEMM fusions (the step's largest kernel, 51 ms on the H100, is one): last, for
-    # its compile may not end within the stage's time.
+    # The same with XLA's Triton GEMM fusions: last, for its compile may not end within the stage's time.
     "no_scan_dit": (["--set", "policy.backbone.scan_layers=false", "--set", "policy.dit.scan_layers=false"], ""),
 }
 

@@ -50,7 +50,7 @@ class OptimConfig:
     # the 3B policy), as big_vision's mu_dtype; the second moment stays in the master dtype.
     mu_dtype: str | None = None
     # Cast kernels / embeddings to the compute dtype once per step, not at every use inside the layer stack.
-    # Same numbers (a test); off until its step time and memory are measured on the GPU (bench/RESULTS.md).
+    # Same numbers (a test); off: it gave no speed (bench/RESULTS.md, "Step options").
     cast_weights_once: bool = False
 
 

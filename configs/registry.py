@@ -29,7 +29,7 @@ _TINY_DIT = DiTConfig(width=64, depth=2, heads=2, state_hidden=128, dtype="float
 # Sized for thousands of steps in CPU minutes: 64-pixel frames in 4 x 4 patches with fixed sin-cos positions.
 # The decoder is initialised at 1/sqrt(fan_in) (LeCun), not Gemma's 0.02 (4.4 times too small at width 128), with
 # eight heads of 16 dims: in backbone probes only this decoder learned to bind the colour word to its object
-# (README, "Proof of learning on the demo task").
+# (docs/demo.md).
 _DEMO_BACKBONE = PaliGemmaConfig(
     image_size=64, patch_size=16, vision_width=64, vision_depth=2, vision_mlp=128, vision_heads=2,
     vision_posemb="sincos2d",
@@ -37,16 +37,14 @@ _DEMO_BACKBONE = PaliGemmaConfig(
     dtype="float32", remat_policy="none", extra_embed_scale="none", init_std=None)
 _DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32")
 
-# The paper's model trains with the fastest exact step measured (bench/RESULTS.md, 2026-12-19: 121.3 samples/s at
-# batch 64 on an H200, against 116.1 for the einsum path's best and 97.0 for the PyTorch peer's): the decoder's
-# attention as the fused soft-capped Pallas kernels, their remat policy, and cuDNN's fused attention in the frozen
-# tower, which has no soft-cap. Off a GPU (CPU, TPU) both take XLA's paths, the same function; exports swap them
-# for einsum. On a GPU without cuDNN's fused attention (before sm80): `--set policy.backbone.vision_attn_impl=einsum`.
-# The DiT's blocks keep only their weight matmuls' outputs through remat (the scan stacks those, not every
-# intermediate): 0.9 % faster in 3.9 GiB less on an H200 (2026-12-21's fourteenth session). The decoder's remat
-# policy keeps q and k after RoPE and each RMSNorm's mean square besides the matmul and kernel outputs, so its
-# backward redoes neither (2026-12-22's fifteenth session). The decoder's RMSNorms take their backward as one Pallas
-# kernel a norm (`wh0_jax/rms_norm.py`; 2026-12-22's sixteenth session).
+# The paper's model trains with the fastest exact step measured (bench/RESULTS.md, "Step options"): the decoder's
+# attention as the fused soft-capped Pallas kernels, and cuDNN's fused attention in the frozen tower, which has no
+# soft-cap; the decoder's remat policy keeps q and k after RoPE and each RMSNorm's mean square besides the matmul
+# and kernel outputs, so its backward recomputes neither; the decoder's RMSNorms take their backward as one Pallas
+# kernel a norm (`wh0_jax/kernels/rms_norm.py`); the DiT's blocks keep only their weight matmuls' outputs through
+# remat (the scan stacks those, not every intermediate). Off a GPU (CPU, TPU) the kernels take XLA's paths, the same
+# function; exports swap them for einsum. On a GPU without cuDNN's fused attention (before sm80):
+# `--set policy.backbone.vision_attn_impl=einsum`.
 _PAPER_POLICY = PolicyConfig(backbone=PaliGemmaConfig(
     attn_impl="pallas", remat_policy="projections_and_flash", vision_attn_impl="cudnn", norm_impl="pallas"),
     dit=DiTConfig(remat_policy="dots_with_no_batch_dims_saveable"))
@@ -65,14 +63,14 @@ _REGISTRY: dict[str, Config] = {
     "demo": Config(
         name="demo",
         # Sampled with the paper's guidance 5: on the demo eval split 8.3 cm from the target against 10.5 cm
-        # with the conditional model alone (guidance 1; README, "Proof of learning on the demo task").
+        # with the conditional model alone (guidance 1; docs/demo.md).
         policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=2, freeze_vision=False,
                             human_joint_weight=0.25, robot_joint_weight=0.25),
         data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
         optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=100, schedule="cosine"),
         train=TrainConfig(steps=2500, log_every=50, ckpt_every=500, keep=2),
         # The backbone first learns the referring task (which slot holds the named object), as PaliGemma's
-        # pretraining teaches the paper's: from scratch the policy does not ground the instruction (README).
+        # pretraining teaches the paper's: from scratch the policy does not ground the instruction (docs/demo.md).
         pretrain=PretrainConfig(steps=1500, lr=2e-3, warmup_steps=100),
     ),
     # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.

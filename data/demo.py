@@ -36,7 +36,7 @@ COLOURS = {  # RGB
 }
 SHAPES = ("cube", "ball", "cone", "ring", "bar")
 # The colours the scenes use: two. With more, the backbone probes took far longer to bind the colour word to its
-# object (three: 86% after 2500 steps; all six: chance after 1500; README, "Proof of learning on the demo task").
+# object (three: 86% after 2500 steps; all six: chance after 1500; docs/demo.md).
 SCENE_COLOURS = ("red", "blue")
 # Held out of train entirely (eval targets only): every colour and every shape still occurs in train.
 EVAL_PAIRS = (("red", "cube"), ("blue", "ball"), ("red", "ring"))
@@ -50,8 +50,7 @@ NUM_OBJECTS = 2        # per scene, each of its own colour
 # Objects stand at fixed slots across the table (world x, y; metres), left to right at one depth beyond the
 # fingers of the start pose, each moved by a small jitter; which colour-shape stands where is random per scene.
 # The named object's position is then one of a few discrete choices read from the image and the instruction, the
-# simplest form of the grounding test (a model from scratch still does not learn it in CPU minutes: README,
-# "Proof of learning on the demo task").
+# simplest form of the grounding test (a model from scratch still does not learn it in CPU minutes: docs/demo.md).
 # Two slots 48 cm apart (the outer patch columns of the 64-pixel frame), so the two end points are far apart.
 SLOT_X, SLOT_Y = (-0.24, 0.24), 0.36
 SLOT_JITTER = 0.01
@@ -62,8 +61,7 @@ DEFAULT_COUNTS = {"train": {"wmh": 1536, "teleop": 384}, "eval": {"wmh": 96, "te
 # it, so the frame alone does not tell the target and the policy must read the instruction (the grounding test).
 SCENE_VARIANTS = NUM_OBJECTS
 # A share of the training scenes may show the named object alone (at its slot), where the image alone tells the
-# target: in backbone probes it sped up learning to bind the colour word to its object (README, "Proof of learning
-# on the demo task").
+# target: in backbone probes it sped up learning to bind the colour word to its object (docs/demo.md).
 SINGLE_SHARE = 0.3
 
 
@@ -167,7 +165,7 @@ def _background(rng, source: str, size: int, k, ext, objects):
     else:
         # Grey-ish, a little different every scene. With widely varied colours (an earlier version) a model trained
         # from scratch fitted the training scenes instead of finding the object: its position was not learned in
-        # CPU minutes, even with one object per scene (README, "Proof of learning on the demo task").
+        # CPU minutes, even with one object per scene (docs/demo.md).
         wall = rng.integers(150, 190) + rng.integers(-10, 10, 3)
         table = rng.integers(115, 140) + rng.integers(-6, 6, 3)
     img = np.empty((size, size, 3), np.float32)

@@ -86,14 +86,13 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
 
 
 # The exported DiT's attention: "reduce" (`dit.causal_attention`), the same function as training's einsum path to
-# float rounding. On an H200 (bench/RESULTS.md, 2026-12-20) the exported function took 14.68 ms at batch 1 against
-# 15.22 with "einsum" (one run each, same params), and its first compile 55 s against 73.
+# float rounding, with a faster call and first compile (bench/RESULTS.md, "Exported inference on the GPU").
 DIT_ATTN = "reduce"
 
 
 # The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
 # SigLIP's 4304 is not a multiple of the GEMM tiles, and XLA padded fc2's kernel to 4352 inside every call (27
-# pad kernels, 0.21 ms of the 3B export's 11.2 ms of kernels at batch 1 on an H100, bench/RESULTS.md).
+# pad kernels a call for the 3B export, bench/RESULTS.md).
 VISION_MLP_MULTIPLE = 128
 
 
@@ -102,9 +101,8 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
-    each layer's weights out of the stack, the trip-count round trip). Unrolled, the full 3B `policy.sample` at
-    batch 1 went from 22.45 to 16.43 ms on an H100 (jitted in-process, bench/RESULTS.md), for a first compile of
-    about a minute instead of 15 s (`load(..., compile_cache=DIR)` keeps it). Same numbers otherwise.
+    each layer's weights out of the stack, the trip-count round trip). Unrolled, the call is faster for a longer
+    first compile (bench/RESULTS.md, "History"; `load(..., compile_cache=DIR)` keeps it). Same numbers otherwise.
     unstack: the stacks unscanned instead (`policy.unstacked_config`; params in the layout of
     `policy.unstack_layers`, each layer's weights their own arrays): no layer's weights are sliced out of a stack,
     so a GEMM library call (cuBLAS) reads them in place, for 12 times the param leaves to pass per call.
@@ -225,8 +223,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results);
     unstack: each layer's weights stored and passed as their own arrays (`inference_config`), not as stacks;
     pack: the backbone's q|k|v and gate|up kernels stored packed, one matmul each (`inference_config`).
-    Both are the default: the full 3B call at batch 1 took 16.12 / 15.29 ms (two runs) against 16.82 ms stacked
-    with separate projections, and its first compile about a minute against two (H200, bench/RESULTS.md).
+    Both are the default: a faster call and half the first compile of the stacked layout with separate projections
+    (bench/RESULTS.md, "Exported inference on the GPU").
     dit_attn: the DiT's attention in the export (default `DIT_ATTN`; None: the config's `policy.dit.attn_impl`).
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json

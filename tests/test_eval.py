@@ -255,7 +255,7 @@ def test_demo_training_beats_no_model_on_held_out_eval(tmp_path):
     held-out eval split (unseen colour-shape pairs) the policy's hand-object distance is well below the "No model"
     row and the constant mean action chunk, and its wrist ends nearest the named object, not the distractor, far
     above chance (measured: 8.3 cm against 41.4 and 25.9, 100% nearest against chance 50%; about 11 minutes on 2 CPU
-    cores; README, "Proof of learning on the demo task")."""
+    cores; docs/demo.md)."""
     from wh0_jax.cli import main
 
     data, run = str(tmp_path / "demo_data"), str(tmp_path / "run")

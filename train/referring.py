@@ -2,10 +2,10 @@
 
 The paper's backbone comes pretrained (PaliGemma learns referring expressions and detection before VITRA and Wh0
 fine-tune it); the demo's backbone starts from random weights, and through the diffusion loss alone it does not
-learn in CPU minutes to bind the colour word to the object of that colour (README, "Proof of learning on the demo
-task"). This stage plays the pretraining's part: the policy's backbone (with its FoV and cognition tokens) and a
-linear read-out of the cognition feature are trained with cross-entropy to classify the named object's slot, on
-the training split's frames. The read-out is then dropped and the policy params are written as a params export
+learn in CPU minutes to bind the colour word to the object of that colour (docs/demo.md). This stage plays the
+pretraining's part: the policy's backbone (with its FoV and cognition tokens) and a linear read-out of the
+cognition feature are trained with cross-entropy to classify the named object's slot, on the training split's
+frames. The read-out is then dropped and the policy params are written as a params export
 (`config.json` + `params/STEP`, what `wh0 train --init-run` reads); the DiT keeps its random init.
 
 The label of a frame is the slot nearest the target's x in the camera frame (the demo camera has no yaw, so its x

@@ -66,8 +66,7 @@ class FovEncoder(nn.Module):
                                       kernel_init=init, bias_init=init, name=name)
         token = dense("fc2")(nn.gelu(dense("fc1")(fov), approximate=False))
         # At batch 1 XLA turned fc2 into a multiply + reduce and fused it into the prefix's concatenate, where every
-        # output element redid the 2304-long sum: one 0.28 ms kernel of the export's 11.2 ms on an H100. Behind the
-        # barrier fc2 stays its own kernels (0.02 ms there, bench/RESULTS.md); it changes no number.
+        # output element redid the 2304-long sum. Behind the barrier fc2 stays its own kernels; it changes no number.
         return jax.lax.optimization_barrier(token)
 
 

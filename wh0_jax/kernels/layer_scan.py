@@ -3,8 +3,8 @@
 `lax.scan` under reverse-mode AD stacks each iteration's residuals (what the remat policy saves) into buffers
 of [length, ...], and the stacked gradient of the scanned inputs into others; it creates every one of them
 filled with zeros before the loop overwrites each slot. For a decoder that saves its matmul outputs, that zero
-fill is as large as the residuals themselves: about 27 GB a step for PaliGemma2-3B at batch 64, 10-13 ms of
-memory traffic on an H100 (bench/RESULTS.md). `scan_layers` is the same function with its own gradient
+fill is as large as the residuals themselves: about 27 GB a step for PaliGemma2-3B at batch 64 (its cost in the
+step: bench/RESULTS.md, "Step options"). `scan_layers` is the same function with its own gradient
 (`jax.custom_vjp`): its forward allocates those buffers uninitialised (`lax.empty`) and writes one slot per
 layer, and its backward writes the gradient of each layer's slice the same way. Every slot is written, so no
 value of the uninitialised memory is ever read. Under a mesh of several devices (the train step's
@@ -105,8 +105,7 @@ def _scan_fwd(f, carry, xs, consts):
     layouts = []
 
     # The slot index is scanned over, not the loop's counter: with an offset XLA reads as the counter's, it
-    # copies each residual into its slot with a device memcpy, slower on an H100 than the copy kernel it emits
-    # here (35.6 against 39.5 ms a step of slices, updates and fills at batch 64, bench/RESULTS.md).
+    # copies each residual into its slot with a device memcpy, slower on a GPU than the copy kernel it emits here.
     def body(state, i):
         c, bufs = state
         out, res, layout = _layer_vjp(f, c, _slice(xs, i), consts)

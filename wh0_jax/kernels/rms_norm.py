@@ -4,13 +4,12 @@ The forward is XLA's: a row reduction and elementwise work that it fuses with th
 casts. The backward is where XLA does poorly. Per norm it needs the row sum of g * n (n = x / rms(x), g = dy * (1
 + w)), then dx = (g - n * mean(g * n)) / rms(x), and the weight's gradient, a sum of dy * n over every row (a
 column reduction). XLA splits that into several fusions, row reductions, column reductions into [128, d] partial
-sums and the elementwise remainder, each reading the layer's activations again: about 1.1 ms of a decoder layer's
-backward for PaliGemma2-3B at batch 64 on an H100, where the bytes take about 0.5 (bench/RESULTS.md). `rms_norm`
-with impl="pallas" does it in one pass over the rows: each program loads whole rows (the width rounded up to a
-power of two, the columns past it masked), computes the row sum, writes dx and adds its rows to one partial sum
-of the weight's gradient. In the step the four kernels take about 0.6 ms a layer; what a kernel reads out of the
-scan's stacked residuals (a layer's input, its attention and MLP outputs) it reads as a copy of the layer's
-slice, which XLA's own fusions read in place.
+sums and the elementwise remainder, each reading the layer's activations again, for about twice the time the
+bytes take. `rms_norm` with impl="pallas" does it in one pass over the rows: each program loads whole rows (the
+width rounded up to a power of two, the columns past it masked), computes the row sum, writes dx and adds its
+rows to one partial sum of the weight's gradient (its time in the step: bench/RESULTS.md, "Where the step
+goes"). What a kernel reads out of the scan's stacked residuals (a layer's input, its attention and MLP outputs)
+it reads as a copy of the layer's slice, which XLA's own fusions read in place.
 
 Two more things land in the same kernel, or XLA would spend a pass of its own on them:
 - `outputs` > 1 returns the normalized x several times (the same value): one per consumer, e.g. the q, k and v
