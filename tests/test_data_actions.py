@@ -170,10 +170,12 @@ def test_read_vitra_episode(tmp_path):
     assert got["episode_id"] == "Ego4D_vid_ep_000001"
     assert got["instruction"] == "Left hand: None. Right hand: pick the cup."
     assert got["image_hw"] == (480, 640)
-    for t in (0, 20, n - 2):
-        a, b = ep_lib.make_sample(ep, t), ep_lib.make_sample(got, t)
-        for k in a:
+    assert (got["chunk_rule"], got["framing"], got["main_hand"]) == ("vitra", "vitra", "right")
+    for t in (0, 20, n - 2, n - CHUNK):
+        a, b = ep_lib.make_sample(ep, t, rule="vitra", framing="vitra"), ep_lib.make_sample(got, t)
+        for k in ("state", "state_mask", "actions", "action_mask", "fov"):
             np.testing.assert_array_equal(a[k], b[k])
+        assert b["instruction"] == got["instruction"]
     del epi["right"]["hand_pose"]
     np.save(path, epi, allow_pickle=True)
     with pytest.raises(KeyError, match=r"Ego4D_vid_ep_000001.npy: missing field right.hand_pose"):
