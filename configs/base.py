@@ -31,6 +31,11 @@ class DataConfig:
     stats: str | None = None        # statistics JSON (ours or VITRA's); None: the dataset's own stats file
     read_threads: int = 2           # decode threads per loader process / worker
     blank_instruction: bool = False  # ablation: every prompt is empty (the grounding test of the evaluation)
+    # How frames become the model's image and FoV (wh0_jax/framing.py): "vitra" (the whole frame squashed to the
+    # square, its whole FoV: what VITRA's weights were trained on; the paper configs) or "center_crop". None: "vitra"
+    # for a VITRA-initialised run (`--init-vitra`), else "center_crop" (the only framing before this field).
+    # The loader refuses shards of another framing (manifest "framing"); the export carries it to the runtime.
+    framing: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)

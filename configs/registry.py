@@ -56,7 +56,7 @@ _REGISTRY: dict[str, Config] = {
     "tiny": Config(
         name="tiny",
         policy=PolicyConfig(backbone=_TINY_BACKBONE, dit=_TINY_DIT, repeats=2),
-        data=DataConfig(batch_size=4, prompt_len=8),
+        data=DataConfig(batch_size=4, prompt_len=8, framing="center_crop"),
         optim=OptimConfig(lr=1e-3),
         train=TrainConfig(steps=20, log_every=5, ckpt_every=10, keep=2),
     ),
@@ -68,27 +68,29 @@ _REGISTRY: dict[str, Config] = {
         # with the conditional model alone (guidance 1; README, "Proof of learning on the demo task").
         policy=PolicyConfig(backbone=_DEMO_BACKBONE, dit=_DEMO_DIT, repeats=2, freeze_vision=False,
                             human_joint_weight=0.25, robot_joint_weight=0.25),
-        data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data"),
+        data=DataConfig(batch_size=32, prompt_len=12, data_dir="demo_data", framing="center_crop"),
         optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=100, schedule="cosine"),
         train=TrainConfig(steps=2500, log_every=50, ckpt_every=500, keep=2),
         # The backbone first learns the referring task (which slot holds the named object), as PaliGemma's
         # pretraining teaches the paper's: from scratch the policy does not ground the instruction (README).
         pretrain=PretrainConfig(steps=1500, lr=2e-3, warmup_steps=100),
     ),
-    # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params.
-    "paligemma2_3b_224": Config(name="paligemma2_3b_224", policy=_PAPER_POLICY),
+    # The paper's model: PaliGemma2-3B-224 + DiT-B, bf16 compute over fp32 params, on VITRA's framing (the whole
+    # frame squashed to 224 x 224 with its whole FoV), the one VITRA's weights were trained on.
+    "paligemma2_3b_224": Config(name="paligemma2_3b_224", policy=_PAPER_POLICY, data=DataConfig(framing="vitra")),
     # The paper's co-training recipe (section 4, appendix): from VITRA, R:W-EA:W = 0.28:0.04:0.68, 256 global.
     "wh0_50k": Config(
         name="wh0_50k",
         policy=_PAPER_POLICY,
-        data=DataConfig(mixture=WH0_MIXTURE, batch_size=256),
+        data=DataConfig(mixture=WH0_MIXTURE, batch_size=256, framing="vitra"),
         train=TrainConfig(steps=40000, ckpt_every=2000, init=None),
     ),
 }
 for _mix, _value in MIXTURES.items():  # the ablation mixtures, same model and recipe
     if _mix != "wh0":
         _REGISTRY[f"wh0_{_mix}"] = dataclasses.replace(
-            _REGISTRY["wh0_50k"], name=f"wh0_{_mix}", data=DataConfig(mixture=_value, batch_size=256))
+            _REGISTRY["wh0_50k"], name=f"wh0_{_mix}", data=dataclasses.replace(_REGISTRY["wh0_50k"].data,
+                                                                             mixture=_value))
 
 
 def names() -> list[str]:

@@ -22,7 +22,7 @@ def _convert(args, source: str) -> int:
                    "meta": json.loads(args.meta) if args.meta else None}
     convert(args.inputs, args.out, source=source, fmt=args.format, split=args.split, image_size=args.image_size,
             stats=args.stats, tokenizer=args.tokenizer, shard_size=args.shard_size, video_root=args.video_root,
-            lerobot=lerobot, verbose=True)
+            lerobot=lerobot, framing=args.framing, chunk_rule=args.chunk_rule, verbose=True)
     return 0
 
 
@@ -67,6 +67,13 @@ def main(argv: list[str] | None = None) -> int:
         c.add_argument("--tokenizer", default=None, help="tokenizer directory to copy into the dataset")
         c.add_argument("--shard-size", type=int, default=4096)
         c.add_argument("--video-root", default=None, help="vitra: folder of <video_name>.mp4 files")
+        c.add_argument("--framing", choices=("vitra", "center_crop"), default=None,
+                       help="stored images and FoVs: the whole frame squashed (vitra: the paper configs and "
+                            "--init-vitra runs) or the centre crop; default: vitra for --format vitra, else "
+                            "center_crop (data/README.md)")
+        c.add_argument("--chunk-rule", choices=("vitra", "episode_end"), default=None,
+                       help="action-chunk window / mask rule; default: vitra for --format vitra, else "
+                            "episode_end (data/README.md)")
         c.add_argument("--columns", default=None, help='lerobot: JSON {"right_transl": "<column>", ...}')
         c.add_argument("--camera", default=None, help="lerobot: video feature key (default: the first)")
         c.add_argument("--meta", default=None, help='lerobot: JSON like a meta.json ({"intrinsics": ...})')

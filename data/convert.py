@@ -9,20 +9,27 @@ import shutil
 import cv2
 import numpy as np
 
+from wh0_jax import framing as framing_lib
 from wh0_jax.data import records
-from wh0_jax.data.episode import make_sample, num_frames, square_crop_intrinsics
+from wh0_jax.data.episode import CHUNK_RULES, make_sample, num_frames, square_crop_intrinsics
 from wh0_jax.data.stats import StatsAccumulator, read_stats, write_stats
+from wh0_jax.data.vitra import EGOEXO4D_CROP, EGOEXO4D_SIZE
 from wh0_jax.types import HANDS
 
 HUMAN_SOURCES = ("wmh",)  # the paper computes normalisation stats from WM-H (human) data only
 JPEG_QUALITY = 92
 
 
-def preprocess_frame(bgr: np.ndarray, intrinsics, image_size: int) -> np.ndarray:
-    """The stored (and deployed) image: centre square crop of the short side, resized to image_size.
+def preprocess_frame(bgr: np.ndarray, intrinsics, image_size: int, framing: str = framing_lib.LEGACY) -> np.ndarray:
+    """The stored (and deployed) image of a frame, by framing (wh0_jax.framing):
 
-    bgr [h, w, 3] uint8 -> [image_size, image_size, 3] uint8. FoV is that of the crop (episode.fov_of).
+    "center_crop": the centre square of the short side, resized to image_size (area filter shrinking, bilinear
+    growing); "vitra": the whole frame resized to image_size x image_size with PIL's bicubic, as PaliGemma's
+    processor does in VITRA. bgr [h, w, 3] uint8 -> [image_size, image_size, 3] uint8. The FoV is the framing's
+    (episode.fov_of).
     """
+    if framing_lib.check(framing) == "vitra":
+        return framing_lib.squash(bgr, image_size)
     _, (y0, x0, side, _) = square_crop_intrinsics(intrinsics, bgr.shape[:2])
     crop = bgr[y0:y0 + side, x0:x0 + side]
     interp = cv2.INTER_AREA if side > image_size else cv2.INTER_LINEAR
@@ -39,6 +46,7 @@ def _vitra_frames(ep: dict, video_root: str | None):
     if not files:
         raise FileNotFoundError(f"{os.path.join(video_root, name)}.*: video of episode {ep['episode_id']} missing")
     decode = ep["meta"]["video_decode_frame"]
+    egoexo = ep["episode_id"].split("_")[0] == "EgoExo4D"
     cap = cv2.VideoCapture(files[0])
     try:
         for t, f in enumerate(decode):
@@ -46,6 +54,11 @@ def _vitra_frames(ep: dict, video_root: str | None):
             ok, img = cap.read()
             if not ok:
                 raise ValueError(f"{files[0]}: cannot decode frame {f} (episode {ep['episode_id']} t={t})")
+            if egoexo and img.shape[:2] == (EGOEXO4D_SIZE, EGOEXO4D_SIZE):
+                # The undistorted release: VITRA's frames are its centre 256/448 (the intrinsics' crop).
+                side = int(round(EGOEXO4D_CROP))
+                y0 = x0 = (EGOEXO4D_SIZE - side) // 2
+                img = img[y0:y0 + side, x0:x0 + side]
             yield t, img
     finally:
         cap.release()
@@ -83,19 +96,35 @@ def _jpeg(bgr) -> bytes:
     return buf.tobytes()
 
 
+def default_framing(fmt: str) -> str:
+    """The framing a format converts with unless told: VITRA's for VITRA's annotations, the crop otherwise."""
+    return "vitra" if fmt == "vitra" else framing_lib.LEGACY
+
+
 def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = "train", image_size: int = 224,
             stats: str | None = None, tokenizer: str | None = None, shard_size: int = 4096,
-            video_root: str | None = None, lerobot: dict | None = None, verbose: bool = False) -> str:
+            video_root: str | None = None, lerobot: dict | None = None, framing: str | None = None,
+            chunk_rule: str | None = None, verbose: bool = False) -> str:
     """Converts episodes to shards in `out` (created, or extended: shards are added to the split).
 
     Every frame with an image becomes a sample (make_sample, unnormalised). Stats: `stats` (e.g. VITRA's file)
     is copied in; otherwise they are recomputed from the dataset's WM-H samples. Returns out.
+    framing: the stored images' and FoVs' framing (wh0_jax.framing; None: `default_framing(fmt)`), recorded in the
+    manifest; a dataset holds one. chunk_rule: make_sample's rule (None: each episode's own: "vitra" for VITRA's
+    annotations, "episode_end" for episode folders and LeRobot).
     """
+    framing = framing_lib.check(framing or default_framing(fmt), "convert: framing")
+    if chunk_rule is not None and chunk_rule not in CHUNK_RULES:
+        raise ValueError(f"convert: chunk_rule {chunk_rule!r} not one of {CHUNK_RULES}")
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, records.MANIFEST)
     manifest = records.read_manifest(out) if os.path.exists(path) else None
     if manifest and manifest["image_size"] != image_size:
         raise ValueError(f"{path}: dataset images are {manifest['image_size']} px, not {image_size}")
+    if manifest and records.framing_of(manifest) != framing:
+        raise ValueError(f"{path}: dataset holds framing {records.framing_of(manifest)!r}; this conversion's is "
+                         f"{framing!r} (a dataset holds one framing: pass --framing "
+                         f"{records.framing_of(manifest)} or convert into another --out)")
     splits = {sp: list(v) for sp, v in (manifest or {}).get("splits", {}).items()}
     old_texts = {}
     if manifest and manifest.get("instructions"):
@@ -113,10 +142,10 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
         for t, bgr in frames:
             if t >= n:
                 raise ValueError(f"episode {ep['episode_id']}: frame {t} but only {n} annotated frames")
-            sample = make_sample(ep, t)
-            img = preprocess_frame(bgr, ep["intrinsics"], image_size)
+            sample = make_sample(ep, t, rule=chunk_rule, framing=framing)
+            img = preprocess_frame(bgr, ep["intrinsics"], image_size, framing)
             writers[src].write(records.encode_sample(sample, _jpeg(img), episode_id=ep["episode_id"], t=t,
-                                                     source=src, instruction=ep["instruction"],
+                                                     source=src, instruction=sample["instruction"],
                                                      meta=ep["meta"].get("record_meta")), ep["episode_id"])
             n_samples += 1
         n_eps += 1
@@ -132,7 +161,8 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
         shutil.copyfile(stats, os.path.join(out, stats_name))
     keep = {k: v for k, v in (manifest or {}).items() if k in ("episodes",)}
     records.write_manifest(out, splits, image_size=image_size, stats=stats_name if stats else None,
-                           tokenizer=tok, extra=keep, instructions={sp: sorted(t) for sp, t in texts.items()})
+                           tokenizer=tok, extra=keep, instructions={sp: sorted(t) for sp, t in texts.items()},
+                           framing=framing)
     if not stats:
         try:
             compute_dataset_stats(out, split=split)

@@ -24,6 +24,7 @@ import weakref
 import cv2
 import numpy as np
 
+from wh0_jax import framing as framing_lib
 from wh0_jax.data import records
 from wh0_jax.data.episode import normalize
 from wh0_jax.data.stats import read_stats
@@ -152,14 +153,34 @@ class _Source:
             return out
 
 
-def decode_frame_bgr(header: dict, payload, image_size: int, where: str) -> np.ndarray:
-    """A record's JPEG frame as BGR uint8 [image_size, image_size, 3] (area-resized when stored at another size)."""
+def framing_for(cfg) -> str:
+    """The framing a run's model sees (cfg.data.framing; None: the centre crop, as before the option existed)."""
+    return framing_lib.check(cfg.data.framing, "cfg.data.framing")
+
+
+def check_framing(cfg, manifest: dict, data_dir: str) -> str:
+    """The run's framing, or a ValueError when the dataset's images are framed otherwise (manifest 'framing')."""
+    want, have = framing_for(cfg), records.framing_of(manifest)
+    if want != have:
+        raise ValueError(f"{os.path.join(data_dir, records.MANIFEST)}: the shards hold framing {have!r} but the run "
+                         f"({cfg.name}) is configured for {want!r}: convert the data with `--framing {want}`, or "
+                         f"train with `--set data.framing={have}` (wh0_jax/framing.py: what each framing is)")
+    return want
+
+
+def decode_frame_bgr(header: dict, payload, image_size: int, where: str, framing: str = framing_lib.LEGACY
+                     ) -> np.ndarray:
+    """A record's JPEG frame as BGR uint8 [image_size, image_size, 3]; when stored at another size, resized as the
+    framing resizes (center_crop: OpenCV's area filter; vitra: PIL's bicubic, wh0_jax.framing.squash)."""
     buf = np.frombuffer(records.image_bytes(header, payload), np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if img is None:
         raise records.BadRecordError(f"{where}: field 'image' is not a decodable JPEG")
     if img.shape[0] != image_size or img.shape[1] != image_size:
-        img = cv2.resize(img, (image_size, image_size), interpolation=cv2.INTER_AREA)
+        if framing == "vitra":
+            img = framing_lib.squash(img, image_size)
+        else:
+            img = cv2.resize(img, (image_size, image_size), interpolation=cv2.INTER_AREA)
     return img
 
 
@@ -169,6 +190,7 @@ class BatchFn:
     def __init__(self, cfg, split: str, process_index: int, process_count: int, seed: int):
         data_dir = _data_dir(cfg)
         manifest = records.read_manifest(data_dir)
+        self.framing = check_framing(cfg, manifest, data_dir)
         if cfg.data.batch_size % process_count:
             raise ValueError(f"cfg.data.batch_size {cfg.data.batch_size} is not divisible by {process_count} "
                              f"processes")
@@ -274,7 +296,7 @@ class BatchFn:
         arrays = records.record_arrays(header, payload, where)
         if header["chunk"] < self.chunk:
             raise records.BadRecordError(f"{where}: chunk {header['chunk']} < cfg.policy.chunk {self.chunk}")
-        cv2.cvtColor(decode_frame_bgr(header, payload, self.image_size, where), cv2.COLOR_BGR2RGB,
+        cv2.cvtColor(decode_frame_bgr(header, payload, self.image_size, where, self.framing), cv2.COLOR_BGR2RGB,
                      dst=out["image"][i])
         st, sm = out["state"][i], out["state_mask"][i]
         if header["chunk"] == self.chunk:

@@ -18,6 +18,7 @@ import struct
 
 import numpy as np
 
+from wh0_jax import framing as framing_lib
 from wh0_jax.types import ACTION_DIM, HAND_DIM, HANDS, STATE_DIM, hand_slice
 
 MAGIC = b"WH0S"
@@ -194,9 +195,17 @@ class ShardWriter:
         return self.shards
 
 
+def framing_of(manifest: dict) -> str:
+    """The framing a dataset's images and FoVs hold (wh0_jax.framing); manifests without the field hold the
+    centre crop, the only framing before the field existed."""
+    return framing_lib.check(manifest.get("framing"), f"{MANIFEST}: field 'framing'")
+
+
 def write_manifest(out_dir: str, splits: dict[str, list[dict]], *, image_size: int, stats: str | None,
-                   tokenizer: str | None, extra: dict | None = None, instructions: dict | None = None) -> str:
-    """Writes manifest.json (shards, counts per split and source, stats and tokenizer paths) atomically.
+                   tokenizer: str | None, extra: dict | None = None, instructions: dict | None = None,
+                   framing: str = "center_crop") -> str:
+    """Writes manifest.json (shards, counts per split and source, stats and tokenizer paths, the images' framing)
+    atomically.
 
     The shards' instruction lists go to instructions.json ({split: sorted texts}), which the loader tokenises
     once up front; `instructions` adds texts of shards written earlier ({split: texts}).
@@ -214,7 +223,7 @@ def write_manifest(out_dir: str, splits: dict[str, list[dict]], *, image_size: i
     with open(inst + ".tmp", "w") as f:
         json.dump({sp: sorted(t) for sp, t in texts.items()}, f)
     os.replace(inst + ".tmp", inst)
-    m = {"format": FORMAT, "version": VERSION, "image_size": int(image_size), "stats": stats,
+    m = {"format": FORMAT, "version": VERSION, "image_size": int(image_size), "framing": framing, "stats": stats,
          "tokenizer": tokenizer, "instructions": INSTRUCTIONS, "splits": clean, "counts": counts, **(extra or {})}
     path = os.path.join(out_dir, MANIFEST)
     tmp = path + ".tmp"

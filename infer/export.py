@@ -21,7 +21,7 @@ import numpy as np
 from jax import export
 
 import wh0_jax
-from wh0_jax import configs, paligemma, policy, types
+from wh0_jax import configs, framing, paligemma, policy, types
 from wh0_jax.infer import artifact as art
 from wh0_jax.infer.runtime import OBS_ORDER, FastTokenizer
 from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
@@ -248,7 +248,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "versions": {"wh0_jax": wh0_jax.__version__, "jax": jax.__version__,
                      "calling_convention": exp.calling_convention_version},
         "config": cfg.name, "origin": origin, "step": step, "platforms": list(exp.platforms),
-        "image_size": p.backbone.image_size, "prompt_len": cfg.data.prompt_len, "chunk": p.chunk,
+        "image_size": p.backbone.image_size, "framing": framing.check(cfg.data.framing, "cfg.data.framing"),
+        "prompt_len": cfg.data.prompt_len, "chunk": p.chunk,
         "action_dim": p.action_dim, "state_dim": p.state_dim,
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
@@ -263,7 +264,10 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
                    "key": _aval_json(exp.in_avals[-1])},
         "outputs": {"actions": _aval_json(exp.out_avals[0]), "nonfinite": _aval_json(exp.out_avals[1])},
         "call": {"policy(image uint8 [h, w, 3], instruction, fov [2], state [51], hand)": "float32 [16, 102]",
-                 "units": "physical (un-normalised with stats.json)"},
+                 "units": "physical (un-normalised with stats.json)",
+                 "image": ("the whole image resized to the model's square (PIL bicubic), its whole FoV"
+                           if framing.check(cfg.data.framing) == "vitra" else
+                           "the centre square of the image resized, the FoV of that square")},
         "stats": stats_json["source"], "tokenizer": tok_info, "prior": dict(prior or DEFAULT_PRIOR),
     }
     members = {art.FUNCTION: bytes(exp.serialize()), art.STATS: json.dumps(stats_json, indent=1).encode(),

@@ -3,11 +3,14 @@
     policy = load("policy.wh0")
     actions = policy(image, "pick up the cup", fov, state, hand="right")   # [16, 102] physical units
 
-Preprocessing is the training pipeline's, step for step: the image is the centre square of its short side resized
-to the training size (area filter when shrinking, bilinear when growing, as `data.convert.preprocess_frame`), the
-FoV is that of the crop (`data.episode.fov_of`), the prompt is tokenised with the training tokenizer to the
-training length, the state is normalised with the run's stats as the loader does, and the sampled chunk is
-un-normalised (`data.episode.denormalize_actions`). Then the grasp prior (prior.py) runs, if enabled.
+Preprocessing is the training pipeline's, step for step, in the framing the run trained on (manifest "framing",
+wh0_jax/framing.py; artifacts without it hold the centre crop): "vitra", the whole image resized to the training
+size with PIL's bicubic (`wh0_jax.framing.squash`, as PaliGemma's processor in VITRA) and the whole image's FoV;
+"center_crop", the centre square of its short side resized (area filter when shrinking, bilinear when growing)
+and the FoV of the crop; both as `data.convert.preprocess_frame` and `data.episode.fov_of`. The prompt is
+tokenised with the training tokenizer to the training length, the state is normalised with the run's stats as
+the loader does, and the sampled chunk is un-normalised (`data.episode.denormalize_actions`). Then the grasp prior
+(prior.py) runs, if enabled.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wh0_jax import framing as framing_lib
 from wh0_jax import types
 from wh0_jax.infer import artifact as art
 from wh0_jax.infer.prior import GraspPrior
@@ -112,6 +116,31 @@ def _resize_jit(crops, m):
     return jnp.clip(jnp.rint(x), 0, 255).astype(jnp.uint8)
 
 
+def squash_device(frames: jax.Array, size: int) -> jax.Array:
+    """`wh0_jax.framing.squash` on the device: uint8 [b, h, w, 3] -> uint8 [b, size, size, 3].
+
+    PIL's bicubic coefficients (`framing.bicubic_weights`) as float32 matmuls at full precision, the columns
+    first, rounded to 8 bits, then the rows, as PIL. Equal to the host path but for rare float32 ties (one grey
+    level; `tests/test_infer.py`).
+    """
+    h, w = int(frames.shape[1]), int(frames.shape[2])
+    return _squash_jit(frames, _bicubic_on_device(h, int(size)), _bicubic_on_device(w, int(size)))
+
+
+@functools.lru_cache(maxsize=16)
+def _bicubic_on_device(n_in: int, n_out: int) -> jax.Array:
+    return jax.device_put((framing_lib.bicubic_weights(n_in, n_out) / float(1 << 22)).astype(np.float32))
+
+
+@jax.jit
+def _squash_jit(frames, rows, cols):
+    hi = jax.lax.Precision.HIGHEST
+    x = jnp.einsum("bhwc,sw->bhsc", frames.astype(jnp.float32), cols, precision=hi)
+    x = jnp.clip(jnp.floor(x + 0.5), 0, 255)
+    x = jnp.einsum("th,bhsc->btsc", rows, x, precision=hi)
+    return jnp.clip(jnp.floor(x + 0.5), 0, 255).astype(jnp.uint8)
+
+
 def crop_fov(fov, hw) -> np.ndarray:
     """FoV [2] (rad) of a full h x w image (principal point at the centre) -> FoV [2] of its centre square crop."""
     h, w = int(hw[0]), int(hw[1])
@@ -122,11 +151,10 @@ def crop_fov(fov, hw) -> np.ndarray:
     return np.array([2 * np.arctan((cx - x0) / fx), 2 * np.arctan((cy - y0) / fy)], np.float32)
 
 
-def intrinsics_fov(k, hw) -> np.ndarray:
-    """Pinhole intrinsics [3, 3] of an h x w image -> FoV [2] of its centre square crop (VITRA's formula)."""
-    y0, x0, _ = crop_box(hw)
-    k = np.asarray(k, np.float64)
-    return np.array([2 * np.arctan((k[0, 2] - x0) / k[0, 0]), 2 * np.arctan((k[1, 2] - y0) / k[1, 1])], np.float32)
+def intrinsics_fov(k, hw, framing: str = framing_lib.LEGACY) -> np.ndarray:
+    """Pinhole intrinsics [3, 3] of an h x w image -> the model's FoV [2]: of its centre square crop
+    ("center_crop") or of the whole image as VITRA computes it ("vitra"); `wh0_jax.framing.fov_of`."""
+    return framing_lib.fov_of(k, hw, framing)
 
 
 def hands_of(hand) -> tuple[str, ...]:
@@ -264,6 +292,7 @@ class Policy:
         self.prompt_len = int(manifest["prompt_len"])
         self.chunk = int(manifest["chunk"])
         self.action_dim = int(manifest["action_dim"])
+        self.framing = framing_lib.check(manifest.get("framing"), f"{source or 'artifact'}: manifest 'framing'")
         self._exported = exported
         # Every call hands the executable the obs' small arrays and the key as one int32 array (float32 fields
         # bit-cast, the mask as 0 / 1), split back inside the compiled program (`_program`): one host-to-device copy
@@ -338,7 +367,8 @@ class Policy:
         fov: [b, 2] rad of the full images, or intrinsics [b, 3, 3]; state: None or [b, 51 | 102 | 212] physical;
         hand: 'left' | 'right' | 'both', or one per example.
         resize_on_device (default: the policy's `resize_on_device`, on unless jax runs on the CPU): when the crops
-        of the batch are of one size, "image" is resized on the device (`resize_square_device`; a jax array).
+        (framing "center_crop") or the images ("vitra") of the batch are of one size, "image" is resized on the
+        device (`resize_square_device` / `squash_device`; a jax array).
         """
         on_dev = self.resize_on_device if resize_on_device is None else bool(resize_on_device)
         b = len(images)
@@ -360,20 +390,24 @@ class Policy:
                "state_mask": np.empty((b, types.STATE_DIM), np.float32),
                "action_mask": np.empty((b, self.chunk, self.action_dim), np.float32)}
         imgs = [check_image(images[i], i if b > 1 else None) for i in range(b)]
-        sides = {crop_box(im.shape[:2])[2] for im in imgs}
-        on_dev = on_dev and len(sides) == 1 and sides != {s}  # one crop size, and not already the model's
+        whole = self.framing == "vitra"
+        # What is resized: the whole image (vitra) or its centre square (center_crop).
+        shapes = {im.shape[:2] if whole else (crop_box(im.shape[:2])[2],) * 2 for im in imgs}
+        on_dev = on_dev and len(shapes) == 1 and shapes != {(s, s)}  # one size, and not already the model's
         crops = None
         if on_dev:
-            side = sides.pop()
-            crops = np.empty((b, side, side, 3), np.uint8)
+            crops = np.empty((b, *shapes.pop(), 3), np.uint8)
         for i in range(b):
             img = imgs[i]
             hw = img.shape[:2]
             y0, x0, side = crop_box(hw)
+            part = img if whole else img[y0:y0 + side, x0:x0 + side]
             if on_dev:
-                crops[i] = img[y0:y0 + side, x0:x0 + side]
+                crops[i] = part
+            elif whole:
+                out["image"][i] = framing_lib.squash(img, s)
             else:
-                out["image"][i] = resize_square(np.ascontiguousarray(img[y0:y0 + side, x0:x0 + side]), s)
+                out["image"][i] = resize_square(np.ascontiguousarray(part), s)
             text = instructions[i]
             if not isinstance(text, str):
                 raise InputError(f"instructions[{i}]: expected str, got {type(text).__name__}")
@@ -383,7 +417,7 @@ class Policy:
                 if k.shape != (3, 3):
                     raise InputError(f"intrinsics: expected [3, 3] (or [b, 3, 3]), got {np.shape(intrinsics)}")
                 _finite("intrinsics", k)
-                f = intrinsics_fov(k, hw)
+                f = intrinsics_fov(k, hw, self.framing)
             else:
                 f = np.asarray(fov[i] if np.ndim(fov) == 2 else fov, np.float64)
                 if f.shape != (types.FOV_DIM,):
@@ -392,14 +426,14 @@ class Policy:
                 _finite("fov", f)
                 if np.any(f <= 0) or np.any(f >= np.pi):
                     raise InputError(f"fov: {f.tolist()} rad is outside (0, pi); the FoV is in radians")
-                f = crop_fov(f, hw)
+                f = f.astype(np.float32) if whole else crop_fov(f, hw)
             out["fov"][i] = f
             hs = hands_of(hands[i])
             st = None if state is None else (state[i] if np.ndim(state) == 2 else state)
             out["state"][i], out["state_mask"][i] = place_state(st, hs)
             out["action_mask"][i] = types.hand_action_mask(hs, self.chunk)[:, : self.action_dim]
         if on_dev:
-            out["image"] = resize_square_device(crops, s)
+            out["image"] = squash_device(crops, s) if whole else resize_square_device(crops, s)
         # The loader's normalisation: float32 stats, (x - mean) / (std + eps) * mask.
         out["state"] = ((out["state"] - self._stats32["state_mean"]) / (self._stats32["state_std"] + NORM_EPS)
                         * out["state_mask"]).astype(np.float32)

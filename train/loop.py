@@ -81,9 +81,14 @@ def _init_params_from(cfg: configs.Config, init: str, rng) -> dict:
 
 
 def with_init_stats(cfg: configs.Config, init: str | None) -> configs.Config:
-    """cfg with data.stats set to a "vitra:DIR" init's statistics (the paper reuses VITRA's), unless already set."""
+    """cfg with data.stats set to a "vitra:DIR" init's statistics (the paper reuses VITRA's), unless already set,
+    and data.framing to VITRA's when unset (its weights were trained on whole frames, wh0_jax/framing.py)."""
     kind, _, path = (init or "").partition(":")
-    if kind != "vitra" or cfg.data.stats:
+    if kind != "vitra":
+        return cfg
+    if cfg.data.framing is None:
+        cfg = configs.override(cfg, {"data.framing": "vitra"})
+    if cfg.data.stats:
         return cfg
     stats = os.path.join(os.path.abspath(path), "stats.json")
     if not os.path.exists(stats):
