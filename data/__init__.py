@@ -2,7 +2,9 @@
 
 Public API:
     read_vitra_episode(path) -> episode          VITRA's released annotation .npy (episode dict: episode.py)
-    make_sample(episode, t, stats=None) -> dict   state [212], state_mask, actions [16, 192], action_mask, fov
+    make_sample(episode, t, stats=None, *, rule=None, framing=None) -> dict
+                                                  state [212], state_mask, actions [16, 192], action_mask, fov,
+                                                  instruction (chunk rules and framings: data/README.md)
     read_stats(path) / write_stats(path, stats)   normalisation stats (ours or VITRA's statistics JSON)
     build_demo(out_dir, seed=0, ...) -> out_dir   the procedural demo dataset
     read_episodes_meta(data_dir, split="eval")    demo episodes' target object and its camera-frame 3-D position

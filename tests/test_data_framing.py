@@ -180,3 +180,24 @@ def test_which_runs_use_vitras_framing():
     assert with_init_stats(kept, "vitra:x").data.framing == "center_crop"    # an explicit choice stands
     with pytest.raises(ValueError, match="framing 'square' not one of"):
         framing.check("square")
+
+
+def test_egoexo4d_episodes_get_vitras_crop_intrinsics(tmp_path):
+    """VITRA's get_item_frame gives EgoExo4D episodes the intrinsics of the 256/448 centre crop of the 1408-pixel
+    undistorted frame (compute_new_intrinsics_crop), so their FoV is the crop's."""
+    from wh0_jax.data import read_vitra_episode
+
+    n = 4
+    k = np.array([[412.5, 0, 704.0], [0, 412.5, 704.0], [0, 0, 1]])
+    epi = {"extrinsics": np.broadcast_to(np.eye(4), (n, 4, 4)).copy(), "intrinsics": k, "anno_type": "right",
+           "text": {"right": [("cut the bread", (0, n))], "left": []}}
+    for h in ("left", "right"):
+        epi[h] = {"global_orient_worldspace": np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
+                  "transl_worldspace": np.zeros((n, 3)) + [0, 0, 0.5],
+                  "hand_pose": np.broadcast_to(np.eye(3), (n, 15, 3, 3)).copy(),
+                  "kept_frames": np.ones(n, np.int64), "beta": np.zeros(10)}
+    for name, want in (("EgoExo4D_take_ep_000000", 2 * np.arctan((704.0 - (1408 - 1408 * 256 / 448) / 2) / 412.5)),
+                       ("Ego4D_take_ep_000000", 2 * np.arctan(704.0 / 412.5))):
+        np.save(tmp_path / f"{name}.npy", epi, allow_pickle=True)
+        ep = read_vitra_episode(str(tmp_path / f"{name}.npy"))
+        np.testing.assert_allclose(ep_lib.make_sample(ep, 0)["fov"], [want, want], rtol=1e-6, err_msg=name)

@@ -536,3 +536,64 @@ def test_export_cli(run, tmp_path, capsys):
     assert cli.main(["export", "--run", str(tmp_path / "nope"), "--out", path]) == 2
     assert cli.main(["export", "--run", out, "--out", path]) == 1        # no tokenizer at hand
     assert "pass --tokenizer" in capsys.readouterr().err
+
+
+def test_vitra_framing_export_and_loader_give_the_same_input(run, trained, tmp_path):
+    """An export of a run on VITRA's framing and the loader over VITRA-framed shards give one frame (4:3 and 16:9)
+    the same model input: the whole frame squashed (the loader's is that image after the shards' JPEG), VITRA's
+    whole-frame FoV, the same tokens and normalised state; the device resize within a grey level."""
+    import cv2
+
+    from wh0_jax.data import make_loader
+
+    out, tok = run
+    _, params = trained
+    stats_path = os.path.join(out, "stats.json")
+    vcfg = configs.override(CFG, {"data.framing": "vitra"})
+    path = str(tmp_path / "vitra.wh0")
+    assert ex.export_policy(vcfg, params, path, stats=dstats.read_stats(stats_path), tokenizer_dir=tok,
+                            platforms=("cpu",))["framing"] == "vitra"
+    pol_v = load(path)
+    rng = np.random.default_rng(8)
+    root, frames = tmp_path / "eps", {}
+    for name, (h, w) in {"wide43": (48, 64), "wide169": (36, 64)}.items():
+        os.makedirs(root / name / "frames")
+        k = np.array([[50.0, 0, w / 2], [0, 51.0, h / 2], [0, 0, 1]])
+        yy, xx = np.mgrid[:h, :w]
+        for t in range(3):
+            img = np.stack([xx * 255 / w, yy * 255 / h, 128 + 60 * np.sin(xx / 5 + yy / 7 + t)], -1).astype(np.uint8)
+            cv2.imwrite(str(root / name / "frames" / f"{t:06d}.jpg"), img)
+            frames[(name, t)] = (cv2.imread(str(root / name / "frames" / f"{t:06d}.jpg")), k)
+        np.savez(root / name / "annotations.npz", right_transl=rng.normal(0, 0.1, (3, 3)) + [0, 0, 0.5],
+                 right_rot=rng.normal(0, 0.3, (3, 3)), right_pose=rng.normal(0, 0.3, (3, 45)))
+        with open(root / name / "meta.json", "w") as f:
+            json.dump({"instruction": "pick up the red cup", "intrinsics": k.tolist()}, f)
+    ds = str(tmp_path / "ds")
+    convert.convert([str(root)], ds, source="wmh", image_size=S, framing="vitra", tokenizer=tok)
+    phys = {(s["header"]["episode_id"], s["header"]["t"]): s for _, s in convert.iter_samples(ds)}
+    lcfg = configs.override(vcfg, {"data.data_dir": ds, "data.mixture": [["wmh", 1.0]], "data.batch_size": 6,
+                                   "data.stats": stats_path, "data.tokenizer": tok})
+    batch = next(make_loader(lcfg))       # one epoch: each of the six frames once
+    st32 = {n: np.asarray(v, np.float32) for n, v in dstats.read_stats(stats_path).items()}
+    for i in range(6):       # the frame of row i: the one whose normalised state the row holds
+        key = min(phys, key=lambda kk: np.abs(episode.normalize(phys[kk], st32)["state"] - batch["state"][i]).sum())
+        bgr, k = frames[key]
+        obs = pol_v.preprocess([bgr[..., ::-1].copy()], ["pick up the red cup"], None,
+                               phys[key]["state"][types.RIGHT][None], "right", intrinsics=k[None],
+                               resize_on_device=False)
+        squashed = convert.preprocess_frame(bgr, k, S, "vitra")
+        np.testing.assert_array_equal(obs["image"][0], squashed[..., ::-1])
+        stored = cv2.imdecode(np.frombuffer(convert._jpeg(squashed), np.uint8), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(batch["image"][i], stored[..., ::-1])      # the same image, stored as JPEG
+        np.testing.assert_array_equal(obs["fov"][0], batch["fov"][i])
+        np.testing.assert_allclose(obs["fov"][0], [2 * np.arctan(k[0, 2] / 50.0), 2 * np.arctan(k[1, 2] / 51.0)],
+                                   rtol=1e-6)
+        for name in ("tokens", "token_mask", "state", "state_mask"):
+            np.testing.assert_array_equal(obs[name][0], batch[name][i], err_msg=name)
+        dev = pol_v.preprocess([bgr[..., ::-1].copy()], ["pick up the red cup"], None, None, "right",
+                               intrinsics=k[None], resize_on_device=True)
+        assert np.abs(np.asarray(dev["image"][0]).astype(int) - obs["image"][0].astype(int)).max() <= 1
+        # A whole-image FoV given instead of intrinsics is the model's FoV as it is (no crop).
+        via_fov = pol_v.preprocess([bgr[..., ::-1].copy()], ["pick up the red cup"], obs["fov"].astype(np.float64),
+                                   None, "right", resize_on_device=False)
+        np.testing.assert_array_equal(via_fov["fov"][0], obs["fov"][0])
