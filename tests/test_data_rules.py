@@ -171,3 +171,87 @@ def test_bad_rules_and_segments_are_clear_errors(tmp_path):
     path = _vitra_file(tmp_path, 10, "right", {"right": [], "left": [("x", 0, 5)]})
     with pytest.raises(ValueError, match="no segment for the main hand 'right'"):
         read_vitra_episode(path)
+
+
+def test_matches_vitras_own_get_item_frame(tmp_path, monkeypatch):
+    """Every frame of VITRA-format episodes (gaps, a short episode, an absent hand, per-hand segments with exact
+    ends, EgoExo4D) against VITRA's own `get_item_frame` + `transform_trajectory` (no images, no augmentation):
+    masks, prompt and FoV equal, values to float32 rounding. Needs VITRA's source (microsoft/VITRA) at $VITRA_SRC
+    and torch; skipped otherwise."""
+    import json
+    import os
+    import sys
+    import types
+
+    src = os.environ.get("VITRA_SRC")
+    if not src or not os.path.isdir(os.path.join(src, "vitra", "datasets")):
+        pytest.skip("set VITRA_SRC to a checkout of microsoft/VITRA to compare with its dataset code")
+    pytest.importorskip("torch")
+    Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
+    monkeypatch.syspath_prepend(src)
+    for name in ("utils3d", "decord"):   # image-only dependencies of VITRA's dataset module
+        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    for name, attr in (("vitra.datasets.video_utils", "load_video_decord"),
+                       ("vitra.datasets.interp_utils", "interp_mano_state")):
+        mod = types.ModuleType(name)
+        setattr(mod, attr, None)
+        monkeypatch.setitem(sys.modules, name, mod)
+    from vitra.datasets.human_dataset import EpisodicDatasetCore
+    from vitra.utils.data_utils import read_dataset_statistics
+
+    from wh0_jax.data import read_stats
+
+    rng = np.random.default_rng(0)
+    cases = {  # id: (frames, main hand, text, frames not kept per hand)
+        "Ego4D_gaps": (40, "right", {"right": [("pick the cup", (0, 40))],
+                                     "left": [("hold the lid", (5, 12)), ("open it", (20, 37))]},
+                       {"left": (8, 10), "right": (25, 27)}),
+        "Ego4D_short": (5, "left", {"left": [("wave", (0, 5))], "right": []}, {}),
+        "epic_absent": (20, "left", {"left": [("stir", (0, 20))], "right": [("", (0, 0))]}, {"right": (0, 20)}),
+        "somethingsomethingv2_exact": (31, "right", {"right": [("push", (0, 31))],
+                                                      "left": [("hold", (2, 18)), ("x", (18, 31))]}, {}),
+        "EgoExo4D_crop": (18, "right", {"right": [("cut", (0, 18))], "left": [("grip", (0, 18))]}, {}),
+    }
+    for eid, (n, main, text, gaps) in cases.items():
+        epi = {"extrinsics": np.tile(np.eye(4), (n, 1, 1)), "anno_type": main, "text": text, "video_name": "v",
+               "video_decode_frame": list(range(n)),
+               "intrinsics": (np.array([[412.5, 0, 704], [0, 412.5, 704], [0, 0, 1.0]]) if eid.startswith("EgoExo")
+                              else np.array([[600.0, 0, 640], [0, 610.0, 360], [0, 0, 1]]))}
+        epi["extrinsics"][:, :3, :3] = Rotation.from_rotvec(np.linspace(0, 0.5, n)[:, None] * [0.3, 1, -0.2]
+                                                            ).as_matrix()
+        epi["extrinsics"][:, :3, 3] = np.linspace(0, 0.2, n)[:, None] * [1, -0.5, 0.3]
+        for h in ("left", "right"):
+            kept = np.ones(n, np.int64)
+            if h in gaps:
+                kept[gaps[h][0]:gaps[h][1]] = 0
+            epi[h] = {"beta": rng.normal(size=10), "kept_frames": kept,
+                      "global_orient_worldspace": Rotation.random(n, random_state=int(rng.integers(1 << 30))
+                                                                  ).as_matrix(),
+                      "transl_worldspace": np.cumsum(rng.normal(0, 0.01, (n, 3)), 0) + [0, 0, 0.5],
+                      "hand_pose": Rotation.from_rotvec(rng.normal(0, 0.4, (n * 15, 3))).as_matrix().reshape(
+                          n, 15, 3, 3),
+                      "joints_worldspace": rng.normal(size=(n, 21, 3))}
+        np.save(tmp_path / f"{eid}.npy", epi, allow_pickle=True)
+    stats = {f"{kind}_{h}": {"mean": rng.normal(size=d).tolist(), "std": rng.uniform(0.2, 2, d).tolist()}
+             for kind, d in (("state", 61), ("action", 51)) for h in ("left", "right")}
+    (tmp_path / "stats.json").write_text(json.dumps(stats))
+    ours_stats = read_stats(str(tmp_path / "stats.json"))
+    core = EpisodicDatasetCore.__new__(EpisodicDatasetCore)   # VITRA's sample code without its file index
+    core.label_folder, core.augmentation, core.action_type, core.use_rel = str(tmp_path), False, "angle", False
+    core.upsample_factor, core.state_mask_prob, core.load_images = 1.0, 0.0, False
+    core.set_global_data_statistics(read_dataset_statistics(str(tmp_path / "stats.json")))
+    for eid, (n, *_) in cases.items():
+        ep = read_vitra_episode(str(tmp_path / f"{eid}.npy"))
+        for t in range(n):
+            v = core.get_item_frame(eid, t, action_past_window_size=0, action_future_window_size=CHUNK - 1,
+                                    rel_mode="step", load_images=False)
+            assert v["instruction"] == ep_lib.frame_instruction(ep, t), (eid, t)
+            s = ep_lib.make_sample(ep, t, ours_stats)
+            np.testing.assert_allclose(s["fov"], v["fov"], rtol=1e-6, err_msg=f"{eid} {t}")
+            v = core.transform_trajectory(v, True)
+            mask = v["action_mask"].numpy()
+            np.testing.assert_array_equal(s["action_mask"] > 0, mask, err_msg=f"{eid} {t}")
+            np.testing.assert_array_equal(s["state_mask"] > 0, v["current_state_mask"].numpy(), err_msg=f"{eid} {t}")
+            assert np.all(s["actions"][~mask] == 0)
+            np.testing.assert_allclose(s["actions"], v["action_list"].numpy(), atol=2e-6, err_msg=f"{eid} {t}")
+            np.testing.assert_allclose(s["state"], v["current_state"].numpy(), atol=2e-6, err_msg=f"{eid} {t}")

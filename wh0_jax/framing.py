@@ -6,9 +6,8 @@ Two framings:
   frame in VITRA's training (`vitra/datasets/dataset.py` hands it the decoded frame) and inference; the FoV is the
   whole frame's as VITRA's dataset computes it (`compute_new_intrinsics_resize` then `calculate_fov`:
   `[2 atan(cx / fx), 2 atan(cy / fy)]` of the frame's intrinsics). The resize is the processor's: transformers'
-  `SiglipImageProcessor` resamples with PIL's BICUBIC (its default, and the PaliGemma checkpoints' `resample: 3`),
-  which `squash` reproduces to the grey level (PIL's fixed-point coefficients, horizontal pass then vertical, each
-  rounded to 8 bits).
+  `SiglipImageProcessor` resamples with PIL's BICUBIC (its default, `resample: 3`), which `squash` reproduces
+  to the grey level (PIL's fixed-point coefficients, horizontal pass then vertical, each rounded to 8 bits).
 - "center_crop": the centre square of the short side, resized (OpenCV's area filter shrinking, bilinear
   growing); the FoV is that of the crop. Shards, runs and exports made before the option existed hold this one.
 """
