@@ -20,7 +20,7 @@ from _common import commit, write_json
 
 def run(image_sizes, workers, batches: int, batch_size: int, data_root: str | None) -> list[dict]:
     from wh0_jax.configs import registry
-    from wh0_jax.data import build_demo, make_loader
+    from wh0_jax.data import build_demo, make_loader, read_manifest, records
 
     rows = []
     root = data_root or tempfile.mkdtemp(prefix="wh0_loader_bench_")
@@ -32,8 +32,9 @@ def run(image_sizes, workers, batches: int, batch_size: int, data_root: str | No
             base, policy=dataclasses.replace(base.policy, backbone=dataclasses.replace(base.policy.backbone,
                                                                                        image_size=size)))
         for w in workers:
+            # The demo's shards hold the centre crop (square frames: the same pixels in either framing).
             data = dataclasses.replace(cfg.data, data_dir=data_dir, batch_size=batch_size, num_workers=w,
-                                       read_threads=1, prefetch=4)
+                                       read_threads=1, prefetch=4, framing=records.framing_of(read_manifest(data_dir)))
             loader = make_loader(dataclasses.replace(cfg, data=data))
             try:
                 for _ in range(max(3, 2 * w)):  # start-up: worker processes, first reads

@@ -84,7 +84,8 @@ def main(argv=None):
     import jax
 
     from wh0_jax import configs
-    from wh0_jax.data import build_demo
+    from wh0_jax.data import build_demo, read_manifest
+    from wh0_jax.data.records import framing_of
 
     base = configs.get(a.config)
     meshes = [tuple(int(x) for x in m.split("x")) for m in a.meshes.split(",")]
@@ -98,7 +99,8 @@ def main(argv=None):
     sets = {k: configs.parse_value(v) for k, v in (kv.split("=", 1) for kv in a.set)}
     rows = []
     for d, f in meshes:
-        cfg = configs.override(base, {**sets, "data.data_dir": data, "data.batch_size": a.per_device_batch * d * f,
+        cfg = configs.override(base, {"data.framing": framing_of(read_manifest(data)),  # the dataset's (demo: crop)
+                                      **sets, "data.data_dir": data, "data.batch_size": a.per_device_batch * d * f,
                                       "data.num_workers": a.workers, "mesh.data": d, "mesh.fsdp": f})
         try:
             rows.append(measure(cfg, (d, f), devices, a.steps, a.warmup))
