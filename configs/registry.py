@@ -35,7 +35,9 @@ _DEMO_BACKBONE = PaliGemmaConfig(
     vision_posemb="sincos2d",
     vocab_size=512, width=128, depth=2, heads=8, kv_heads=8, head_dim=16, mlp=256, query_pre_attn_scalar=16.0,
     dtype="float32", remat_policy="none", extra_embed_scale="none", init_std=None)
-_DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32")
+# The demo trains from scratch (no VITRA checkpoint to match): its DiT keeps the true-RMS QK-norm its figures were
+# measured with.
+_DEMO_DIT = DiTConfig(width=128, depth=2, heads=4, state_hidden=256, dtype="float32", qk_norm="rms")
 
 # The paper's model trains with the fastest exact step measured (bench/RESULTS.md, 2026-12-19: 121.3 samples/s at
 # batch 64 on an H200, against 116.1 for the einsum path's best and 97.0 for the PyTorch peer's): the decoder's

@@ -229,3 +229,71 @@ def test_prepare_then_denoise_equals_call(params, apply, scan):
         want = np.asarray(apply(p, dict({k: two(v) for k, v in inp.items()}, t=jnp.full((2 * N,), t), uncond=uncond)))
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
         assert np.abs(want[:N] - want[N:]).max() > 1e-4  # the uncond half does differ
+
+
+@pytest.mark.parametrize("kind", ["vitra", "rms"])
+def test_qk_norm_matches_the_float64_formula(kind):
+    """`dit.qk_norm` against float64 NumPy: "vitra" is timm 0.9.10's RmsNorm as VITRA's DiT runs it (no apex),
+    x * rsqrt(var(x) + eps) * w with torch.var's default unbiased variance (divided by h - 1) and x not centred;
+    "rms" is x * rsqrt(mean(x^2) + eps) * w. Rows of variance about eps tell where eps sits; rows far from zero
+    mean tell a variance from a mean square."""
+    rng = np.random.default_rng(0)
+    h, eps = 12, 1e-6
+    x = rng.normal(size=(2, 3, 2, 4, h))
+    x[:, 1] *= 1e-3             # variance ~ eps
+    x[:, 2] = 0.5 * x[:, 2] + 3.0   # mean 3, spread 0.5
+    w_q, w_k = rng.uniform(0.5, 1.5, h), rng.uniform(0.5, 1.5, h)
+    q, k = dit.qk_norm(jnp.asarray(x, jnp.float32), jnp.asarray(w_q, jnp.float32), jnp.asarray(w_k, jnp.float32),
+                       eps, kind)
+    assert q.shape == k.shape == (2, 3, 4, h) and q.dtype == jnp.float32
+
+    def ref(a, w):
+        var = a.var(-1, ddof=1, keepdims=True) if kind == "vitra" else (a * a).mean(-1, keepdims=True)
+        return a / np.sqrt(var + eps) * w
+
+    want_q, want_k = ref(x[:, :, 0], w_q), ref(x[:, :, 1], w_k)
+    np.testing.assert_allclose(np.asarray(q), want_q, rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(k), want_k, rtol=2e-5, atol=1e-6)
+    # The test tells the readings apart: eps outside the root, the biased variance, the other norm.
+    a = x[:, :, 0]
+    var = a.var(-1, ddof=1, keepdims=True) if kind == "vitra" else (a * a).mean(-1, keepdims=True)
+    others = [a / (np.sqrt(var) + eps) * w_q,
+              a / np.sqrt((a.var(-1, keepdims=True) if kind == "vitra" else var * h / (h - 1)) + eps) * w_q,
+              a / np.sqrt(((a * a).mean(-1, keepdims=True) if kind == "vitra" else a.var(-1, ddof=1, keepdims=True))
+                          + eps) * w_q]
+    for other in others:
+        assert np.abs(other - want_q).max() > 1e-3 * np.abs(want_q).max()
+    torch = pytest.importorskip("torch")
+    t = torch.tensor(a)
+    np.testing.assert_allclose(torch.var(t, dim=-1, keepdim=True).numpy(), a.var(-1, ddof=1, keepdims=True),
+                               rtol=1e-12)  # torch.var's default, as timm 0.9.10 calls it, is the unbiased one
+
+
+def test_qk_norm_reaches_every_path(params):
+    """`DiTConfig.qk_norm` is what every path computes: the one-step model under each attn_impl (training's einsum
+    and reduce, and "pallas" / "block", XLA's paths on the CPU) and the sampler's split with the fused blocks
+    (attn_impl "block" in `denoise`); the two norms give different eps; an unknown one is refused."""
+    p, inp = _perturb(params), _inputs()
+    ts = jnp.array([90, 0])
+    eps = {}
+    for kind in ("vitra", "rms"):
+        outs = []
+        for impl in ("einsum", "reduce", "pallas", "block"):
+            m = _model(dataclasses.replace(CFG, qk_norm=kind, attn_impl=impl))
+            outs.append(np.asarray(jax.jit(lambda q, x, m=m: m.apply({"params": q}, **x))(p, inp)))
+        for o in outs[1:]:
+            np.testing.assert_allclose(o, outs[0], rtol=1e-5, atol=1e-5 * np.abs(outs[0]).max())
+        eps[kind] = outs[0]
+        m = _model(dataclasses.replace(CFG, qk_norm=kind, attn_impl="block"))
+        pre = m.apply({"params": p}, inp["cog"], inp["state"], inp["state_mask"], inp["uncond"], ts,
+                      method=dit.DiT.prepare)
+        denoise = jax.jit(lambda q, pre, i, m=m: m.apply({"params": q}, inp["x_t"], inp["action_mask"], pre["prefix"],
+                                                         pre["mod"][:, i], pre["final_mod"][i], method=dit.DiT.denoise))
+        for i, t in enumerate(np.asarray(ts)):
+            got = np.asarray(denoise(p, pre, i))
+            want = np.asarray(_model(dataclasses.replace(CFG, qk_norm=kind)).apply(
+                {"params": p}, **dict(inp, t=jnp.full((N,), t))))
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    assert np.abs(eps["vitra"] - eps["rms"]).max() > 1e-3 * np.abs(eps["rms"]).max()
+    with pytest.raises(ValueError, match="qk_norm 'l2'"):
+        _model(dataclasses.replace(CFG, qk_norm="l2")).apply({"params": p}, **inp)

@@ -41,16 +41,17 @@ def _leaves(layers):
     return [t[m][k] for t in layers for m, k in db.LEAVES]
 
 
-@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group,fc2_k", [
-    ("float32", 1e-5, False, True, True, 2, 0), ("float32", 1e-5, True, True, False, 1, 0),
-    ("float32", 1e-5, False, False, True, 4, 0), ("float32", 1e-5, False, False, False, 2, 0),
-    ("float32", 1e-5, False, True, True, 1, 0), ("bfloat16", 2e-2, False, True, True, 2, 0),
-    ("float32", 1e-5, False, True, True, 2, 256)])
-def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group, fc2_k):
+@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group,fc2_k,qk_norm", [
+    ("float32", 1e-5, False, True, True, 2, 0, "vitra"), ("float32", 1e-5, True, True, False, 1, 0, "vitra"),
+    ("float32", 1e-5, False, False, True, 4, 0, "vitra"), ("float32", 1e-5, False, False, False, 2, 0, "vitra"),
+    ("float32", 1e-5, False, True, True, 1, 0, "vitra"), ("bfloat16", 2e-2, False, True, True, 2, 0, "vitra"),
+    ("float32", 1e-5, False, True, True, 2, 256, "vitra"), ("float32", 1e-5, False, True, True, 2, 0, "rms"),
+    ("float32", 1e-5, False, True, False, 1, 0, "rms")])
+def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group, fc2_k, qk_norm):
     """Each way of running the rows (a loop in each program, or a grid axis; 1, 2 or 4 rows a matmul tile, the
-    3 rows padded to whole groups), the attention (in the projection's kernel, or its own) and fc2's K step
-    computes the flax blocks."""
-    cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass)
+    3 rows padded to whole groups), the attention (in the projection's kernel, or its own), fc2's K step and
+    either QK-norm computes the flax blocks."""
+    cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass, qk_norm=qk_norm)
     h, mod, layers = _layers(cfg, 2, 3)
     want = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=cfg), np.float32)
     # the reference is the flax block itself, layer after layer
@@ -63,6 +64,9 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, g
     got = np.asarray(got, np.float32)
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+    if qk_norm == "rms":  # the kernels take the config's QK-norm: the other norm's blocks are far from these
+        other = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=dataclasses.replace(cfg, qk_norm="vitra")))
+        assert np.abs(other - want).max() > 1e-3 * np.abs(want).max()
 
 
 @pytest.mark.parametrize("row_loop,group", [(True, 2), (False, 4)])

@@ -5,8 +5,8 @@ Reads like the model:
 - sequence [Linear(cog) | state token | 16 action tokens] + a learned positional embedding of length 18;
   the state token is an MLP of concat(state * state_mask, state_mask) (424 -> 3072 -> 768 -> 768, GELU), the
   action tokens an MLP of concat(x_t * action_mask, action_mask) (384 wide);
-- blocks: LayerNorm (no affine) + shift/scale modulation, causal self-attention with RMSNorm on q and k,
-  gated residuals; an MLP with tanh-GELU, mlp ratio 4;
+- blocks: LayerNorm (no affine) + shift/scale modulation, causal self-attention with a QK-norm (timm's `RmsNorm`
+  as VITRA's DiT runs it, or a true RMS: `DiTConfig.qk_norm`), gated residuals; an MLP with tanh-GELU, mlp ratio 4;
 - output: the last 16 tokens through the modulated final layer, projected to 192.
 The adaLN projections and the final linear start at zero (adaLN-Zero), so an untrained head predicts eps = 0.
 
@@ -55,7 +55,7 @@ def modulate(x: Float[Array, "n s d"], shift: Float[Array, "n d"], scale: Float[
 
 
 class NormScale(nn.Module):
-    """The weight of a QK RMSNorm (timm's RmsNorm, used for QK-norm), starting at one -> [dim]."""
+    """The weight of a QK-norm (timm's RmsNorm), starting at one -> [dim]."""
     dim: int
 
     @nn.compact
@@ -64,13 +64,14 @@ class NormScale(nn.Module):
 
 
 def qk_norm(qk: Float[Array, "n s 2 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
-            eps: float = 1e-6) -> tuple[Float[Array, "n s H h"], Float[Array, "n s H h"]]:
-    """RMSNorm over head_dim of q = qk[:, :, 0] and k = qk[:, :, 1], weighted by w_q and w_k -> (q, k).
+            eps: float = 1e-6, kind: str = "vitra") -> tuple[Float[Array, "n s H h"], Float[Array, "n s H h"]]:
+    """The QK-norm over head_dim of q = qk[:, :, 0] and k = qk[:, :, 1], weighted by w_q and w_k -> (q, k).
 
-    One reduction for both; every element (and gradient) computed as separate norms of q and k would, in float32,
-    cast back to qk's dtype.
+    kind (`DiTConfig.qk_norm`): "vitra", timm 0.9.10's RmsNorm as VITRA runs it (x * rsqrt(unbiased variance +
+    eps)), or "rms" (x * rsqrt(mean(x^2) + eps)); `dit_attention.qk_normalize`. One reduction for both; every
+    element (and gradient) computed as separate norms of q and k would, in float32, cast back to qk's dtype.
     """
-    r = rms_normalize(qk, eps)
+    r = rms_normalize(qk, eps) if kind == "rms" else dit_attention.qk_normalize(qk, eps, kind)
     return ((r[:, :, 0] * w_q.astype(jnp.float32)).astype(qk.dtype),
             (r[:, :, 1] * w_k.astype(jnp.float32)).astype(qk.dtype))
 
@@ -130,9 +131,9 @@ class DiTBlock(nn.Module):
         qkv = qkv.reshape(qkv.shape[:2] + (3, n_heads, h))  # timm layout: [3, heads, head_dim] on the output
         w_q, w_k = NormScale(h, name="q_norm")(), NormScale(h, name="k_norm")()
         if cfg.attn_impl == "pallas":  # QK norm and attention in one kernel on CUDA (inference only)
-            a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows)
+            a = dit_attention.attention(qkv, w_q, w_k, max_rows=cfg.attn_max_rows, qk_norm=cfg.qk_norm)
         else:
-            q, k = qk_norm(qkv[:, :, :2], w_q, w_k)
+            q, k = qk_norm(qkv[:, :, :2], w_q, w_k, kind=cfg.qk_norm)
             impl = "reduce" if cfg.attn_impl == "block" else cfg.attn_impl  # "block": fused at sampling only
             a = causal_attention(q, k, qkv[:, :, 2], impl).reshape(x.shape[:2] + (d,))
         x = x + g1[:, None, :] * _dense(cfg, d, "proj")(a)

@@ -1,7 +1,7 @@
 """The DiT blocks' QK-norm + causal attention as one fused kernel on CUDA, for inference; XLA's path elsewhere.
 
 `attention(qkv, w_q, w_k)` is a primitive with one lowering per platform:
-- CUDA: one Pallas (Triton) kernel, one program per (row, head): the RMSNorm of q and k over head_dim, the causal
+- CUDA: one Pallas (Triton) kernel, one program per (row, head): the QK-norm of q and k over head_dim, the causal
   softmax in float32 and the product with v, where XLA's path is about five kernels of a few microseconds each
   (the DiT's 10 steps x 12 blocks at batch 1 are launch-bound: bench/RESULTS.md);
 - every other platform: `dit.qk_norm` then `dit.causal_attention(..., "reduce")`, the same function.
@@ -32,14 +32,30 @@ except ImportError:  # where jax.core no longer names it
     from jax._src.core import ShapedArray
 
 EPS = 1e-6
+QK_NORMS = ("vitra", "rms")  # `DiTConfig.qk_norm`
+
+
+def qk_normalize(x, eps: float, kind: str):
+    """x [..., h] normalised over its last axis in float32, before the weight (`DiTConfig.qk_norm`):
+    "vitra" x * rsqrt(var + eps), var the unbiased variance over h (timm 0.9.10's `RmsNorm`, VITRA's QK-norm);
+    "rms" x * rsqrt(mean(x^2) + eps)."""
+    x = x.astype(jnp.float32)
+    if kind == "vitra":
+        c = x - jnp.mean(x, axis=-1, keepdims=True)
+        var = jnp.sum(c * c, axis=-1, keepdims=True) * (1.0 / (x.shape[-1] - 1))
+    elif kind == "rms":
+        var = jnp.mean(x * x, axis=-1, keepdims=True)
+    else:
+        raise ValueError(f"DiT qk_norm {kind!r}: expected one of {QK_NORMS}")
+    return x * jax.lax.rsqrt(var + eps)
 
 
 def reference(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
-              eps: float = EPS) -> Float[Array, "n s d"]:
+              eps: float = EPS, qk_norm: str = "vitra") -> Float[Array, "n s d"]:
     """XLA's path: `dit.qk_norm` of q and k, then `dit.causal_attention(..., "reduce")` -> [n, s, H * h]."""
-    from wh0_jax.dit import causal_attention, qk_norm
+    from wh0_jax.dit import causal_attention, qk_norm as norm
 
-    q, k = qk_norm(qkv[:, :, :2], w_q, w_k, eps)
+    q, k = norm(qkv[:, :, :2], w_q, w_k, eps, qk_norm)
     n, s, _, heads, h = qkv.shape
     return causal_attention(q, k, qkv[:, :, 2], "reduce").reshape(n, s, heads * h)
 
@@ -49,17 +65,15 @@ def padded_tokens(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def attend(q, k, v, w_q, w_k, keep, eps: float):
+def attend(q, k, v, w_q, w_k, keep, eps: float, qk_norm: str):
     """Inside a kernel: q, k, v [S, h] (qkv's dtype) -> the attention output [S, h] in v's dtype, as `reference`
-    computes it: the RMSNorm of q and k over h in float32, weighted by w_q / w_k and back to the input dtype; the
-    logits q.k / sqrt(h) in float32 where keep [S, S] holds, the softmax in float32, the probabilities in v's dtype
-    times v."""
+    computes it: the QK-norm (`qk_normalize` of kind qk_norm) of q and k over h in float32, weighted by w_q / w_k
+    and back to the input dtype; the logits q.k / sqrt(h) in float32 where keep [S, S] holds, the softmax in
+    float32, the probabilities in v's dtype times v."""
     f32, dt = jnp.float32, v.dtype
 
     def norm(x, w):  # dit.qk_norm
-        x = x.astype(f32)
-        y = x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps)
-        return (y * w.astype(f32)[None, :]).astype(dt)
+        return (qk_normalize(x, eps, qk_norm) * w.astype(f32)[None, :]).astype(dt)
 
     q, k = norm(q, w_q), norm(k, w_k)
     logits = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)
@@ -69,7 +83,7 @@ def attend(q, k, v, w_q, w_k, keep, eps: float):
     return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
 
 
-def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float):
+def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float, qk_norm: str):
     """Program (row r, head i): q, k, v [S, h] of the padded block -> o [S, h] (rows past n_ref[0] skipped)."""
     r = pl.program_id(0)
 
@@ -79,13 +93,13 @@ def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float):
         rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
         cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
         o = attend(qkv_ref[0, :, 0, 0, :], qkv_ref[0, :, 1, 0, :], qkv_ref[0, :, 2, 0, :], wq_ref[...],
-                   wk_ref[...], (cols <= rows) & (cols < s), eps)
+                   wk_ref[...], (cols <= rows) & (cols < s), eps, qk_norm)
         o_ref[0, :, 0, :] = o.astype(o_ref.dtype)
 
 
 def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
                      eps: float = EPS, max_rows: int | None = None, interpret: bool = False,
-                     num_warps: int = 4) -> Float[Array, "n s d"]:
+                     num_warps: int = 4, qk_norm: str = "vitra") -> Float[Array, "n s d"]:
     """The kernel on qkv -> [n, s, H * h] (interpret: Pallas' interpreter, any platform).
 
     A symbolic n is padded to max_rows (required then); the kernel skips the rows past n.
@@ -97,6 +111,8 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
         raise ValueError(f"dit_attention: qkv must be [n, s, 3, heads, head_dim], got {qkv.shape}")
     if h & (h - 1):
         raise ValueError(f"dit_attention: head_dim {h} must be a power of two for the kernel")
+    if qk_norm not in QK_NORMS:
+        raise ValueError(f"dit_attention: qk_norm {qk_norm!r}, expected one of {QK_NORMS}")
     rows = n if isinstance(n, int) else max_rows
     if rows is None:
         raise ValueError("dit_attention: the row count is symbolic (an export); the kernel needs max_rows, the "
@@ -105,7 +121,7 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
     padded = jax.lax.pad(qkv, jnp.zeros((), qkv.dtype), ((0, rows - n, 0), (0, sp - s, 0)) + ((0, 0, 0),) * 3)
     count = jnp.asarray(n, jnp.int32).reshape(1)
     out = pl.pallas_call(
-        functools.partial(_kernel, s=s, eps=eps),
+        functools.partial(_kernel, s=s, eps=eps, qk_norm=qk_norm),
         out_shape=jax.ShapeDtypeStruct((rows, sp, heads, h), qkv.dtype),
         grid=(rows, heads),
         in_specs=[pl.BlockSpec((1,), lambda r, i: (0,)),
@@ -122,24 +138,29 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
 attention_p = Primitive("dit_attention")
 
 
-def _abstract(qkv, w_q, w_k, *, eps, max_rows):
+def _abstract(qkv, w_q, w_k, *, eps, max_rows, qk_norm):
     n, s, _, heads, h = qkv.shape
     return ShapedArray((n, s, heads * h), qkv.dtype)
 
 
 # No differentiation rule: jax.grad through it raises "Differentiation rule for 'dit_attention' not implemented"
 # (training uses "einsum" or "reduce", the same function).
-attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps))
+attention_p.def_impl(lambda qkv, w_q, w_k, *, eps, max_rows, qk_norm: reference(qkv, w_q, w_k, eps, qk_norm))
 attention_p.def_abstract_eval(_abstract)
 mlir.register_lowering(attention_p, mlir.lower_fun(
-    lambda qkv, w_q, w_k, *, eps, max_rows: reference(qkv, w_q, w_k, eps), multiple_results=False))
+    lambda qkv, w_q, w_k, *, eps, max_rows, qk_norm: reference(qkv, w_q, w_k, eps, qk_norm),
+    multiple_results=False))
 mlir.register_lowering(attention_p, mlir.lower_fun(
-    lambda qkv, w_q, w_k, *, eps, max_rows: pallas_attention(qkv, w_q, w_k, eps, max_rows),
+    lambda qkv, w_q, w_k, *, eps, max_rows, qk_norm: pallas_attention(qkv, w_q, w_k, eps, max_rows,
+                                                                      qk_norm=qk_norm),
     multiple_results=False), platform="cuda")
 
 
 def attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"], eps: float = EPS,
-              max_rows: int | None = None) -> Float[Array, "n s d"]:
-    """QK-norm + causal attention of qkv ([n, s, 3, heads, head_dim], the timm layout) -> [n, s, heads * head_dim]:
-    the fused kernel on CUDA (a symbolic n padded to max_rows), `reference` elsewhere."""
-    return attention_p.bind(qkv, w_q, w_k, eps=float(eps), max_rows=None if max_rows is None else int(max_rows))
+              max_rows: int | None = None, qk_norm: str = "vitra") -> Float[Array, "n s d"]:
+    """QK-norm (`DiTConfig.qk_norm`) + causal attention of qkv ([n, s, 3, heads, head_dim], the timm layout) ->
+    [n, s, heads * head_dim]: the fused kernel on CUDA (a symbolic n padded to max_rows), `reference` elsewhere."""
+    if qk_norm not in QK_NORMS:
+        raise ValueError(f"dit_attention: qk_norm {qk_norm!r}, expected one of {QK_NORMS}")
+    return attention_p.bind(qkv, w_q, w_k, eps=float(eps), max_rows=None if max_rows is None else int(max_rows),
+                            qk_norm=str(qk_norm))

@@ -9,8 +9,8 @@ blocks as one primitive with one lowering per platform:
   looping over the groups of real rows (`Tiles.group` rows, cond and uncond of batch 1 by default, as one matmul
   tile; the padded rows are never touched):
   1. LayerNorm + shift/scale modulation + the qkv matmul (+ bias);
-  2. for every head the QK RMSNorm, the causal softmax in float32 and the product with v, straight into the output
-     projection (+ bias), the gate and the residual;
+  2. for every head the QK-norm (`DiTConfig.qk_norm`), the causal softmax in float32 and the product with v,
+     straight into the output projection (+ bias), the gate and the residual;
   3. LayerNorm + modulation + fc1 (+ bias) + tanh-GELU;
   4. fc2 (+ bias), the gate and the residual.
 - every other platform: `dit.DiTBlock` with the "reduce" attention, block by block: the same function.
@@ -33,7 +33,7 @@ from wh0_jax.dit_attention import Primitive, ShapedArray, attend, padded_tokens
 from wh0_jax.policy_config import DiTConfig
 
 LN_EPS = 1e-6   # dit._layer_norm
-QK_EPS = 1e-6   # dit.qk_norm
+QK_EPS = 1e-6   # dit.qk_norm (of kind cfg.qk_norm)
 # One block's parameters as the primitive takes them, in this order (the DiTBlock param tree's leaves; adaLN is
 # computed beforehand by `DiT.prepare`).
 LEAVES = (("qkv", "kernel"), ("qkv", "bias"), ("q_norm", "scale"), ("k_norm", "scale"), ("proj", "kernel"),
@@ -216,7 +216,7 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
     rows.run(body)
 
 
-def _head_attention(qkv_ref, wq_ref, wk_ref, rows: _Rows, g, i, *, heads, head_dim, s_valid, eps):
+def _head_attention(qkv_ref, wq_ref, wk_ref, rows: _Rows, g, i, *, heads, head_dim, s_valid, eps, qk_norm):
     """Head i of the rows of group g -> [lines, head_dim] in qkv's dtype (`dit_attention.attend`, each line
     attending causally to the real tokens of its own row)."""
     m, width, tokens = rows.lines, heads * head_dim, rows.tokens
@@ -225,7 +225,8 @@ def _head_attention(qkv_ref, wq_ref, wk_ref, rows: _Rows, g, i, *, heads, head_d
     b = jax.lax.broadcasted_iota(jnp.int32, (m, m), 1)
     keep = (b <= a) & (a // tokens == b // tokens) & (b % tokens < s_valid)  # causal, within the row, real keys
     return attend(qkv_ref[lines, pl.ds(i * head_dim, head_dim)], qkv_ref[lines, pl.ds(width + i * head_dim, head_dim)],
-                  qkv_ref[lines, pl.ds(2 * width + i * head_dim, head_dim)], wq_ref[...], wk_ref[...], keep, eps)
+                  qkv_ref[lines, pl.ds(2 * width + i * head_dim, head_dim)], wq_ref[...], wk_ref[...], keep, eps,
+                  qk_norm)
 
 
 def _gated_residual(x_ref, mod_ref, o_ref, rows: _Rows, g, y, *, gate_col, s_valid):
@@ -236,20 +237,20 @@ def _gated_residual(x_ref, mod_ref, o_ref, rows: _Rows, g, y, *, gate_col, s_val
     o_ref[lines, :] = jnp.where(rows.valid(bn, s_valid), out, 0.0).astype(o_ref.dtype)
 
 
-def _attention_kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, heads, head_dim, s_valid, eps, rows):
+def _attention_kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, heads, head_dim, s_valid, eps, qk_norm, rows):
     """Head i (the column axis of the grid): each group's attention of head i -> o[group][:, head i's columns]."""
     rows = _Rows(n_ref, **rows)
 
     def body(g):
         o_ref[pl.ds(g * rows.lines, rows.lines), :] = _head_attention(
             qkv_ref, wq_ref, wk_ref, rows, g, rows.col, heads=heads, head_dim=head_dim, s_valid=s_valid,
-            eps=eps).astype(o_ref.dtype)
+            eps=eps, qk_norm=qk_norm).astype(o_ref.dtype)
 
     rows.run(body)
 
 
 def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_ref, o_ref, *, heads, head_dim,
-                      gate_col, s_valid, eps, rows):
+                      gate_col, s_valid, eps, qk_norm, rows):
     """Column tile j: for each group of rows, every head's attention through the output projection's column tile,
     gated, onto the residual x[:, tile]."""
     f32 = jnp.float32
@@ -259,7 +260,7 @@ def _attn_proj_kernel(n_ref, qkv_ref, wq_ref, wk_ref, w_ref, b_ref, x_ref, mod_r
     def body(g):
         def head(i, acc):  # a loop, not unrolled: Triton keeps one head's buffers, not all of them at once
             o = _head_attention(qkv_ref, wq_ref, wk_ref, rows, g, i, heads=heads, head_dim=head_dim,
-                                s_valid=s_valid, eps=eps)
+                                s_valid=s_valid, eps=eps, qk_norm=qk_norm)
             return acc + jnp.dot(o, w_ref[pl.ds(i * head_dim, head_dim), :].astype(dt), preferred_element_type=f32)
 
         acc = jax.lax.fori_loop(0, heads, head, jnp.zeros((rows.lines, o_ref.shape[-1]), f32))
@@ -365,7 +366,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
         info = jnp.stack([n32, jnp.int32(layer)])
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
                                eps=LN_EPS, **where)
-        att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, **where)
+        att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, qk_norm=cfg.qk_norm, **where)
         qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
                    [full(d), mods, cols(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
         if tiles.fuse_attention:

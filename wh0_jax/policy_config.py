@@ -50,6 +50,11 @@ class DiTConfig:
     # elementwise work, the pattern XLA's GPU compiler fuses, with the modulation after it, into one normalisation
     # kernel (as it does the softmax); the one-pass form is a two-output reduction and a separate kernel after it.
     norm_two_pass: bool = False
+    # The QK-norm over each head's q and k (VITRA's DiT: timm's `RmsNorm`, eps 1e-6, a learned weight, after the
+    # qkv split). "vitra": what timm 0.9.10's `RmsNorm` computes without apex, as VITRA's checkpoints were trained
+    # and run: x * rsqrt(var(x) + eps) * w, var the unbiased variance over head_dim (mean removed, divided by
+    # head_dim - 1; x itself is not centred). "rms": the root mean square, x * rsqrt(mean(x^2) + eps) * w.
+    qk_norm: Literal["vitra", "rms"] = "vitra"
 
 
 @dataclasses.dataclass(frozen=True)
