@@ -386,3 +386,39 @@ def test_init_std_none_is_lecun_normal():
         # LeCun normal is truncated at 2 sigma and rescaled, so its sample std is close to 1/sqrt(fan_in).
         assert abs(float(jnp.std(lecun["layers"][name]["kernel"])) * np.sqrt(n) - 1) < 0.1, name
     np.testing.assert_array_equal(np.asarray(base["embedder"]["embedding"]), np.asarray(lecun["embedder"]["embedding"]))
+
+
+def _readme_snippet(section: str) -> str:
+    """The first ```python block under the README heading `section`."""
+    text = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    body = text.split(f"## {section}\n", 1)[1].split("\n## ", 1)[0]
+    return body.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_readme_loading_snippet_gives_float32_parity(tiny_ckpt):
+    """README's "Loading a PaliGemma2 checkpoint" snippet, run on the tiny checkpoint: float32 tensors computed in
+    float32 are transformers' hidden states; the same load without compute_dtype computes in bfloat16."""
+    path, model = tiny_ckpt
+    code = _readme_snippet("Loading a PaliGemma2 checkpoint")
+    assert '"paligemma2-3b-pt-224"' in code
+    cfg = TINY
+    pix, tok, mask = _inputs(cfg)
+    ns = {"pixels": pix, "tokens": tok, "mask": mask}
+    exec(code.replace('"paligemma2-3b-pt-224"', repr(path)), ns)
+    assert (ns["cfg"].dtype, ns["cfg"].param_dtype) == ("float32", "float32")
+    ref, valid = _hf_hidden(model, cfg, pix, tok, mask)
+    assert np.abs(np.asarray(ns["h"]) - ref)[valid].max() <= 1e-4
+    # param_dtype casts the tensors, compute_dtype is the config's dtype; `dtype=` is param_dtype's former name.
+    c16, p16 = hf.load_paligemma(path, param_dtype="bfloat16")
+    assert c16.dtype == "bfloat16" and c16.param_dtype == "bfloat16"
+    assert all(x.dtype == np.dtype("bfloat16") for x in jax.tree.leaves(p16))
+    c_old, p_old = hf.load_paligemma(path, dtype="bfloat16")
+    assert c_old == c16 and jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), p_old, p16))
+    c_keep, p_keep = hf.load_paligemma(path, dtype=None, compute_dtype="float32")
+    assert c_keep.dtype == "float32" and all(x.dtype == np.float32 for x in jax.tree.leaves(p_keep))
+    with pytest.raises(TypeError, match="former name"):
+        hf.load_paligemma(path, param_dtype="bfloat16", dtype="float32")
+    cfg_bf16, params = hf.load_paligemma(path)
+    assert (cfg_bf16.dtype, cfg_bf16.param_dtype) == ("bfloat16", "float32")
+    err16 = np.abs(np.asarray(paligemma.encode(params, cfg_bf16, pix, tok, mask), np.float32) - ref)[valid].max()
+    assert err16 > 1e-3  # bfloat16 compute is not float32 parity

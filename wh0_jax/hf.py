@@ -288,12 +288,28 @@ def hf4_name(canonical: str) -> str:
     raise ValueError(f"{canonical!r}: not a canonical PaliGemma tensor name")
 
 
-def load_paligemma(path: str, dtype: str | None = "float32", **config_overrides) -> tuple[PaliGemmaConfig, dict]:
+_UNSET = object()
+
+
+def load_paligemma(path: str, param_dtype: str | None = "float32", compute_dtype: str | None = None, *,
+                   dtype=_UNSET, **config_overrides) -> tuple[PaliGemmaConfig, dict]:
     """(cfg, params) from a Hugging Face PaliGemma / PaliGemma2 checkpoint directory.
 
-    dtype: cast every tensor to this numpy dtype ("float32" default, "bfloat16", or None to keep the file's).
+    param_dtype: the dtype every stored tensor is cast to ("float32" default, "bfloat16", or None to keep the
+    file's); cfg.param_dtype says it (unless None). compute_dtype: cfg.dtype, the dtype the model computes in (None:
+    `PaliGemmaConfig`'s default, bfloat16; "float32" for transformers' float32 numbers). dtype: the former name of
+    param_dtype, still taken. Other keywords override config fields.
     Raises CheckpointError naming the file and tensor for a missing file, a wrong shape, unknown or missing keys.
     """
+    if dtype is not _UNSET:
+        if param_dtype != "float32":
+            raise TypeError("load_paligemma: dtype is the former name of param_dtype; pass one of them")
+        param_dtype = dtype
+    if param_dtype is not None:
+        config_overrides["param_dtype"] = str(np.dtype(param_dtype))
+    if compute_dtype is not None:
+        config_overrides["dtype"] = str(np.dtype(compute_dtype))
+    dtype = param_dtype
     cfg = config_from_hf(path, **config_overrides)
     rules = [(re.compile(rule.pattern + "$"), rule) for rule in _rules()]
     layered: dict[tuple[str, ...], dict[int, np.ndarray]] = {}
