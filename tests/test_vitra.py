@@ -221,8 +221,10 @@ def _ln(x):
     return (x - m) / np.sqrt(((x - m) ** 2).mean(-1, keepdims=True) + 1e-6)
 
 
-def _rms(x, w):
-    return x / np.sqrt((x * x).mean(-1, keepdims=True) + 1e-6) * w
+def _timm_rms(x, w):
+    """timm 0.9.10's RmsNorm(head_dim) as VITRA's DiT runs it (no apex): x * rsqrt(var + 1e-6) * w, var
+    `torch.var`'s default, the unbiased variance (divided by n - 1)."""
+    return x / np.sqrt(x.var(-1, ddof=1, keepdims=True) + 1e-6) * w
 
 
 def vitra_dit(sd, c: PolicyConfig, x, t, z, state, state_mask, x_mask, drop):
@@ -247,7 +249,7 @@ def vitra_dit(sd, c: PolicyConfig, x, t, z, state, state_mask, x_mask, drop):
         sh1, sc1, g1, sh2, sc2, g2 = np.split(lin(B + "adaLN_modulation.1", _silu(cond))[:, None], 6, -1)
         y = _ln(h) * (1 + sc1) + sh1
         q, k, v = lin(B + "attn.qkv", y).reshape(n, L, 3, H, d // H).transpose(2, 0, 3, 1, 4)
-        q, k = _rms(q, sd[NET + B + "attn.q_norm.weight"]), _rms(k, sd[NET + B + "attn.k_norm.weight"])
+        q, k = _timm_rms(q, sd[NET + B + "attn.q_norm.weight"]), _timm_rms(k, sd[NET + B + "attn.k_norm.weight"])
         a = np.where(future, -np.inf, q @ k.swapaxes(-1, -2) * (d // H) ** -0.5)
         a = np.exp(a - a.max(-1, keepdims=True))
         a = (a / a.sum(-1, keepdims=True)) @ v
@@ -258,22 +260,103 @@ def vitra_dit(sd, c: PolicyConfig, x, t, z, state, state_mask, x_mask, drop):
     return lin("final_layer.linear", _ln(h) * (1 + scale) + shift)[:, -c.chunk:]
 
 
-def test_converted_dit_matches_vitra_float64(converted):
-    sd, params, _ = converted
-    rng = np.random.default_rng(1)
-    n = 4
+def _head_inputs(n: int, seed: int = 1):
+    rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, CFG.chunk, CFG.action_dim)).astype(np.float32)
-    t = np.array([0, 17, 63, 99], np.int32)
     z = rng.normal(size=(n, TINY.width)).astype(np.float32)
     state = rng.normal(size=(n, CFG.state_dim)).astype(np.float32)
     smask = (rng.uniform(size=(n, CFG.state_dim)) < 0.5).astype(np.float32)
     amask = (rng.uniform(size=(n, CFG.chunk, CFG.action_dim)) < 0.5).astype(np.float32)
+    return x, z, state, smask, amask
+
+
+def _with_qk_norm(c: PolicyConfig, kind: str) -> PolicyConfig:
+    return dataclasses.replace(c, dit=dataclasses.replace(c.dit, qk_norm=kind))
+
+
+def test_converted_dit_matches_vitra_float64(converted):
+    """The converted DiT's eps is VITRA's DiT block (timm 0.9.10's QK-norm) in float64; with a true-RMS QK-norm the
+    same weights are farther off than the tolerance."""
+    sd, params, _ = converted
+    n = 4
+    x, z, state, smask, amask = _head_inputs(n)
+    t = np.array([0, 17, 63, 99], np.int32)
     drop = np.array([False, True, False, True])
+    assert CFG.dit.qk_norm == "vitra"
     ours = np.asarray(policy.head_eps(params, CFG, x, t, z, state, smask, amask, drop))
     ref = vitra_dit(sd, CFG, x, t, z, state, smask, amask, drop)
     scale = np.abs(ref).max()
     assert scale > 0.1  # adaLN and the final layer are random here, so the output is far from zero
-    assert np.abs(ours - ref).max() <= 1e-4 * scale, np.abs(ours - ref).max()
+    assert np.abs(ours - ref).max() <= 1e-5 * scale, np.abs(ours - ref).max()
+    rms = np.asarray(policy.head_eps(params, _with_qk_norm(CFG, "rms"), x, t, z, state, smask, amask, drop))
+    assert np.abs(rms - ref).max() > 1e-3 * scale
+
+
+def _squaredcos_acp(T: int = 100) -> np.ndarray:
+    """guided-diffusion's squaredcos_cap_v2 alphas_cumprod in float64 (VITRA's `create_diffusion` default)."""
+    t = np.arange(T + 1, dtype=np.float64) / T
+    abar = np.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+    return np.cumprod(1.0 - np.minimum(1.0 - abar[1:] / abar[:-1], 0.999))
+
+
+def vitra_sample(sd, c: PolicyConfig, noise, z, state, smask, amask, cfg_scale=5.0, steps=10):
+    """VITRA's `ActionModel.sample` (DDIM over the respaced "ddim10" timesteps 90, ..., 0, eta 0, no clipping,
+    cond and uncond halves through `forward_with_cfg`, guidance on every channel) in float64."""
+    acp = _squaredcos_acp()
+    ts = list(range(0, 100, 100 // steps))[::-1]
+    x, n = np.asarray(noise, np.float64), len(noise)
+    for i, t in enumerate(ts):
+        tt = np.full((n,), t)
+        e_c = vitra_dit(sd, c, x, tt, z, state, smask, amask, np.zeros(n, bool))
+        e_u = vitra_dit(sd, c, x, tt, z, state, smask, amask, np.ones(n, bool))
+        eps = e_u + cfg_scale * (e_c - e_u)
+        a, a_prev = acp[t], (acp[ts[i + 1]] if i + 1 < len(ts) else 1.0)
+        x0 = np.sqrt(1.0 / a) * x - np.sqrt(1.0 / a - 1.0) * eps
+        x = np.sqrt(a_prev) * x0 + np.sqrt(1.0 - a_prev) * eps
+    return x * amask
+
+
+def test_converted_sampler_matches_vitra_float64(converted):
+    """DDIM-10 with guidance 5 of the converted model (`policy.sample_head`, the sampler's prepare / denoise split)
+    is VITRA's sampler in float64 from the same noise; the true-RMS QK-norm is farther off than the tolerance."""
+    sd, params, _ = converted
+    n = 3
+    noise, z, state, smask, amask = _head_inputs(n, seed=4)
+    assert (CFG.diffusion.sample_steps, CFG.diffusion.cfg_scale, CFG.diffusion.num_steps) == (10, 5.0, 100)
+    ref = vitra_sample(sd, CFG, noise, z, state, smask, amask)
+    scale = np.abs(ref).max()
+    assert scale > 1.0
+    run = jax.jit(lambda p, c: policy.sample_head(p, c, z, state, smask, amask, noise, 5.0), static_argnums=1)
+    ours = np.asarray(run(params, CFG))
+    assert np.abs(ours - ref).max() <= 2e-5 * scale, np.abs(ours - ref).max() / scale
+    rms = np.asarray(run(params, _with_qk_norm(CFG, "rms")))
+    assert np.abs(rms - ref).max() > 1e-2 * scale, np.abs(rms - ref).max() / scale
+
+
+@pytest.mark.parametrize("attn", ["reduce", pytest.param("pallas", marks=pytest.mark.slow),
+                                  pytest.param("block", marks=pytest.mark.slow)])
+def test_converted_export_samples_what_policy_sample_samples(converted, attn):
+    """The exported function (infer/) of the converted model, with the DiT attention it holds (the default
+    "reduce"; "pallas" / "block", whose kernels' CPU lowering is XLA's path), samples `policy.sample`'s actions for
+    the config's QK-norm (VITRA's), not the true RMS's."""
+    from wh0_jax.configs.base import Config, DataConfig
+    from wh0_jax.infer import export as ex
+    from wh0_jax.infer.runtime import OBS_ORDER
+
+    _, params, _ = converted
+    cfg = Config(name="vitra_tiny", policy=CFG, data=DataConfig(prompt_len=8))
+    spec = ex.obs_spec(cfg)
+    batch = policy.example_batch(CFG, 2, jax.random.PRNGKey(3), prompt_len=8)
+    obs = {k: np.asarray(batch[k]).astype(spec[k].dtype) for k in OBS_ORDER}
+    key = np.array([5, 6], np.uint32)
+    sample = lambda c: np.asarray(policy.sample(params, c, obs, jax.random.wrap_key_data(key, impl="threefry2x32")))
+    want = sample(CFG)
+    assert np.abs(want).max() > 0.1
+    exp, leaves = ex.build(cfg, params, platforms=("cpu",), dit_attn=attn)
+    got, bad = exp.call(leaves, obs, key)
+    assert not np.any(np.asarray(bad))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    assert np.abs(sample(_with_qk_norm(CFG, "rms")) - want).max() > 1e-3 * np.abs(want).max()
 
 
 def test_converted_fov_matches_vitra_float64(converted):
@@ -406,3 +489,80 @@ def test_convert_cli_load_and_init_vitra(tmp_path):
     a2 = policy.sample(params, cfg.policy, obs, jax.random.PRNGKey(9), noise=noise)
     np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))
     assert np.abs(np.asarray(a1)).max() > 0
+
+
+def test_paper_configs_take_vitras_qk_norm():
+    """The paper's configs (VITRA fine-tuned) compute VITRA's QK-norm; the demo, trained from scratch, a true RMS."""
+    paper = [n for n in configs.names() if n == "paligemma2_3b_224" or n.startswith("wh0_")]
+    assert len(paper) >= 6
+    assert all(configs.get(n).policy.dit.qk_norm == "vitra" for n in paper)
+    assert configs.get("demo").policy.dit.qk_norm == "rms"
+
+
+def _other_sizes() -> configs.Config:
+    """"tiny" with every size the tensor shapes determine changed (the backbone's head_dim and vision_heads kept:
+    the shapes give only the products), the DiT VITRA's DiT-T (depth 3, width 256, 4 heads), MLP ratio 2."""
+    t = configs.get("tiny")
+    b = dataclasses.replace(t.policy.backbone, image_size=42, vision_width=48, vision_depth=1, vision_mlp=96,
+                            vocab_size=300, width=96, depth=3, heads=4, kv_heads=2, mlp=160)
+    d = dataclasses.replace(t.policy.dit, width=256, depth=3, heads=4, mlp_ratio=2.0, state_hidden=1024)
+    return dataclasses.replace(t, policy=dataclasses.replace(t.policy, backbone=b, dit=d))
+
+
+def test_convert_cli_derives_the_sizes(tmp_path, capsys):
+    """`wh0 convert vitra --config tiny` on a checkpoint of other sizes: the sizes come from the tensor shapes (each
+    printed), VITRA's JSON config is checked against them, the QK-norm is VITRA's; the written config loads the
+    params. Shapes that leave a size open, a JSON that disagrees and a true-RMS --set are clear errors."""
+    torch = pytest.importorskip("torch")
+    from wh0_jax import convert_cli
+
+    other = _other_sizes()
+    tiny = configs.get("tiny").policy
+    sd = random_state(other.policy, seed=7)
+    src = tmp_path / "release"
+    src.mkdir()
+    torch.save({k: torch.from_numpy(v) for k, v in sd.items()}, str(src / "weights.pt"))
+    stats = {"state_right": {"mean": [0.0] * 61, "std": [1.0] * 61},
+             "action_right": {"mean": [0.0] * 51, "std": [1.0] * 51}}
+    (src / "dataset_statistics.json").write_text(json.dumps(stats))
+    vitra_json = {"vla_name": "VITRA_Paligemma", "fwd_pred_next_n": 16, "use_fov": True, "use_state": "DiT",
+                  "untied_cognition_token": True, "state_encoder": {"state_dim": 212},
+                  "action_model": {"model_type": "DiT-T", "token_size": 96, "action_dim": 192}}
+    (src / "vitra_config.json").write_text(json.dumps(vitra_json))
+    out = str(tmp_path / "out")
+    assert convert_cli.main(["vitra", "--src", str(src), "--out", out, "--config", "tiny"]) == 0
+    printed = capsys.readouterr().out
+    for line in ("policy.backbone.image_size: 28 -> 42", "policy.backbone.vision_width: 32 -> 48",
+                 "policy.backbone.vision_depth: 2 -> 1", "policy.backbone.vocab_size: 512 -> 300",
+                 "policy.backbone.width: 64 -> 96", "policy.backbone.depth: 2 -> 3", "policy.backbone.heads: 2 -> 4",
+                 "policy.backbone.kv_heads: 1 -> 2", "policy.backbone.mlp: 128 -> 160", "policy.dit.width: 64 -> 256",
+                 "policy.dit.depth: 2 -> 3", "policy.dit.heads: 2 -> 4", "policy.dit.mlp_ratio: 4.0 -> 2.0",
+                 "policy.dit.state_hidden: 128 -> 1024"):
+        assert f"derived: {line} (from the tensor shapes)" in printed, line
+    assert "head_dim" not in printed and "qk_norm" not in printed  # kept: tiny's, and tiny's is VITRA's
+    pcfg, params = policy.load(out)
+    assert pcfg == other.policy and pcfg.dit.qk_norm == "vitra"
+    want, _ = vitra.convert_state_dict(sd, other.policy)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), b)), params, want))
+    report = json.load(open(os.path.join(out, "convert_report.json")))
+    assert "policy.dit.depth: 2 -> 3" in report["derived"]
+    # VITRA's JSON is checked against what the shapes say.
+    (src / "vitra_config.json").write_text(json.dumps({**vitra_json, "action_model": {
+        **vitra_json["action_model"], "token_size": 64}}))
+    assert convert_cli.main(["vitra", "--src", str(src), "--out", str(tmp_path / "o2"), "--config", "tiny"]) == 1
+    assert "token_size=64 (ours: 96)" in capsys.readouterr().err
+    # A true-RMS QK-norm asked for is refused; a config that has one (the demo's) is converted with VITRA's.
+    args = ["vitra", "--src", str(src), "--out", str(tmp_path / "o3"), "--config", "tiny",
+            "--set", "policy.dit.qk_norm=rms"]
+    assert convert_cli.main(args) == 1
+    assert "qk_norm=rms" in capsys.readouterr().err
+    shapes = {k: v.shape for k, v in sd.items()}
+    demo, notes = vitra.derive_config(shapes, configs.get("demo").policy)
+    assert demo.dit.qk_norm == "vitra" and "policy.dit.qk_norm: 'rms' -> 'vitra'" in notes
+    # The shapes give heads x head_dim: a head_dim that does not divide them, or a missing tensor, is named.
+    odd = dataclasses.replace(tiny, backbone=dataclasses.replace(tiny.backbone, head_dim=40))
+    with pytest.raises(CheckpointError, match="set policy.backbone.head_dim"):
+        vitra.derive_config(shapes, odd)
+    gone = {k: v for k, v in shapes.items() if k != NET + "positional_embedding"}
+    with pytest.raises(CheckpointError, match="no tensor 'act_model.net.positional_embedding'"):
+        vitra.derive_config(gone, tiny)

@@ -3,7 +3,8 @@
 Both write a directory laid out like a finished run, so everything that reads a run's params export reads it
 (`wh0 train --init-run` / `--init-vitra`, `wh0_jax.policy.load`, export and eval):
 
-    config.json          our Config (the named --config with --set overrides)
+    config.json          our Config: the named --config with --set overrides, and (vitra) the sizes the tensor
+                         shapes determine and VITRA's QK-norm
     params/0/            Orbax params checkpoint {"backbone", "fov", "cog", "head"}
     stats.json           the normalisation statistics (VITRA's, read and rewritten by wh0_jax.data.stats)
     convert_report.json  every source tensor and where it went (ignored ones with the reason)
@@ -15,6 +16,7 @@ fails on load instead of computing something else. Torch is needed only to read 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -51,15 +53,20 @@ def convert_vitra(src: str, out: str, cfg: configs.Config, vitra_config: str | N
     files = vitra.find_files(src, config=vitra_config, stats=stats)
     if files["stats"] is None:
         raise vitra.CheckpointError(f"{src}: no statistics JSON found (a file with 'state_right'); pass --stats")
+    state = vitra.read_weights(files["weights"])
+    # The sizes come from the tensor shapes (over the named config), the QK-norm is VITRA's: the written config is
+    # the model the checkpoint holds.
+    policy_cfg, derived = vitra.derive_config({k: v.shape for k, v in state.items()}, cfg.policy,
+                                              where=files["weights"])
+    cfg = dataclasses.replace(cfg, policy=policy_cfg)
     notes = []
     if files["config"] is not None:
         with open(files["config"]) as f:
             notes = vitra.check_config(json.load(f), cfg.policy, where=files["config"])
     else:
-        notes.append("no VITRA config JSON found: the architecture is checked against the tensor shapes only")
-    params, report = vitra.convert_state_dict(vitra.read_weights(files["weights"]), cfg.policy, dtype=dtype,
-                                              where=files["weights"])
-    report = {"source": files, "config": cfg.name, "notes": notes, **report}
+        notes.append("no VITRA config JSON found: the architecture is read from the tensor shapes alone")
+    params, report = vitra.convert_state_dict(state, cfg.policy, dtype=dtype, where=files["weights"])
+    report = {"source": files, "config": cfg.name, "derived": derived, "notes": notes, **report}
     _write(out, cfg, params, report, files["stats"])
     return report
 
@@ -101,6 +108,11 @@ def main(argv):
     cfg = _config(a.config, a.set)
     from wh0_jax.hf import CheckpointError
 
+    asked = [kv.split("=", 1)[1] for kv in a.set if kv.split("=", 1)[0] == "policy.dit.qk_norm"]
+    if a.kind == "vitra" and any(v != "vitra" for v in asked):
+        print(f"wh0 convert vitra: --set policy.dit.qk_norm={asked[-1]}: VITRA's DiT computes timm 0.9.10's "
+              f"RmsNorm (qk_norm 'vitra'), which every conversion writes", file=sys.stderr)
+        return 1
     try:
         if a.kind == "vitra":
             report = convert_vitra(a.src, a.out, cfg, a.vitra_config, a.stats, a.dtype)
@@ -111,6 +123,8 @@ def main(argv):
         return 1
     counts = report.get("counts", {})
     print(f"config:  {cfg.name}")
+    for d in report.get("derived", []):
+        print(f"derived: {d} (from the tensor shapes)")
     if counts:
         print(f"tensors: {counts['mapped']} mapped, {counts['ignored']} ignored "
               f"({counts['parameters']:,} parameters), none left over")

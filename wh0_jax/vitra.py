@@ -24,7 +24,8 @@ policy config with backbone width W, DiT width d (h heads), action width A = 192
     act_model.net.final_layer.linear, .adaLN_modulation.1 -> head final / final_adaLN
 
 Every torch `Linear` weight is [out, in]; our kernels are [in, out] (transposed). Per-layer tensors are stacked on a
-leading layer axis (or kept as `name_{i}` entries for a config with scan_layers off).
+leading layer axis (or kept as `name_{i}` entries for a config with scan_layers off). The sizes of the architecture
+are read from the tensor shapes over a named config (`derive_config`); VITRA's JSON config is checked against them.
 
 How VITRA computes, and how our model matches it (defaults unchanged: each point already holds or is a config field):
 1. Scaling of the inserted tokens. transformers 4.47's Gemma2Model multiplies every `inputs_embeds` row by
@@ -49,7 +50,9 @@ How VITRA computes, and how our model matches it (defaults unchanged: each point
 7. Timestep embedding: 256 frequencies exp(-ln(10000) i / 128), [cos | sin], on the raw integer timestep (0..99;
    DDIM passes the original timesteps 90, 80, ..., 0): ours is the same.
 8. qk-norm: timm `RmsNorm` (eps 1e-6, learned weight) over each head's d/h values of q and k, after the qkv split
-   and before the 1/sqrt(d/h) scaling: ours is the same.
+   and before the 1/sqrt(d/h) scaling. With timm 0.9.10 and no apex it computes x * rsqrt(var(x) + eps) * w, var
+   the unbiased variance (`torch.var`'s default: mean removed, divided by d/h - 1), not a mean square:
+   `DiTConfig.qk_norm = "vitra"` (the default, and what `wh0 convert vitra` writes) is that; "rms" is a true RMS.
 9. Classifier-free guidance: the `uncondition` vector replaces the cognition feature *before* z_embedder (also
    training-time dropout, p = 0.1); guidance eps_u + s (eps_c - eps_u) on all 192 channels (VITRA splits at
    `in_channels` = 384, past the end of its 192 outputs): ours is the same.
@@ -266,6 +269,86 @@ def to_state_dict(params: dict, cfg: PolicyConfig) -> dict[str, np.ndarray]:
         out[key] = np.ascontiguousarray(e.inv(x))
     out[LM_HEAD] = out[EMBED]
     return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The architecture from the tensor shapes
+# --------------------------------------------------------------------------------------------------------------
+
+_VISION = "backbone.vision_tower.vision_model."
+_TEXT = "backbone.language_model.model."
+
+
+def derive_config(shapes: Mapping[str, tuple[int, ...]], cfg: PolicyConfig,
+                  where: str = "state dict") -> tuple[PolicyConfig, list[str]]:
+    """`cfg` with the sizes that a VITRA state dict's tensor shapes determine -> (config, "field: old -> new" notes).
+
+    Derived: the backbone's image and patch size, vision width, depth and MLP, vocabulary, width, depth, MLP and
+    the q / kv head counts; the DiT's width, depth, heads (width over the q-norm's size), mlp_ratio and
+    state_hidden; chunk, action_dim and state_dim. The shapes give only the products heads x head_dim, so the
+    backbone's head_dim and vision_heads stay cfg's (an error if they do not divide). The QK-norm is VITRA's.
+    Raises CheckpointError naming `where` and the tensor when a tensor the sizes are read from is absent or
+    malformed.
+    """
+    shp = {}
+    for key, shape in shapes.items():
+        norm = _normalise(key)
+        if norm is not None:
+            shp[norm] = tuple(int(n) for n in shape)
+
+    def get(key: str, ndim: int) -> tuple[int, ...]:
+        if key not in shp:
+            raise CheckpointError(f"{where}: no tensor {key!r}, which the architecture is read from")
+        if len(shp[key]) != ndim:
+            raise CheckpointError(f"{where}: {key!r} has shape {shp[key]}, expected {ndim} dimensions")
+        return shp[key]
+
+    def count(prefix: str) -> int:
+        idx = {int(k[len(prefix):].split(".", 1)[0]) for k in shp
+               if k.startswith(prefix) and k[len(prefix):].split(".", 1)[0].isdigit()}
+        if not idx:
+            raise CheckpointError(f"{where}: no tensors {prefix}N.*, which the depth is read from")
+        if idx != set(range(len(idx))):
+            raise CheckpointError(f"{where}: layers {prefix}N.* are not numbered 0..{max(idx)}: {sorted(idx)}")
+        return len(idx)
+
+    b, dc = cfg.backbone, cfg.dit
+    vw, _, patch, _ = get(_VISION + "embeddings.patch_embedding.weight", 4)
+    n_pos = get(_VISION + "embeddings.position_embedding.weight", 2)[0]
+    side = int(round(n_pos ** 0.5))
+    if side * side != n_pos:
+        raise CheckpointError(f"{where}: {n_pos} vision positions is not a square grid of patches")
+    vocab, width = get(_TEXT + "embed_tokens.weight", 2)
+    q_rows = get(_TEXT + "layers.0.self_attn.q_proj.weight", 2)[0]
+    kv_rows = get(_TEXT + "layers.0.self_attn.k_proj.weight", 2)[0]
+    if q_rows % b.head_dim or kv_rows % b.head_dim:
+        raise CheckpointError(f"{where}: q / k projections of {q_rows} / {kv_rows} rows do not split into heads of "
+                              f"head_dim {b.head_dim}: set policy.backbone.head_dim")
+    if vw % b.vision_heads:
+        raise CheckpointError(f"{where}: vision width {vw} does not split into {b.vision_heads} heads: set "
+                              f"policy.backbone.vision_heads")
+    backbone = dict(image_size=side * patch, patch_size=patch, vision_width=vw, vision_depth=count(_VISION +
+                    "encoder.layers."), vision_mlp=get(_VISION + "encoder.layers.0.mlp.fc1.weight", 2)[0],
+                    vocab_size=vocab, width=width, depth=count(_TEXT + "layers."), heads=q_rows // b.head_dim,
+                    kv_heads=kv_rows // b.head_dim, mlp=get(_TEXT + "layers.0.mlp.gate_proj.weight", 2)[0])
+    n_pos, d = get(_NET + "positional_embedding", 2)
+    head_dim = get(_NET + "blocks.0.attn.q_norm.weight", 1)[0]
+    if d % head_dim:
+        raise CheckpointError(f"{where}: DiT width {d} is not a multiple of its q-norm's size {head_dim}")
+    mlp = get(_NET + "blocks.0.mlp.fc1.weight", 2)[0]
+    ratio = mlp / d
+    if int(d * ratio) != mlp:
+        raise CheckpointError(f"{where}: DiT MLP width {mlp} is not int(width * ratio) for width {d}")
+    state_hidden, two_s = get(_NET + "state_embedder.projector.0.weight", 2)
+    dit = dict(width=d, depth=count(_NET + "blocks."), heads=d // head_dim, mlp_ratio=ratio,
+               state_hidden=state_hidden, qk_norm="vitra")
+    top = dict(chunk=n_pos - 2, action_dim=get(_NET + "final_layer.linear.weight", 2)[0], state_dim=two_s // 2)
+    notes = [f"policy.backbone.{k}: {getattr(b, k)!r} -> {v!r}" for k, v in backbone.items() if getattr(b, k) != v]
+    notes += [f"policy.dit.{k}: {getattr(dc, k)!r} -> {v!r}" for k, v in dit.items() if getattr(dc, k) != v]
+    notes += [f"policy.{k}: {getattr(cfg, k)!r} -> {v!r}" for k, v in top.items() if getattr(cfg, k) != v]
+    out = dataclasses.replace(cfg, backbone=dataclasses.replace(b, **backbone), dit=dataclasses.replace(dc, **dit),
+                              **top)
+    return out, notes
 
 
 # --------------------------------------------------------------------------------------------------------------
