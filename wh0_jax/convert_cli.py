@@ -94,7 +94,8 @@ def parse(argv):
         q.add_argument("--src", required=True, help="weights.pt or the directory of the release"
                        if q is v else "checkpoint directory")
         q.add_argument("--out", required=True, help="output directory")
-        q.add_argument("--config", default=default, help=f"our named config, one of {configs.names()}")
+        q.add_argument("--config", default=default, help=f"our named config, one of {configs.names()}" + (
+            "; the sizes the tensor shapes determine are taken from them (and printed)" if q is v else ""))
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     v.add_argument("--vitra-config", help="VITRA's JSON config (default: found next to the weights)")
     v.add_argument("--stats", help="VITRA's statistics JSON (default: found next to the weights)")

@@ -41,6 +41,8 @@ def qk_normalize(x, eps: float, kind: str):
     "rms" x * rsqrt(mean(x^2) + eps)."""
     x = x.astype(jnp.float32)
     if kind == "vitra":
+        if x.shape[-1] < 2:
+            raise ValueError(f"DiT qk_norm 'vitra': the unbiased variance needs head_dim >= 2, got {x.shape[-1]}")
         c = x - jnp.mean(x, axis=-1, keepdims=True)
         var = jnp.sum(c * c, axis=-1, keepdims=True) * (1.0 / (x.shape[-1] - 1))
     elif kind == "rms":
