@@ -214,6 +214,9 @@ def load(path: str) -> Config:
             d = json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: cannot read config: {e}") from e
+    dit = d.get("policy", {}).get("dit") if isinstance(d, dict) and isinstance(d.get("policy"), dict) else None
+    if isinstance(dit, dict) and "qk_norm" not in dit:
+        dit["qk_norm"] = "rms"  # saved before `DiTConfig.qk_norm` existed: those models computed a true RMS
     try:
         return from_dict(Config, d)
     except ValueError as e:

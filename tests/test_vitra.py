@@ -491,12 +491,20 @@ def test_convert_cli_load_and_init_vitra(tmp_path):
     assert np.abs(np.asarray(a1)).max() > 0
 
 
-def test_paper_configs_take_vitras_qk_norm():
-    """The paper's configs (VITRA fine-tuned) compute VITRA's QK-norm; the demo, trained from scratch, a true RMS."""
+def test_paper_configs_take_vitras_qk_norm(tmp_path):
+    """The paper's configs (VITRA fine-tuned) compute VITRA's QK-norm; the demo, trained from scratch, a true RMS.
+    A run's config.json saved before the field existed loads as the true RMS its model computed."""
     paper = [n for n in configs.names() if n == "paligemma2_3b_224" or n.startswith("wh0_")]
     assert len(paper) >= 6
     assert all(configs.get(n).policy.dit.qk_norm == "vitra" for n in paper)
     assert configs.get("demo").policy.dit.qk_norm == "rms"
+    path = str(tmp_path / "config.json")
+    configs.save(configs.get("wh0_50k"), path)
+    assert configs.load(path) == configs.get("wh0_50k")
+    old = json.load(open(path))
+    del old["policy"]["dit"]["qk_norm"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert configs.load(path).policy.dit.qk_norm == "rms"
 
 
 def _other_sizes() -> configs.Config:
