@@ -65,7 +65,7 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, g
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
     if qk_norm == "rms":  # the kernels take the config's QK-norm: the other norm's blocks are far from these
-        other = np.asarray(db.reference(h, mod, *_leaves(layers), cfg=dataclasses.replace(cfg, qk_norm="vitra")))
+        other = np.asarray(blocks_reference(h, mod, layers, dataclasses.replace(cfg, qk_norm="vitra")))
         assert np.abs(other - want).max() > 1e-3 * np.abs(want).max()
 
 

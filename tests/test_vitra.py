@@ -522,7 +522,7 @@ def test_convert_cli_derives_the_sizes(tmp_path, capsys):
     printed), VITRA's JSON config is checked against them, the QK-norm is VITRA's; the written config loads the
     params. Shapes that leave a size open, a JSON that disagrees and a true-RMS --set are clear errors."""
     torch = pytest.importorskip("torch")
-    from wh0_jax import convert_cli
+    from wh0_jax.train import convert_cli
 
     other = _other_sizes()
     tiny = configs.get("tiny").policy
