@@ -6,11 +6,16 @@ A run directory holds:
     metrics.jsonl    one line of metrics per logged step
     ckpt/<step>/     Orbax: `state` (params, frozen, opt_state, step, rng[, ema]) and `data` (loader state)
     params/<step>/   params only (merged, EMA when kept), for inference and export
+
+Every step directory is written under a temporary name and renamed when complete (Orbax's atomic commit, which
+also leaves a `commit_success.txt` in it): a process killed mid-write leaves `<step>.orbax-checkpoint-tmp`,
+which `committed_steps` never lists and the next manager removes.
 """
 from __future__ import annotations
 
 import json
 import os
+import time
 
 import jax
 import orbax.checkpoint as ocp
@@ -28,10 +33,72 @@ def _abstract(tree, shardings=None):
     return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
 
 
+COMMIT_FILE = "commit_success.txt"  # written by Orbax into a step's directory just before its commit rename
+
+
 def manager(run_dir: str, keep: int, async_save: bool = True) -> ocp.CheckpointManager:
+    # cleanup_tmp_directories: a save killed mid-write leaves its temporary directory; the next run removes it.
     opts = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=async_save,
-                                        create=True)
+                                        create=True, cleanup_tmp_directories=True)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "ckpt")), options=opts)
+
+
+def committed_steps(run_dir: str) -> list[int]:
+    """The steps of run_dir/ckpt whose checkpoint was committed, ascending.
+
+    A step counts once Orbax finalized it (its directory renamed from the temporary name) and the commit file is
+    in it; a half-written step directory (killed, or a failed write) is never listed.
+    """
+    d = os.path.abspath(os.path.join(run_dir, "ckpt"))
+    if not os.path.isdir(d):
+        return []
+    return sorted(s for s in ocp.path.step.checkpoint_steps(d)
+                  if os.path.exists(os.path.join(d, str(s), COMMIT_FILE)))
+
+
+class Saver:
+    """The asynchronous checkpoints of one run: `save` returns once the state is copied off the device (Orbax
+    writes it in a background thread); a write that fails is raised as a RunError naming its step and path.
+
+    At most one save is in flight: the next `save` (or `wait`) first waits for it, so its error surfaces there.
+    """
+
+    def __init__(self, run_dir: str, keep: int, async_save: bool = True):
+        self.mgr = manager(run_dir, keep, async_save)
+        self.directory = str(self.mgr.directory)
+        self.in_flight: int | None = None
+
+    def _failed(self, step: int, e: BaseException) -> RunError:
+        good = [s for s in committed_steps(os.path.dirname(self.directory)) if s != step]
+        last = os.path.join(self.directory, str(good[-1])) if good else "none"
+        return RunError(f"{os.path.join(self.directory, str(step))}: the checkpoint of step {step} could not be "
+                        f"written ({type(e).__name__}: {e}); the last committed checkpoint is {last}")
+
+    def wait(self) -> None:
+        """Blocks until the save in flight is committed; raises RunError if it failed."""
+        step, self.in_flight = self.in_flight, None
+        try:
+            self.mgr.wait_until_finished()
+            self.mgr.check_for_errors()
+        except Exception as e:  # Orbax re-raises the background thread's error (OSError, ValueError, ...)
+            if step is None:
+                raise
+            raise self._failed(step, e) from e
+
+    def save(self, step: int, state: dict, data_state) -> float:
+        """Starts the checkpoint of `step`; returns the seconds the caller was blocked (waiting for the previous
+        save, then the device-to-host copy)."""
+        t0 = time.perf_counter()
+        self.wait()
+        try:
+            save(self.mgr, step, state, data_state)
+        except Exception as e:
+            raise self._failed(step, e) from e
+        self.in_flight = step
+        return time.perf_counter() - t0
+
+    def restore(self, step: int | None, abstract_state, shardings) -> tuple[dict, object]:
+        return restore(self.mgr, step, abstract_state, shardings)
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state: dict, data_state) -> None:
@@ -40,8 +107,10 @@ def save(mgr: ocp.CheckpointManager, step: int, state: dict, data_state) -> None
 
 
 def restore(mgr: ocp.CheckpointManager, step: int | None, abstract_state, shardings) -> tuple[dict, object]:
-    """(state, data_state) at `step` (latest when None), arrays placed with `shardings`."""
-    step = mgr.latest_step() if step is None else step
+    """(state, data_state) at `step` (the latest committed when None), arrays placed with `shardings`."""
+    if step is None:
+        steps = committed_steps(os.path.dirname(str(mgr.directory)))
+        step = steps[-1] if steps else None
     if step is None:
         raise RunError(f"{mgr.directory}: no checkpoint to resume from")
     target = _abstract(abstract_state, shardings)
@@ -55,9 +124,8 @@ def restore(mgr: ocp.CheckpointManager, step: int | None, abstract_state, shardi
 
 
 def has_checkpoints(run_dir: str) -> bool:
-    """Whether run_dir/ckpt holds any checkpoint entry."""
-    d = os.path.join(run_dir, "ckpt")
-    return os.path.isdir(d) and bool(os.listdir(d))
+    """Whether run_dir/ckpt holds a committed checkpoint."""
+    return bool(committed_steps(run_dir))
 
 
 def write_json(path: str, obj) -> None:
@@ -81,16 +149,23 @@ def check_config(run_dir: str, cfg: configs.Config) -> None:
 
 
 def save_params(run_dir: str, step: int, params: dict) -> str:
+    """Writes run_dir/params/<step> (replacing one there), committed atomically like a checkpoint."""
     path = os.path.abspath(os.path.join(run_dir, "params", str(step)))
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(path, params, force=True)
-    ckptr.wait_until_finished()
+    try:
+        ckptr.save(path, params, force=True)
+        ckptr.wait_until_finished()
+    except Exception as e:
+        raise RunError(f"{path}: the params export of step {step} could not be written ({type(e).__name__}: "
+                       f"{e})") from e
     return path
 
 
 def latest_params_step(run_dir: str) -> int | None:
+    """The latest committed params export of run_dir (a half-written one is never counted)."""
     d = os.path.join(run_dir, "params")
-    steps = [int(x) for x in os.listdir(d) if x.isdigit()] if os.path.isdir(d) else []
+    steps = [int(x) for x in os.listdir(d) if x.isdigit() and os.path.exists(os.path.join(d, x, COMMIT_FILE))
+             ] if os.path.isdir(d) else []
     return max(steps) if steps else None
 
 

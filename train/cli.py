@@ -1,8 +1,10 @@
 """`wh0 train --config NAME [--set key=value ...] [--steps N] [--data DIR] [--out RUN_DIR] [--resume]`.
 
 With `pretrain.steps` > 0 (the demo config) the backbone is first pretrained on the referring task into
-RUN_DIR/pretrain (reused when already there) and the policy starts from it; --init-* skips that stage, and
---resume before the policy's first checkpoint runs the stages from the start.
+RUN_DIR/pretrain (reused when already there) and the policy starts from it; --init-* skips that stage.
+
+--resume continues from the latest committed checkpoint in RUN_DIR if there is one and otherwise starts the run
+(the stages included), so a scheduler can relaunch the same command line after any kill.
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ def parse(argv):
     p.add_argument("--steps", type=int, help="train.steps")
     p.add_argument("--data", help="dataset directory (data.data_dir); the demo builds it if missing")
     p.add_argument("--out", help="run directory (default runs/<config>)")
-    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the latest checkpoint in --out if there is one, else start there")
     p.add_argument("--init-hf", metavar="DIR", help="backbone from a Hugging Face PaliGemma2 checkpoint")
     p.add_argument("--init-run", metavar="DIR", help="params from a previous run's params export")
     p.add_argument("--init-vitra", metavar="DIR", help="params and statistics from `wh0 convert vitra`'s output")
@@ -46,21 +49,23 @@ def main(argv):
 
     from wh0_jax import data as wdata
 
-    if cfg.name == "demo" and cfg.data.data_dir and not os.path.exists(cfg.data.data_dir):
+    # The manifest is written last: a build killed half-way has none and is built again.
+    if cfg.name == "demo" and cfg.data.data_dir and not os.path.exists(os.path.join(cfg.data.data_dir,
+                                                                                   "manifest.json")):
         print(f"building the demo dataset in {cfg.data.data_dir} ...", flush=True)
         wdata.build_demo(cfg.data.data_dir)
     if not cfg.data.data_dir:
         print("wh0 train: no dataset; pass --data DIR", file=sys.stderr)
         return 2
     print(cfg.to_json() if not a.quiet else f"config {cfg.name}", flush=True)
-    from wh0_jax.train.checkpoint import has_checkpoints
+    from wh0_jax.train.checkpoint import check_config, has_checkpoints
 
     resume = a.resume
-    if resume and cfg.pretrain.steps > 0 and not has_checkpoints(out):
-        # Killed before the policy's first checkpoint (in the pretraining stage, say): start over from it.
-        print(f"wh0 train: {out} has no checkpoint yet; running the stages from the start", flush=True)
-        resume = False
-    if cfg.pretrain.steps > 0 and not resume:
+    if resume and os.path.exists(os.path.join(out, "config.json")):
+        check_config(out, cfg)  # before any stage runs
+    # Resuming from a policy checkpoint needs no stage before it; without one (killed in the pretraining stage,
+    # say) the stages run again, a finished pretraining being reused.
+    if cfg.pretrain.steps > 0 and not (resume and has_checkpoints(out)):
         if init is not None:
             print(f"wh0 train: pretrain.steps={cfg.pretrain.steps} is skipped: the params come from {init}",
                   flush=True)

@@ -92,18 +92,44 @@ def with_init_stats(cfg: configs.Config, init: str | None) -> configs.Config:
 
 
 class _Metrics:
-    """metrics.jsonl writer (appends on resume) plus TensorBoard when a writer library is importable."""
+    """metrics.jsonl writer plus TensorBoard when the `tensorboard` extra (tensorboardX) is installed.
 
-    def __init__(self, run_dir: str):
+    A run (re)starting at step `start` first drops the lines after it: the steps a killed process logged past
+    its last checkpoint are trained again, so the file ends as an uninterrupted run's would.
+    """
+
+    def __init__(self, run_dir: str, start: int = 0):
         self.path = os.path.join(run_dir, "metrics.jsonl")
-        self.f = open(self.path, "a") if jax.process_index() == 0 else None
-        self.tb = None
+        self.f, self.tb, self.last_loss = None, None, float("nan")
+        if jax.process_index() != 0:
+            return
+        if os.path.exists(self.path):
+            self.last_loss = self._truncate(start)
+        self.f = open(self.path, "a")
         try:
-            from tensorboardX import SummaryWriter  # optional
-
-            self.tb = SummaryWriter(os.path.join(run_dir, "tb")) if self.f else None
+            from tensorboardX import SummaryWriter  # optional: pip install 'wh0-jax[tensorboard]'
         except ImportError:
-            pass
+            return
+        # purge_step: TensorBoard hides the events a killed process wrote past `start`.
+        self.tb = SummaryWriter(os.path.join(run_dir, "tb"), purge_step=start + 1 if start else None)
+
+    def _truncate(self, start: int) -> float:
+        """Keeps the lines of steps <= start (atomically); returns the last kept loss."""
+        keep, loss = [], float("nan")
+        with open(self.path) as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by a kill mid-write
+                    continue
+                if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= start:
+                    keep.append(line if line.endswith("\n") else line + "\n")
+                    loss = row.get("loss") if row.get("loss") is not None else float("nan")
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(keep)
+        os.replace(tmp, self.path)
+        return loss
 
     def write(self, step: int, values: dict) -> None:
         if self.f is None:
@@ -119,6 +145,8 @@ class _Metrics:
     def close(self):
         if self.f:
             self.f.close()
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _progress(total: int, initial: int):
@@ -134,9 +162,14 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
           stop_after: int | None = None, devices=None, quiet: bool = False, loader=None) -> dict[str, Any]:
     """Trains `cfg` into `out_dir`; returns a summary (run dir, last step, last loss, checkpoint path).
 
-    resume: continue from the latest checkpoint of out_dir (params, optimiser, step, rng, loader position).
+    resume: continue from the latest committed checkpoint of out_dir (params, optimiser, step, rng, loader
+      position) if there is one; otherwise start at step 0 (and say so). A config.json that differs from cfg
+      is refused either way.
     stop_after: end after this many steps of this call (the run stays resumable), for tests and preemption.
     loader: an iterator with get_state/set_state (default: the dataset loader of cfg.data).
+
+    A process killed at any moment loses only the steps after its last committed checkpoint: the same call with
+    resume=True continues from there to the params an uninterrupted run ends with.
     """
 
     maybe_initialize_distributed()
@@ -148,7 +181,12 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
         raise ValueError(f"data.batch_size={cfg.data.batch_size} must be divisible by the {mesh.size} devices")
     cfg_path = os.path.join(out_dir, "config.json")
     if resume:
-        ckpt.check_config(out_dir, cfg)
+        if os.path.exists(cfg_path):
+            ckpt.check_config(out_dir, cfg)
+        if not ckpt.has_checkpoints(out_dir):
+            if pi == 0:
+                print(f"{out_dir}: no checkpoint to resume from yet; starting at step 0", flush=True)
+            resume = False
     elif ckpt.has_checkpoints(out_dir):
         raise ckpt.RunError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
     if pi == 0:
@@ -165,21 +203,24 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
     rng = jax.random.PRNGKey(cfg.train.seed)
     params = None if resume else init_params_from(cfg, init or cfg.train.init, rng)
     state, shard = create_state(cfg, mesh, rng, params)
-    mgr = ckpt.manager(out_dir, cfg.train.keep)
+    saver = ckpt.Saver(out_dir, cfg.train.keep)
     if resume:
-        state, data_state = ckpt.restore(mgr, None, state, shard)
+        state, data_state = saver.restore(None, state, shard)
         loader.set_state(data_state)
     step = int(jax.device_get(state["step"]))
+    if resume and pi == 0:
+        print(f"resuming {out_dir} at step {step}", flush=True)
 
     first = next(loader)
     step_fn = jit_train_step(cfg, mesh, shard, first)
-    metrics_out = _Metrics(out_dir)
+    metrics_out = _Metrics(out_dir, step)
     bar = None if quiet else _progress(cfg.train.steps, step)
     per_proc = cfg.data.batch_size // pc
-    last_loss, last_good = float("nan"), mgr.latest_step()
+    last_loss, last_good = metrics_out.last_loss, (ckpt.committed_steps(out_dir) or [None])[-1]
     t_log, n_log, wait = time.perf_counter(), 0, 0.0
     pending = first
     steps_this_call = 0
+    ok = False
     try:
         while step < cfg.train.steps and (stop_after is None or steps_this_call < stop_after):
             # The loader position after `pending` was drawn: a run resumed from the checkpoint written after
@@ -205,6 +246,12 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
                 dt = time.perf_counter() - t_log
                 m.update(step_time=dt / n_log, samples_per_s=n_log * cfg.data.batch_size / dt,
                          data_wait=wait / n_log)
+            if ckpt_now:
+                # The blocking part of the save (waiting for the previous one, the device-to-host copy); the
+                # write itself runs in the background. Not counted in the next window's step_time.
+                m["ckpt_save_s"] = saver.save(step, state, data_state)
+                last_good = step
+            if log_now or ckpt_now:
                 metrics_out.write(step, m)
                 if bar is not None:
                     bar.set_postfix(loss=f"{last_loss:.4f}", sps=f"{m['samples_per_s']:.1f}")
@@ -212,19 +259,24 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
                 elif not quiet and pi == 0:
                     print(f"step {step} loss {last_loss:.4f} {m['samples_per_s']:.1f} samples/s", flush=True)
                 t_log, n_log, wait = time.perf_counter(), 0, 0.0
-            if ckpt_now:
-                ckpt.save(mgr, step, state, data_state)
-                last_good = step
+        ok = True
     finally:
-        mgr.wait_until_finished()
+        try:
+            saver.wait()
+        except ckpt.RunError:
+            if ok:
+                raise  # otherwise the error already on its way out is the one to report
         metrics_out.close()
         if bar is not None:
             bar.close()
     summary = {"run_dir": out_dir, "step": step, "loss": last_loss, "per_process_batch": per_proc,
                "checkpoint": os.path.join(out_dir, "ckpt", str(last_good)) if last_good else None}
     if step >= cfg.train.steps:
-        params = jax.device_get(merge_params(state.get("ema", state["params"]), state["frozen"]))
-        if pi == 0:
-            summary["params"] = ckpt.save_params(out_dir, step, params)
+        if resume and steps_this_call == 0 and ckpt.latest_params_step(out_dir) == step:
+            # The relaunch of a run that had finished (its last checkpoint and params export committed).
+            summary["params"] = os.path.abspath(os.path.join(out_dir, "params", str(step)))
+        else:
+            params = jax.device_get(merge_params(state.get("ema", state["params"]), state["frozen"]))
+            if pi == 0:
+                summary["params"] = ckpt.save_params(out_dir, step, params)
     return summary
-
