@@ -126,18 +126,24 @@ def convert(inputs, out: str, *, source: str, fmt: str = "folder", split: str = 
         for s in shards:
             texts.setdefault(sp, set()).update(s.get("instructions", ()))
     tok = _ensure_tokenizer(out, tokenizer, manifest, texts)
+    # The manifest is written last and commits the conversion: killed before it, the dataset reads as it was
+    # (or as none), and the same command writes the same shards again.
     stats_name = "stats.json"
     if stats:
         read_stats(stats)  # validate before copying
-        shutil.copyfile(stats, os.path.join(out, stats_name))
+        tmp = os.path.join(out, stats_name + ".tmp")
+        shutil.copyfile(stats, tmp)
+        os.replace(tmp, os.path.join(out, stats_name))
+    else:
+        try:
+            _write_stats_of(out, os.path.join(out, stats_name),
+                            _iter_shard_samples(out, splits[split], set(HUMAN_SOURCES)), split)
+            stats = stats_name
+        except ValueError as e:
+            print(f"warning: no normalisation stats written: {e}")
     keep = {k: v for k, v in (manifest or {}).items() if k in ("episodes",)}
     records.write_manifest(out, splits, image_size=image_size, stats=stats_name if stats else None,
                            tokenizer=tok, extra=keep, instructions={sp: sorted(t) for sp, t in texts.items()})
-    if not stats:
-        try:
-            compute_dataset_stats(out, split=split)
-        except ValueError as e:
-            print(f"warning: no normalisation stats written: {e}")
     if verbose:
         print(f"{out}: {n_eps} episodes, {n_samples} samples added to split {split!r}")
     return out
@@ -169,7 +175,11 @@ def iter_samples(data_dir: str, split: str = "train", sources=None, batch: int =
     m = records.read_manifest(data_dir)
     if split not in m["splits"]:
         raise KeyError(f"{os.path.join(data_dir, records.MANIFEST)}: no split {split!r}")
-    for sh in m["splits"][split]:
+    yield from _iter_shard_samples(data_dir, m["splits"][split], sources, batch)
+
+
+def _iter_shard_samples(data_dir: str, shards: list[dict], sources=None, batch: int = 256):
+    for sh in shards:
         if sources is not None and sh["source"] not in sources:
             continue
         path = os.path.join(data_dir, sh["path"])
@@ -183,25 +193,31 @@ def iter_samples(data_dir: str, split: str = "train", sources=None, batch: int =
 def compute_dataset_stats(data_dir: str, split: str = "train", sources=HUMAN_SOURCES, out: str | None = None):
     """Normalisation stats from a dataset's `sources` samples (no image decode), written to `out` or to the
     dataset's stats.json (and the manifest). -> (stats, counts)."""
+    samples = iter_samples(data_dir, split, set(sources))
+    if out:
+        return _write_stats_of(data_dir, out, samples, split, sources)
+    stats, counts = _write_stats_of(data_dir, os.path.join(data_dir, "stats.json"), samples, split, sources)
+    m = records.read_manifest(data_dir)
+    if m.get("stats") != "stats.json":
+        m["stats"] = "stats.json"
+        tmp = os.path.join(data_dir, records.MANIFEST + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(m, f, indent=1)
+        os.replace(tmp, os.path.join(data_dir, records.MANIFEST))
+    return stats, counts
+
+
+def _write_stats_of(data_dir: str, path: str, samples, split: str, sources=HUMAN_SOURCES):
+    """The stats of `samples` ((source, sample) pairs of split) written to path -> (stats, counts)."""
     acc = StatsAccumulator()
-    for _, s in iter_samples(data_dir, split, set(sources)):
+    for _, s in samples:
         acc.add(s)
     counts = acc.counts()
     if not any(counts["action"][h] for h in HANDS):
         raise ValueError(f"{data_dir}: split {split!r} has no valid {list(sources)} samples to compute stats "
                          f"from; pass VITRA's statistics file (--stats) or convert WM-H data first")
-    stats = acc.result()
     extra = {"dataset_name": f"{os.path.basename(os.path.normpath(data_dir))}_{'_'.join(sources)}",
              "num_samples": counts}
-    if out:
-        write_stats(out, stats, extra)
-    else:
-        write_stats(os.path.join(data_dir, "stats.json"), stats, extra)
-        m = records.read_manifest(data_dir)
-        if m.get("stats") != "stats.json":
-            m["stats"] = "stats.json"
-            tmp = os.path.join(data_dir, records.MANIFEST + ".tmp")
-            with open(tmp, "w") as f:
-                json.dump(m, f, indent=1)
-            os.replace(tmp, os.path.join(data_dir, records.MANIFEST))
+    stats = acc.result()
+    write_stats(path, stats, extra)
     return stats, counts

@@ -140,7 +140,7 @@ def test_sigkill_in_the_pretraining_stage(demo_data, tmp_path):
     ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
     straight = _start(_train_args(demo_data, ref, 6, *stage))
     args = _train_args(demo_data, run, 6, *stage)
-    _kill_held(args, "wh0_jax.train.referring:accuracy@2", tmp_path)  # the held-out accuracy of step 2
+    _kill_held(args, "wh0_jax.train.referring:_batch@3", tmp_path)  # in its steps: the batch of step 3
     _kill_held(args, "orbax:pretrain/params/4", tmp_path)
     assert not os.path.exists(os.path.join(run, "pretrain", "referring.json"))
     out = _run(args)
@@ -161,7 +161,6 @@ def _dataset_files(d):
     return out
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("hold", ["wh0_jax.data.records:ShardWriter._finish@2",  # a shard written, not the next
                                   "wh0_jax.data.convert:write_stats",          # every shard written
                                   "wh0_jax.data.records:write_manifest"])      # the stats written
@@ -178,7 +177,7 @@ def test_sigkill_in_a_conversion(tmp_path, hold):
         _write_folder(teleop, i, source="teleop")
     first = ["data", "convert-wmh", wmh, "--image-size", "32", "--shard-size", "20"]
     second = ["data", "convert-teleop", teleop, "--image-size", "32", "--shard-size", "20"]
-    ref, out = str(tmp_path / "ref"), str(tmp_path / "out")
+    ref, out = str(tmp_path / "ref" / "ds"), str(tmp_path / "out" / "ds")  # one name: stats.json records it
     for d in (ref, out):
         _run(first + ["--out", d])
     before = records.read_manifest(out)
@@ -191,7 +190,6 @@ def test_sigkill_in_a_conversion(tmp_path, hold):
     assert sorted(b) == sorted(a) and all(a[k] == b[k] for k in a)
 
 
-@pytest.mark.slow
 def test_sigkill_in_a_new_conversion_leaves_no_dataset(tmp_path):
     from test_data_convert import _write_folder
 
@@ -201,13 +199,15 @@ def test_sigkill_in_a_new_conversion_leaves_no_dataset(tmp_path):
     for i in range(2):
         _write_folder(src, i)
     args = ["data", "convert-wmh", src, "--image-size", "32", "--shard-size", "20"]
-    out, ref = str(tmp_path / "out"), str(tmp_path / "ref")
+    out, ref = str(tmp_path / "out" / "ds"), str(tmp_path / "ref" / "ds")
     _kill_held(args + ["--out", out], "wh0_jax.data.records:write_manifest", tmp_path)
     with pytest.raises(FileNotFoundError, match="no dataset manifest"):
         records.read_manifest(out)
     _run(args + ["--out", out])
     _run(args + ["--out", ref])
     assert records.read_manifest(out) == records.read_manifest(ref)
+    a, b = _dataset_files(ref), _dataset_files(out)
+    assert sorted(b) == sorted(a) and all(a[k] == b[k] for k in a)
 
 
 @pytest.mark.slow
