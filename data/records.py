@@ -18,6 +18,7 @@ import struct
 
 import numpy as np
 
+from wh0_jax.errors import Wh0Error
 from wh0_jax.types import ACTION_DIM, HAND_DIM, HANDS, STATE_DIM, hand_slice
 
 MAGIC = b"WH0S"
@@ -31,7 +32,7 @@ HEADER_FIELDS = ("episode_id", "t", "source", "instruction", "fov", "hands", "ch
 ARRAY_FIELDS = ("state", "state_ok", "actions", "valid")
 
 
-class BadRecordError(ValueError):
+class BadRecordError(Wh0Error, ValueError):
     """A corrupt record or a missing field; the message names the shard file and record index."""
 
 

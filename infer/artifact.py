@@ -25,6 +25,8 @@ import zipfile
 
 import numpy as np
 
+from wh0_jax.errors import Wh0Error
+
 FORMAT = "wh0-policy"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -37,7 +39,7 @@ _ALIGN = 64
 _CHUNK = 1 << 24
 
 
-class ArtifactError(ValueError):
+class ArtifactError(Wh0Error, ValueError):
     """An artifact that cannot be used (missing member, another format version, hash mismatch); names the file."""
 
 

@@ -22,6 +22,7 @@ from jax import export
 
 import wh0_jax
 from wh0_jax import configs, paligemma, policy, types
+from wh0_jax.errors import Wh0Error
 from wh0_jax.infer import artifact as art
 from wh0_jax.infer.runtime import OBS_ORDER, FastTokenizer
 from wh0_jax.tokenizer import build_word_tokenizer, load_tokenizer, tokenize
@@ -31,7 +32,7 @@ PROBE_TEXTS = ("pick up the red cup", "Put the apple in the bowl.", "Left hand: 
 DEFAULT_PRIOR = {"enabled": True, "grasp_flexion": 0.7, "hold_calls": 2}
 
 
-class ExportError(RuntimeError):
+class ExportError(Wh0Error, RuntimeError):
     """An export that cannot be made (no tokenizer, tokenizer mismatch, bad params); names the path or key."""
 
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wh0_jax import types
+from wh0_jax.errors import Wh0Error
 from wh0_jax.infer import artifact as art
 from wh0_jax.infer.prior import GraspPrior
 from wh0_jax.tokenizer import tokenize
@@ -32,7 +33,7 @@ NORM_EPS = 1e-7           # VITRA's GaussianNormalizer epsilon (data.episode.NOR
 OBS_ORDER = ("image", "tokens", "token_mask", "fov", "state", "state_mask", "action_mask")
 
 
-class InputError(ValueError):
+class InputError(Wh0Error, ValueError):
     """A policy input of the wrong type, shape, dtype or value; the message names the argument."""
 
 

@@ -21,9 +21,10 @@ import jax
 import orbax.checkpoint as ocp
 
 from wh0_jax import configs
+from wh0_jax.errors import Wh0Error
 
 
-class RunError(RuntimeError):
+class RunError(Wh0Error, RuntimeError):
     """A run directory or checkpoint that cannot be used; the message names the path."""
 
 

@@ -16,11 +16,12 @@ from typing import Any
 import jax
 
 from wh0_jax import configs, sharding
+from wh0_jax.errors import Wh0Error
 from wh0_jax.train import checkpoint as ckpt
 from wh0_jax.train.step import create_state, jit_train_step, merge_params
 
 
-class NonFiniteLoss(RuntimeError):
+class NonFiniteLoss(Wh0Error, RuntimeError):
     """The loss became NaN or inf; the message names the step and the last good checkpoint."""
 
 

@@ -2,11 +2,18 @@
 
 Each command lives in its pipeline package and exposes `main(argv: list[str]) -> int | None`; it is imported only
 when run, so `wh0 --help` stays fast and one pipeline's dependencies never load for another's command.
+
+An error the project raises on purpose (bad input, run directory, checkpoint: `errors.raised_on_purpose`) ends
+the command with one line on stderr and exit status 1; `--debug` (anywhere in the arguments) or WH0_DEBUG=1
+shows its traceback. Any other exception is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from wh0_jax.errors import message, raised_on_purpose
 
 # command -> (module, one-line help). Pipelines add their commands here.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -28,12 +35,14 @@ def _usage() -> str:
     lines = ["usage: wh0 COMMAND [ARGS...]", "", "commands:"]
     for name, (_, text) in COMMANDS.items():
         lines.append(f"  {name:<10} {text}")
-    lines += ["", "`wh0 COMMAND --help` for a command's arguments."]
+    lines += ["", "`wh0 COMMAND --help` for a command's arguments; `--debug` shows the traceback of an error."]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv or os.environ.get("WH0_DEBUG", "") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
@@ -49,7 +58,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wh0 {name}: not available in this version ({module_name} is not built yet)", file=sys.stderr)
             return 2
         raise
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except Exception as e:
+        if debug or not raised_on_purpose(e):
+            raise
+        print(f"wh0 {name}: {message(e)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
