@@ -210,3 +210,55 @@ def test_bf16_first_moment_halves_it_and_keeps_the_step():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)  # 2 steps of <= 1e-3, 2^-8 apart
         moved = max(moved, float(np.abs(np.asarray(b) - np.asarray(p0)).max()))
     assert moved > 1e-4  # the steps did move the params
+
+
+def test_tensorboard_events_hold_the_logged_scalars(straight):
+    """With the `tensorboard` extra (tensorboardX) the run writes tb/ events: the loss of every logged step."""
+    pytest.importorskip("tensorboardX")
+    import glob
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out, _ = straight
+    (path,) = glob.glob(os.path.join(out, "tb", "events.out.tfevents.*"))
+    losses = {}
+    with open(path, "rb") as f:
+        while header := f.read(12):  # TFRecord: uint64 length, uint32 crc, data, uint32 crc
+            (n,) = struct.unpack("<Q", header[:8])
+            event = event_pb2.Event.FromString(f.read(n))
+            f.read(4)
+            for v in event.summary.value:
+                if v.tag == "loss":
+                    losses[event.step] = v.simple_value
+    logged = {json.loads(l)["step"]: json.loads(l)["loss"] for l in open(os.path.join(out, "metrics.jsonl"))}
+    assert sorted(losses) == sorted(logged) == list(range(1, 7))
+    assert all(abs(losses[s] - logged[s]) < 1e-6 for s in logged)
+
+
+def test_a_checkpoint_that_cannot_be_written_names_step_and_path(straight, tmp_path):
+    """A write failing in the background (the file size limit stands in for a full disk) is a RunError naming
+    the step and its path; the previous checkpoint stays restorable and the run then ends as an uninterrupted
+    one."""
+    import resource
+    import signal
+
+    out, _ = straight
+    run = str(tmp_path / "run")
+    train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, stop_after=3)
+    assert ckpt.committed_steps(run) == [3]
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, limits[1]))
+    try:
+        with pytest.raises(ckpt.RunError, match=rf"{run}/ckpt/6: the checkpoint of step 6 could not be written "
+                                                rf"\(.*\); the last committed checkpoint is {run}/ckpt/3"):
+            train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, resume=True)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+        signal.signal(signal.SIGXFSZ, old_handler)
+    assert ckpt.committed_steps(run) == [3]
+    done = train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, resume=True)
+    assert done["step"] == 6 and ckpt.committed_steps(run) == [3, 6]
+    a, b = _params(out), _params(run)
+    assert max(jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(np.asarray(x) - y))), a, b))) <= 1e-6
