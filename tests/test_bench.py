@@ -396,3 +396,25 @@ def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
     assert [q["program"] for q in rows] == ["dit", "export", "train"]
     assert all(q["kernels"] > 0 and q["memory_gib"]["argument"] > 0 for q in rows)
     assert rows[1]["by_area"].get("dit", 0) > 0 and rows[2]["by_area"].get("llm", 0) > 0
+
+
+def test_train_run_bench_measures_wh0_train_beside_the_bare_step(tmp_path):
+    """bench/train_run.py: `wh0 train` over real shards (a tiny demo) and the bare step, with the checkpoint's
+    blocking time, its background write and its cost to the run."""
+    from wh0_jax.data import build_demo
+
+    data = build_demo(str(tmp_path / "demo"), image_size=28, counts={"train": {"wmh": 4, "teleop": 2}})
+    out = tmp_path / "train_run.json"
+    r = subprocess.run([sys.executable, "-m", "wh0_jax.cli", "bench", "train-run", "--config", "tiny", "--data",
+                        data, "--steps", "8", "--ckpt-every", "4", "--log-every", "2", "--bare-steps", "2",
+                        "--json-out", str(out)], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    train, bare = res["train"], res["bare"]
+    assert train["batch"] == 4 and train["clean_windows"] == 1 and train["samples_per_s"] > 0
+    assert abs(train["samples_per_s"] - 4 / train["step_s"]) < 1e-6
+    assert bare["samples_per_s"] > 0 and abs(res["ratio"] - train["samples_per_s"] / bare["samples_per_s"]) < 1e-9
+    (c,) = train["checkpoints"]
+    assert c["step"] == 4 and c["save_s"] > 0 and c["lost_s"] >= c["save_s"] and c["after_windows"] == 2
+    assert c["write_s"] > 0  # reported at the latest with the next save, which waits for this one
+    assert "wh0 train / bare" in r.stdout and res["commit"] and res["command"].startswith("python bench/")

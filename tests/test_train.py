@@ -236,27 +236,37 @@ def test_tensorboard_events_hold_the_logged_scalars(straight):
     assert all(abs(losses[s] - logged[s]) < 1e-6 for s in logged)
 
 
-def test_a_checkpoint_that_cannot_be_written_names_step_and_path(straight, tmp_path):
-    """A write failing in the background (the file size limit stands in for a full disk) is a RunError naming
-    the step and its path; the previous checkpoint stays restorable and the run then ends as an uninterrupted
-    one."""
-    import resource
-    import signal
+FULL_DISK_SCRIPT = textwrap.dedent("""
+    import os, resource, signal, sys
+    from wh0_jax import configs
+    from wh0_jax.train import checkpoint as ckpt
+    from wh0_jax.train.loop import train
+    from wh0_jax.train.synthetic import SyntheticLoader
+    run = sys.argv[1]
+    cfg = configs.override(configs.get("tiny"), {"train.steps": 6, "train.ckpt_every": 3, "train.log_every": 1})
+    train(cfg, run, loader=SyntheticLoader(cfg), quiet=True, stop_after=3)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, like a full disk
+    resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+    try:
+        train(cfg, run, loader=SyntheticLoader(cfg), quiet=True, resume=True)
+    except ckpt.RunError as e:
+        print("RunError:", e, flush=True)
+    os._exit(0)
+""")
 
+
+def test_a_checkpoint_that_cannot_be_written_names_step_and_path(straight, tmp_path):
+    """A write failing in the background (the file size limit standing in for a full disk) is a RunError naming
+    the step and its path; the previous checkpoint stays restorable and the run then ends as an uninterrupted
+    one. (In a subprocess: Orbax's failed writes leave asyncio tasks whose late tracebacks would disturb pytest.)"""
     out, _ = straight
     run = str(tmp_path / "run")
-    train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, stop_after=3)
-    assert ckpt.committed_steps(run) == [3]
-    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
-    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
-    resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, limits[1]))
-    try:
-        with pytest.raises(ckpt.RunError, match=rf"{run}/ckpt/6: the checkpoint of step 6 could not be written "
-                                                rf"\(.*\); the last committed checkpoint is {run}/ckpt/3"):
-            train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, resume=True)
-    finally:
-        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
-        signal.signal(signal.SIGXFSZ, old_handler)
+    r = subprocess.run([sys.executable, "-c", FULL_DISK_SCRIPT, run], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    line = [l for l in r.stdout.splitlines() if l.startswith("RunError:")]
+    assert r.returncode == 0 and line, r.stdout[-2000:] + r.stderr[-3000:]
+    assert line[0].startswith(f"RunError: {run}/ckpt/6: the checkpoint of step 6 could not be written (")
+    assert line[0].endswith(f"); the last committed checkpoint is {run}/ckpt/3"), line[0]
     assert ckpt.committed_steps(run) == [3]
     done = train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, resume=True)
     assert done["step"] == 6 and ckpt.committed_steps(run) == [3, 6]

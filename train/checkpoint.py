@@ -37,10 +37,12 @@ def _abstract(tree, shardings=None):
 COMMIT_FILE = "commit_success.txt"  # written by Orbax into a step's directory just before its commit rename
 
 
-def manager(run_dir: str, keep: int, async_save: bool = True) -> ocp.CheckpointManager:
+def manager(run_dir: str, keep: int, async_save: bool = True, on_commit=None) -> ocp.CheckpointManager:
+    """Orbax's manager of run_dir/ckpt; on_commit() is called (in the writer thread) after each async commit."""
     # cleanup_tmp_directories: a save killed mid-write leaves its temporary directory; the next run removes it.
+    async_opts = ocp.AsyncOptions(post_finalization_callback=on_commit) if async_save and on_commit else None
     opts = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=async_save,
-                                        create=True, cleanup_tmp_directories=True)
+                                        create=True, cleanup_tmp_directories=True, async_options=async_opts)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "ckpt")), options=opts)
 
 
@@ -62,12 +64,26 @@ class Saver:
     writes it in a background thread); a write that fails is raised as a RunError naming its step and path.
 
     At most one save is in flight: the next `save` (or `wait`) first waits for it, so its error surfaces there.
+    `written()` hands out (step, seconds from the start of the save to its commit) of the saves committed since.
     """
 
     def __init__(self, run_dir: str, keep: int, async_save: bool = True):
-        self.mgr = manager(run_dir, keep, async_save)
+        self.mgr = manager(run_dir, keep, async_save, on_commit=self._on_commit)
         self.directory = str(self.mgr.directory)
         self.in_flight: int | None = None
+        self._started: tuple[int, float] | None = None
+        self._written: list[tuple[int, float]] = []
+
+    def _on_commit(self) -> None:  # Orbax's writer thread, once the step directory is renamed
+        if self._started is not None:
+            step, t0 = self._started
+            self._written.append((step, time.perf_counter() - t0))
+
+    def written(self) -> list[tuple[int, float]]:
+        out = []
+        while self._written:  # appended by the writer thread: pop, never clear under it
+            out.append(self._written.pop(0))
+        return out
 
     def _failed(self, step: int, e: BaseException) -> RunError:
         good = [s for s in committed_steps(os.path.dirname(self.directory)) if s != step]
@@ -91,6 +107,7 @@ class Saver:
         save, then the device-to-host copy)."""
         t0 = time.perf_counter()
         self.wait()
+        self._started = (step, time.perf_counter())
         try:
             save(self.mgr, step, state, data_state)
         except Exception as e:

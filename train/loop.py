@@ -253,6 +253,9 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
                 m["ckpt_save_s"] = saver.save(step, state, data_state)
                 last_good = step
             if log_now or ckpt_now:
+                # An earlier save committed since the last line: seconds from its start to its commit.
+                for w_step, w_s in saver.written():
+                    m.update(ckpt_write_s=w_s, ckpt_write_step=w_step)
                 metrics_out.write(step, m)
                 if bar is not None:
                     bar.set_postfix(loss=f"{last_loss:.4f}", sps=f"{m['samples_per_s']:.1f}")

@@ -1,4 +1,4 @@
-"""`wh0 bench {train,loader,infer,retarget,attention,serve,scaling,suite} [ARGS...]`: the benchmark scripts.
+"""`wh0 bench {train,train-run,loader,infer,retarget,attention,serve,scaling,suite} [ARGS...]`: the benchmarks.
 
 They run from a source checkout's bench/ (an editable install).
 """
@@ -8,8 +8,8 @@ import os
 import runpy
 import sys
 
-SCRIPTS = {"train": "train_step.py", "loader": "loader.py", "infer": "infer.py", "retarget": "retarget.py",
-           "attention": "attention.py", "serve": "serve.py", "scaling": "scaling.py", "suite": "suite.py"}
+SCRIPTS = {"train": "train_step.py", "train-run": "train_run.py", "loader": "loader.py", "infer": "infer.py",
+           "retarget": "retarget.py", "attention": "attention.py", "serve": "serve.py", "scaling": "scaling.py", "suite": "suite.py"}
 
 
 def bench_dir() -> str:
