@@ -210,3 +210,65 @@ def test_bf16_first_moment_halves_it_and_keeps_the_step():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)  # 2 steps of <= 1e-3, 2^-8 apart
         moved = max(moved, float(np.abs(np.asarray(b) - np.asarray(p0)).max()))
     assert moved > 1e-4  # the steps did move the params
+
+
+def test_tensorboard_events_hold_the_logged_scalars(straight):
+    """With the `tensorboard` extra (tensorboardX) the run writes tb/ events: the loss of every logged step."""
+    pytest.importorskip("tensorboardX")
+    import glob
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out, _ = straight
+    (path,) = glob.glob(os.path.join(out, "tb", "events.out.tfevents.*"))
+    losses = {}
+    with open(path, "rb") as f:
+        while header := f.read(12):  # TFRecord: uint64 length, uint32 crc, data, uint32 crc
+            (n,) = struct.unpack("<Q", header[:8])
+            event = event_pb2.Event.FromString(f.read(n))
+            f.read(4)
+            for v in event.summary.value:
+                if v.tag == "loss":
+                    losses[event.step] = v.simple_value
+    logged = {json.loads(l)["step"]: json.loads(l)["loss"] for l in open(os.path.join(out, "metrics.jsonl"))}
+    assert sorted(losses) == sorted(logged) == list(range(1, 7))
+    assert all(abs(losses[s] - logged[s]) < 1e-6 for s in logged)
+
+
+FULL_DISK_SCRIPT = textwrap.dedent("""
+    import os, resource, signal, sys
+    from wh0_jax import configs
+    from wh0_jax.train import checkpoint as ckpt
+    from wh0_jax.train.loop import train
+    from wh0_jax.train.synthetic import SyntheticLoader
+    run = sys.argv[1]
+    cfg = configs.override(configs.get("tiny"), {"train.steps": 6, "train.ckpt_every": 3, "train.log_every": 1})
+    train(cfg, run, loader=SyntheticLoader(cfg), quiet=True, stop_after=3)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, like a full disk
+    resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+    try:
+        train(cfg, run, loader=SyntheticLoader(cfg), quiet=True, resume=True)
+    except ckpt.RunError as e:
+        print("RunError:", e, flush=True)
+    os._exit(0)
+""")
+
+
+def test_a_checkpoint_that_cannot_be_written_names_step_and_path(straight, tmp_path):
+    """A write failing in the background (the file size limit standing in for a full disk) is a RunError naming
+    the step and its path; the previous checkpoint stays restorable and the run then ends as an uninterrupted
+    one. (In a subprocess: Orbax's failed writes leave asyncio tasks whose late tracebacks would disturb pytest.)"""
+    out, _ = straight
+    run = str(tmp_path / "run")
+    r = subprocess.run([sys.executable, "-c", FULL_DISK_SCRIPT, run], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    line = [l for l in r.stdout.splitlines() if l.startswith("RunError:")]
+    assert r.returncode == 0 and line, r.stdout[-2000:] + r.stderr[-3000:]
+    assert line[0].startswith(f"RunError: {run}/ckpt/6: the checkpoint of step 6 could not be written (")
+    assert line[0].endswith(f"); the last committed checkpoint is {run}/ckpt/3"), line[0]
+    assert ckpt.committed_steps(run) == [3]
+    done = train(CFG, run, loader=SyntheticLoader(CFG), quiet=True, resume=True)
+    assert done["step"] == 6 and ckpt.committed_steps(run) == [3, 6]
+    a, b = _params(out), _params(run)
+    assert max(jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(np.asarray(x) - y))), a, b))) <= 1e-6
