@@ -37,7 +37,8 @@ def test_bad_lerobot_folder_is_one_line(tmp_path, capsys):
     pytest.importorskip("pyarrow")
     root = tmp_path / "lerobot"
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "info.json").write_text(json.dumps({"features": {"state": {"dtype": "float32"}}}))
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "fps": 10,
+                                                        "features": {"state": {"dtype": "float32"}}}))
     rc = cli.main(["data", "convert-teleop", str(root), "--format", "lerobot", "--out", str(tmp_path / "ds")])
     assert rc == 1
     line = _one_line(capsys)
