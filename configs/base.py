@@ -72,6 +72,7 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 1000
     keep: int = 3
+    ckpt_prewarm: bool = True       # grow the pinned host memory of checkpoint copies while the step compiles (GPU)
     init: str | None = None         # "hf:DIR", "vitra:DIR", "run:DIR" or None (random)
 
 

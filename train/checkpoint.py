@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 
 import jax
@@ -59,6 +60,36 @@ def committed_steps(run_dir: str) -> list[int]:
                   if os.path.exists(os.path.join(d, str(s), COMMIT_FILE)))
 
 
+def pinned_host_devices(state) -> list:
+    """The GPUs holding `state`'s shards: Orbax copies a checkpoint off them through pinned host memory (its
+    default on GPUs only)."""
+    devs = {sh.device for x in jax.tree.leaves(state) if isinstance(x, jax.Array) for sh in x.addressable_shards}
+    return [d for d in devs if d.platform == "gpu" and any(m.kind == "pinned_host" for m in d.addressable_memories())]
+
+
+def prewarm_host_transfer(state) -> None:
+    """Copies zeros shaped like each of `state`'s shards into pinned host memory once, shard by shard.
+
+    Orbax's asynchronous save copies the state off a GPU into pinned host memory before it returns. The first copy
+    of a process also grows the pinned pool that serves it (the full model's state is about 34 GB), which stalled
+    the first save of a run for most of its blocking time; later saves reuse the pool. Run while the train step
+    compiles, this moves that cost out of the training loop. Device memory: one shard at a time.
+    """
+    import jax.numpy as jnp
+    from jax.sharding import SingleDeviceSharding
+
+    for x in jax.tree.leaves(state):
+        if not isinstance(x, jax.Array):
+            continue
+        for sh in x.addressable_shards:
+            if sh.device.platform != "gpu":
+                continue
+            z = jnp.zeros(sh.data.shape, x.dtype, device=sh.device)
+            h = jax.device_put(z, SingleDeviceSharding(sh.device, memory_kind="pinned_host"))
+            h.block_until_ready()
+            del z, h
+
+
 class Saver:
     """The asynchronous checkpoints of one run: `save` returns once the state is copied off the device (Orbax
     writes it in a background thread); a write that fails is raised as a RunError naming its step and path.
@@ -73,6 +104,7 @@ class Saver:
         self.in_flight: int | None = None
         self._started: tuple[int, float] | None = None
         self._written: list[tuple[int, float]] = []
+        self._warm: threading.Thread | None = None
 
     def _on_commit(self) -> None:  # Orbax's writer thread, once the step directory is renamed
         if self._started is not None:
@@ -102,10 +134,20 @@ class Saver:
                 raise
             raise self._failed(step, e) from e
 
+    def prewarm(self, state: dict) -> None:
+        """Starts `prewarm_host_transfer` of `state` in a background thread (joined by the first save)."""
+        if pinned_host_devices(state):
+            self._warm = threading.Thread(target=prewarm_host_transfer, args=(state,), daemon=True,
+                                          name="ckpt-prewarm")
+            self._warm.start()
+
     def save(self, step: int, state: dict, data_state) -> float:
         """Starts the checkpoint of `step`; returns the seconds the caller was blocked (waiting for the previous
         save, then the device-to-host copy)."""
         t0 = time.perf_counter()
+        if self._warm is not None:
+            self._warm.join()
+            self._warm = None
         self.wait()
         self._started = (step, time.perf_counter())
         try:

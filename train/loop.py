@@ -217,6 +217,8 @@ def train(cfg: configs.Config, out_dir: str, *, resume: bool = False, init: str 
     if resume and pi == 0:
         print(f"resuming {out_dir} at step {step}", flush=True)
 
+    if cfg.train.ckpt_prewarm and cfg.train.ckpt_every <= cfg.train.steps:
+        saver.prewarm(state)  # in a background thread, while the step compiles
     first = next(loader)
     step_fn = jit_train_step(cfg, mesh, shard, first)
     metrics_out = _Metrics(out_dir, step)
