@@ -73,11 +73,12 @@ def prewarm_host_transfer(state) -> None:
     Orbax's asynchronous save copies the state off a GPU into pinned host memory before it returns. The first copy
     of a process also grows the pinned pool that serves it (the full model's state is about 34 GB), which stalled
     the first save of a run for most of its blocking time; later saves reuse the pool. Run while the train step
-    compiles, this moves that cost out of the training loop. Device memory: one shard at a time.
+    compiles, this moves that cost out of the training loop. Device memory: one shard of zeros at a time.
     """
     import jax.numpy as jnp
     from jax.sharding import SingleDeviceSharding
 
+    held = []  # all at once, as a save holds them: the pool must grow to the whole state, not to one shard
     for x in jax.tree.leaves(state):
         if not isinstance(x, jax.Array):
             continue
@@ -85,9 +86,10 @@ def prewarm_host_transfer(state) -> None:
             if sh.device.platform != "gpu":
                 continue
             z = jnp.zeros(sh.data.shape, x.dtype, device=sh.device)
-            h = jax.device_put(z, SingleDeviceSharding(sh.device, memory_kind="pinned_host"))
-            h.block_until_ready()
-            del z, h
+            held.append(jax.device_put(z, SingleDeviceSharding(sh.device, memory_kind="pinned_host")))
+            held[-1].block_until_ready()
+            del z
+    del held
 
 
 class Saver:
