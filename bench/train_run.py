@@ -92,6 +92,11 @@ def run_train(a, run_dir: str) -> dict:
             f"train.log_every={a.log_every}", "--quiet"]
     if a.batch is not None:
         args += ["--set", f"data.batch_size={a.batch}"]
+    if not any(kv.startswith("data.framing=") for kv in a.set):
+        # The shards' framing, so that a paper config runs on the demo's (centre-crop) shards; the step is the same.
+        from wh0_jax.data import read_manifest, records
+
+        args += ["--set", f"data.framing={records.framing_of(read_manifest(a.data))}"]
     for kv in a.set:
         args += ["--set", kv]
     env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.95", **os.environ}
