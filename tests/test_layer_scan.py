@@ -89,7 +89,7 @@ def test_zero_filled_under_a_mesh_of_several_devices():
         assert any(e.primitive.name == "empty" for e in all_eqns(jaxpr.jaxpr)) == uninitialised
         want = jax.grad(lambda c: jnp.sum(lax.scan(lambda c, x: (f(c, x, consts), None), c,
                                                    dict(xs, flag=flag))[0] ** 2))(c)
-        np.testing.assert_allclose(got, want, rtol=1e-6)
+        np.testing.assert_allclose(got, want, rtol=1e-5)  # two programs: float32 sums in another order
 
 
 def test_needs_one_layer_axis():
