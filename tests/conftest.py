@@ -17,14 +17,3 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
-
-# The files with the longest cold run times first: the parallel workers take whole files in collection order, so
-# a long file collected last would be the run's tail (its figures: the README's test paragraph).
-_LONGEST_FIRST = ("test_train.py", "test_retarget_solve.py", "test_bench.py", "test_preempt.py", "test_infer.py",
-                  "test_policy.py", "test_flash_attention.py", "test_layer_scan.py", "test_paligemma.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-    order = {id(item): i for i, item in enumerate(items)}
-    items.sort(key=lambda item: (rank.get(os.path.basename(str(item.fspath)), len(rank)), order[id(item)]))
