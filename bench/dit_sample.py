@@ -49,6 +49,9 @@ def main(argv=None) -> int:
                    help="(repeat) every attention once more, compiled with these XLA options; rows ATTN+opts#i")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--profile", action="store_true",
+                   help="trace each row at the first batch size and print its kernel breakdown (by HLO instruction "
+                        "and model scope)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
     import jax
@@ -109,10 +112,17 @@ def main(argv=None) -> int:
                 f(params, cog, st, sm, am, x).block_until_ready()
             ts = times(lambda: f(params, cog, st, sm, am, x).block_until_ready(), a.iters)
             ref = first.setdefault(b, out)
+            prof = None
+            if a.profile and b == batches[0]:
+                from _common import print_profile, profile_kernels
+                hlo = f.lower(params, cog, st, sm, am, x).compile().as_text()
+                prof = profile_kernels(lambda: f(params, cog, st, sm, am, x).block_until_ready(), steps=5,
+                                       hlo_text=hlo, tag=f"dit_sample_{impl}_b{b}", write_hlo=False)
+                print_profile(prof, f"DiT sampler {impl}, batch {b}")
             rows.append({"batch": b, "attn": impl, "xla_opts": opts or {}, "p50_ms": 1e3 * percentile(ts, 0.5),
                          "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s,
                          "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max()),
-                         "finite": bool(np.isfinite(out).all())})
+                         "finite": bool(np.isfinite(out).all()), **({"profile": prof} if prof else {})})
             q = rows[-1]
             print(f"batch {b} {impl}: p50 {q['p50_ms']:.3f} ms, p90 {q['p90_ms']:.3f}, first call {first_s:.1f} s, "
                   f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g}", flush=True)
