@@ -66,15 +66,17 @@ def device() -> str:
     return f"{d.platform.upper()}: {getattr(d, 'device_kind', str(d))}"
 
 
-def dit_sampler(cfg, attn: str, tiles: str = ""):
+def dit_sampler(cfg, attn: str, tiles: str = "", two_pass: bool | None = None):
     """The DiT's guided DDIM as exported -> (fn(params, cog, state, state_mask, action_mask, x_T), policy config):
-    `policy.sample_head` of the unrolled, unstacked inference config with DiT attention `attn`, block tiles `tiles`."""
+    `policy.sample_head` of the unrolled, unstacked inference config with DiT attention `attn`, block tiles `tiles`,
+    two-pass LayerNorms or not (None: the export's choice, `export.DIT_NORM_TWO_PASS`)."""
     import dataclasses
 
     from wh0_jax import policy
     from wh0_jax.infer import export as ex
 
-    c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn).policy
+    two_pass = ex.DIT_NORM_TWO_PASS if two_pass is None else two_pass
+    c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn, dit_norm_two_pass=two_pass).policy
     if tiles:
         c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))
     return (lambda p, *rest: policy.sample_head(p, c, *rest, c.diffusion.cfg_scale)), c

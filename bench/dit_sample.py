@@ -3,7 +3,7 @@ runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per
 
     python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
                                [--block-tiles K=V[,K=V...] ...] [--xla-opts "K=V [K=V ...]" ...]
-                               [--iters 50] [--json-out FILE]
+                               [--two-pass-norms] [--profile] [--iters 50] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
 call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
@@ -49,6 +49,9 @@ def main(argv=None) -> int:
                    help="(repeat) every attention once more, compiled with these XLA options; rows ATTN+opts#i")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--two-pass-norms", action="store_true",
+                   help="time every row once more with the DiT's LayerNorms two-pass (E[(x - E[x])^2], "
+                        "export.inference_config's dit_norm_two_pass) beside the export's choice; rows ATTN/two_pass")
     p.add_argument("--profile", action="store_true",
                    help="trace each row at the first batch size and print its kernel breakdown (by HLO instruction "
                         "and model scope)")
@@ -97,9 +100,10 @@ def main(argv=None) -> int:
         sm = jnp.ones((b, pcfg.state_dim), jnp.float32)
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
-        for (oi, opts), base in ((o, i) for o in enumerate(opt_sets) for i in impls):
-            impl = base if opts is None else f"{base}+opts#{oi}"
-            f = jax.jit(dit_sampler(cfg, *split_row(base))[0], compiler_options=opts)
+        norms = (None, True) if a.two_pass_norms else (None,)
+        for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
+            impl = (base if opts is None else f"{base}+opts#{oi}") + ("/two_pass" if two_pass else "")
+            f = jax.jit(dit_sampler(cfg, *split_row(base), two_pass=two_pass)[0], compiler_options=opts)
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))

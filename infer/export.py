@@ -91,6 +91,15 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
 DIT_ATTN = "reduce"
 
 
+# Whether the exported DiT's LayerNorms take the variance in two passes, E[(x - E[x])^2] (PyTorch's and so VITRA's
+# formula; `DiTConfig.norm_two_pass`) whatever the run trained with (flax's E[x^2] - E[x]^2 by default): the same
+# function to float rounding. On CUDA, XLA then fuses each residual add, LayerNorm and modulation into one kernel
+# where the one-pass statistics take three: 1,176 kernels for the batch-1 sampler against 1,546 in XLA's deviceless
+# compile for an H200 (bench/RESULTS.md, "The DiT's sampler alone"). Off until its time is measured against the
+# one-pass sampler in one call.
+DIT_NORM_TWO_PASS = False
+
+
 # The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
 # SigLIP's 4304 is not a multiple of the GEMM tiles, and XLA padded fc2's kernel to 4352 inside every call (27
 # pad kernels a call for the 3B export, bench/RESULTS.md).
@@ -98,7 +107,7 @@ VISION_MLP_MULTIPLE = 128
 
 
 def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False,
-                     dit_attn: str | None = None) -> configs.Config:
+                     dit_attn: str | None = None, dit_norm_two_pass: bool = DIT_NORM_TWO_PASS) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
@@ -110,6 +119,7 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     pack: the backbone's q|k|v and gate|up kernels packed into one leaf each (`policy.packed_config`; params of
     `policy.pack_projections`): one wider matmul each, nothing concatenated per call.
     dit_attn: the DiT blocks' attention (`DiTConfig.attn_impl`) in place of the config's (None: the config's).
+    dit_norm_two_pass: the DiT's LayerNorms two-pass (default `DIT_NORM_TWO_PASS`); False keeps the config's.
     The vision MLP is `VISION_MLP_MULTIPLE`-padded (`inference_params` gives the params of this config).
     """
     p = cfg.policy
@@ -120,7 +130,8 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     bb = dataclasses.replace(p.backbone, scan_unroll=max(p.backbone.depth, p.backbone.vision_depth),
                              remat_policy="none", vision_mlp=policy.padded_vision_mlp(p, VISION_MLP_MULTIPLE))
     dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none",
-                              attn_impl=dit_attn or p.dit.attn_impl)
+                              attn_impl=dit_attn or p.dit.attn_impl,
+                              norm_two_pass=p.dit.norm_two_pass or dit_norm_two_pass)
     diff = dataclasses.replace(p.diffusion, sample_unroll=True)
     return dataclasses.replace(cfg, policy=dataclasses.replace(p, backbone=bb, dit=dit, diffusion=diff))
 

@@ -457,6 +457,11 @@ def test_reduce_attention_export_gives_the_same_actions(tmp_path):
     assert ex.inference_config(red, dit_attn=None).policy.dit.attn_impl == "reduce"
     assert ex.inference_config(red, dit_attn="einsum").policy.dit.attn_impl == "einsum"
     assert ex.inference_config(cfg, dit_attn=None).policy.dit.attn_impl == "einsum"
+    # the DiT's LayerNorms: the export's choice, two-pass on request, a two-pass run's kept
+    assert ex.inference_config(cfg).policy.dit.norm_two_pass == (cfg.policy.dit.norm_two_pass or ex.DIT_NORM_TWO_PASS)
+    assert ex.inference_config(cfg, dit_norm_two_pass=True).policy.dit.norm_two_pass
+    two = configs.override(cfg, {"policy.dit.norm_two_pass": "true"})
+    assert ex.inference_config(two, dit_norm_two_pass=False).policy.dit.norm_two_pass
 
 
 def test_fused_block_export(tmp_path, monkeypatch):
