@@ -25,6 +25,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import dit_sampler, header, percentile, times, write_json  # noqa: E402
 
 
+# The suffix of a row timed with two-pass LayerNorms (--two-pass-norms).
+TWO_PASS = "/two_pass"
+
+
 def block_row(spec: str) -> str:
     """The row name of the block kernels with tiles `spec` (policy.dit.block_tiles): "block[spec]"."""
     return f"block[{spec}]"
@@ -102,7 +106,7 @@ def main(argv=None) -> int:
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         norms = (None, True) if a.two_pass_norms else (None,)
         for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
-            impl = (base if opts is None else f"{base}+opts#{oi}") + ("/two_pass" if two_pass else "")
+            impl = (base if opts is None else f"{base}+opts#{oi}") + (TWO_PASS if two_pass else "")
             f = jax.jit(dit_sampler(cfg, *split_row(base), two_pass=two_pass)[0], compiler_options=opts)
             t0 = time.perf_counter()
             try:
