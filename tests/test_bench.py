@@ -184,7 +184,8 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     exports with its pick."""
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--dit-args",
-                        "--block-tiles fc2_k_step=256,row_loop=false", "--json-out", str(out)],
+                        "--block-tiles fc2_k_step=256,row_loop=false --iters 2 --warmup 1",
+                        "--infer-args", "--iters 2 --warmup 1", "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     stages = json.loads(out.read_text())["stages"]

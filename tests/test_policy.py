@@ -291,9 +291,12 @@ def test_cognition_only_last_layer_matches_full_layer(params, batch, scan):
             return {**tree, **{f"{name}_{i}": jax.tree.map(lambda a: a[i], stacked) for i in range(n)}}
         p = dict(p, backbone=dict(p["backbone"], img=unstack(p["backbone"]["img"], "blocks", bb.vision_depth),
                                   llm=unstack(p["backbone"]["llm"], "layers", bb.depth)))
+    # jitted: one program each, not the thousands of one-op programs of running them op by op
     with jax.default_matmul_precision("highest"):
-        np.testing.assert_allclose(policy.encode(p, pruned, batch), policy.encode(p, full, batch), atol=1e-5)
-        grads = [jax.grad(lambda q, c=c: policy.loss(q, c, batch, jax.random.key(2))[0])(p) for c in (full, pruned)]
+        enc = [jax.jit(lambda q, b, c=c: policy.encode(q, c, b))(p, batch) for c in (pruned, full)]
+        np.testing.assert_allclose(enc[0], enc[1], atol=1e-5)
+        grads = [jax.jit(jax.grad(lambda q, b, c=c: policy.loss(q, c, b, jax.random.key(2))[0]))(p, batch)
+                 for c in (full, pruned)]
     g_full, g_pruned = (jax.tree.leaves(g["backbone"]["llm"]) for g in grads)
     assert any(np.abs(g).max() > 1e-4 for g in g_full)  # the check sees real decoder gradients
     for a, b in zip(g_full, g_pruned):

@@ -117,7 +117,9 @@ def test_gradients_match_finite_differences():
     def f(p):
         return jnp.sum(w * R.mano_to_inspire(p))
 
-    g = np.asarray(jax.grad(f)(jnp.asarray(pose)))
+    # jit(grad): the whole reverse pass one program (grad of the jitted solver alone compiles its linearisation
+    # and its transpose apart, half as much again to compile); the same derivative
+    g = np.asarray(jax.jit(jax.grad(f))(jnp.asarray(pose)))
     eps = 2e-3
     fd = (float(f(pose + eps * v)) - float(f(pose - eps * v))) / (2 * eps)
     assert np.abs(g[:3]).max() == 0.0                     # the global orient does not enter
@@ -131,7 +133,7 @@ def test_gradients_match_finite_differences():
     def h(x):
         return jnp.sum(u * R.inspire_to_mano(x))
 
-    gq = np.asarray(jax.grad(h)(q))
+    gq = np.asarray(jax.jit(jax.grad(h))(q))
     fdq = (float(h(q + eps * dq)) - float(h(q - eps * dq))) / (2 * eps)
     assert float(gq @ np.asarray(dq)) == pytest.approx(fdq, rel=0.05, abs=2e-3)
 

@@ -134,7 +134,10 @@ FSDP_SCRIPT = textwrap.dedent("""
 
 
 def test_fsdp_on_8_devices_matches_one_device():
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
+    # the suite's XLA_FLAGS (see conftest.py) stay: only the device count is added
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
+                                      " --xla_force_host_platform_device_count=8").strip(),
+           "JAX_PLATFORMS": "cpu"}
     r = subprocess.run([sys.executable, "-c", FSDP_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
 
