@@ -89,8 +89,9 @@ def test_sigkill_while_a_checkpoint_is_written_then_relaunch(demo_data, tmp_path
     """The fast guard of the guarantee: killed while the step-6 save is in flight (step 3 committed, training
     going on), the same command line resumes at step 3 and ends with the uninterrupted run's params."""
     ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
-    straight = _start(_train_args(demo_data, ref))  # runs beside the victim
     _kill_held(_train_args(demo_data, run), "orbax:ckpt/6", tmp_path)
+    # the uninterrupted run beside the relaunch, both from the compilation cache the victim wrote
+    straight = _start(_train_args(demo_data, ref))
     assert ckpt.committed_steps(run) == [3]
     assert os.path.isdir(os.path.join(run, "ckpt", "6.orbax-checkpoint-tmp"))  # half-written, not a checkpoint
     out = _run(_train_args(demo_data, run))
