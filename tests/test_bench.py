@@ -179,12 +179,13 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
 
 
 def test_dit_sample_bench_times_each_attention(tmp_path):
-    """bench/dit_sample.py, through the suite's dit stage: one row per batch size (1, 4) and DiT attention, the same
-    actions from each (off CUDA the fused kernels are the reduce path, so exactly those); the infer stage after it
-    exports with its pick."""
+    """bench/dit_sample.py, through the suite's dit stage: one row per DiT attention, each once more with two-pass
+    LayerNorms (--two-pass-norms); the same actions from each attention (off CUDA the fused kernels are the reduce
+    path, so exactly those), the two-pass rows the same to float rounding; the infer stage after it exports with
+    its pick (two-pass norms too, if picked)."""
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--dit-args",
-                        "--block-tiles fc2_k_step=256,row_loop=false --iters 2 --warmup 1",
+                        "--batch 1 --two-pass-norms --block-tiles fc2_k_step=256,row_loop=false --iters 2 --warmup 1",
                         "--infer-args", "--iters 2 --warmup 1", "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -193,11 +194,14 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     st = stages["dit"]
     assert st["picked"] == _suite().pick_dit(st["results"]) and stages["infer"]["dit_attention"] == st["picked"]
     assert "error" not in stages["infer"] and stages["infer"]["results"][0]["p50_ms"] > 0
-    assert [(q["batch"], q["attn"]) for q in st["results"]] == [
-        (b, a) for b in (1, 4) for a in ("reduce", "pallas", "block", "block[fc2_k_step=256,row_loop=false]")]
+    attns = ("reduce", "pallas", "block", "block[fc2_k_step=256,row_loop=false]")
+    assert [(q["batch"], q["attn"]) for q in st["results"]] == [(1, a + n) for a in attns for n in ("", "/two_pass")]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
-        assert q["max_abs_diff"] == 0, q
+        if q["attn"].endswith("/two_pass"):  # another variance formula: float32 rounding away, not more
+            assert 0 < q["max_abs_diff"] <= 1e-4 * q["max_abs"], q
+        else:
+            assert q["max_abs_diff"] == 0, q
     assert "dit           | ok       | b1 reduce" in r.stdout
 
 
@@ -224,7 +228,8 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     malformed option is refused; the suite hands such a pick to the export with and without its options."""
     out = tmp_path / "dit.json"
     r = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--batch", "1", "--attn", "reduce",
-                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--json-out", str(out)],
+                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--profile",
+                        "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -232,12 +237,17 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     assert [q["attn"] for q in rows] == ["reduce", "reduce+opts#1"]
     assert rows[0]["xla_opts"] == {} and rows[1]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
     assert rows[1]["max_abs_diff"] == 0 and rows[1]["p50_ms"] > 0
+    # --profile: each row traced (no GPU here: the trace holds no kernels, the wall time is real)
+    assert all(q["profile"]["wall_ms"] > 0 and q["profile"]["kernels_per_step"] == 0 for q in rows)
     bad = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--xla-opts", "novalue"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--xla-opts" in bad.stderr and "KEY=VALUE" in bad.stderr
     suite = _suite()
     assert suite.dit_export_args("reduce+opts#1", rows) == [
         "--set", "policy.dit.attn_impl=reduce", "--xla-opts", "", "--xla-opts", "xla_cpu_enable_fast_math=false"]
+    assert suite.dit_export_args("block[row_loop=false]/two_pass", []) == [
+        "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=row_loop=false",
+        "--set", "policy.dit.norm_two_pass=true"]
     assert suite.dit_export_args("block[num_warps=8]", []) == [
         "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
 
