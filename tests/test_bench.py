@@ -179,13 +179,12 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
 
 
 def test_dit_sample_bench_times_each_attention(tmp_path):
-    """bench/dit_sample.py, through the suite's dit stage: one row per DiT attention, each once more with two-pass
-    LayerNorms (--two-pass-norms); the same actions from each attention (off CUDA the fused kernels are the reduce
-    path, so exactly those), the two-pass rows the same to float rounding; the infer stage after it exports with
-    its pick (two-pass norms too, if picked)."""
+    """bench/dit_sample.py, through the suite's dit stage: one row per DiT attention at batch 1, the same actions
+    from each (off CUDA the fused kernels are the reduce path, so exactly those); the infer stage after it exports
+    with its pick."""
     out = tmp_path / "suite.json"
     r = subprocess.run([sys.executable, "bench/suite.py", "--config", "tiny", "--stages", "infer,dit", "--dit-args",
-                        "--batch 1 --two-pass-norms --block-tiles fc2_k_step=256,row_loop=false --iters 2 --warmup 1",
+                        "--batch 1 --block-tiles fc2_k_step=256,row_loop=false --iters 2 --warmup 1",
                         "--infer-args", "--iters 2 --warmup 1", "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -195,13 +194,10 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     assert st["picked"] == _suite().pick_dit(st["results"]) and stages["infer"]["dit_attention"] == st["picked"]
     assert "error" not in stages["infer"] and stages["infer"]["results"][0]["p50_ms"] > 0
     attns = ("reduce", "pallas", "block", "block[fc2_k_step=256,row_loop=false]")
-    assert [(q["batch"], q["attn"]) for q in st["results"]] == [(1, a + n) for a in attns for n in ("", "/two_pass")]
+    assert [(q["batch"], q["attn"]) for q in st["results"]] == [(1, a) for a in attns]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
-        if q["attn"].endswith("/two_pass"):  # another variance formula: float32 rounding away, not more
-            assert 0 < q["max_abs_diff"] <= 1e-4 * q["max_abs"], q
-        else:
-            assert q["max_abs_diff"] == 0, q
+        assert q["max_abs_diff"] == 0, q
     assert "dit           | ok       | b1 reduce" in r.stdout
 
 
@@ -224,19 +220,23 @@ def test_dit_rows_name_the_block_tiles():
 
 
 def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
-    """--xla-opts: every attention once more, compiled with the options (rows ATTN+opts#i, the same actions); a
-    malformed option is refused; the suite hands such a pick to the export with and without its options."""
+    """--xla-opts: every attention once more, compiled with the options (rows ATTN+opts#i, the same actions);
+    --two-pass-norms: every row once more with two-pass LayerNorms (ATTN/two_pass, the same actions to float
+    rounding); --profile traces each; a malformed option is refused; the suite hands such picks to the export
+    with and without their options, and with two-pass norms."""
     out = tmp_path / "dit.json"
     r = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--batch", "1", "--attn", "reduce",
-                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--profile",
+                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--profile", "--two-pass-norms",
                         "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     rows = res["results"]
-    assert [q["attn"] for q in rows] == ["reduce", "reduce+opts#1"]
-    assert rows[0]["xla_opts"] == {} and rows[1]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
-    assert rows[1]["max_abs_diff"] == 0 and rows[1]["p50_ms"] > 0
+    assert [q["attn"] for q in rows] == ["reduce", "reduce/two_pass", "reduce+opts#1", "reduce+opts#1/two_pass"]
+    assert rows[0]["xla_opts"] == {} and rows[2]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
+    assert rows[2]["max_abs_diff"] == 0 and rows[2]["p50_ms"] > 0
+    for q in (rows[1], rows[3]):  # another variance formula: float32 rounding away, not more
+        assert 0 < q["max_abs_diff"] <= 1e-4 * q["max_abs"], q
     # --profile: each row traced (no GPU here: the trace holds no kernels, the wall time is real)
     assert all(q["profile"]["wall_ms"] > 0 and q["profile"]["kernels_per_step"] == 0 for q in rows)
     bad = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--xla-opts", "novalue"],

@@ -116,7 +116,8 @@ FSDP_SCRIPT = textwrap.dedent("""
     cfg = configs.override(configs.get("tiny"), {"data.batch_size": 8})
     batch = jax.device_get(policy.example_batch(cfg.policy, 8, jax.random.PRNGKey(3), prompt_len=8))
     out = {}
-    for name, devs in (("one", jax.devices()[:1]), ("fsdp8", jax.devices()), ("2x4", jax.devices())):
+    # one device against a 2 (data) x 4 (fsdp) mesh: both of the mesh's axes at once
+    for name, devs in (("one", jax.devices()[:1]), ("2x4", jax.devices())):
         mesh = sharding.make_mesh(2 if name == "2x4" else 1, -1, devices=devs)
         state, shard = create_state(cfg, mesh, jax.random.PRNGKey(0))
         step = jit_train_step(cfg, mesh, shard, batch)
@@ -124,12 +125,11 @@ FSDP_SCRIPT = textwrap.dedent("""
         state, m = step(state, sharding.global_batch(mesh, batch))
         n_sharded = sum(1 for s in jax.tree.leaves(shard) if any(a is not None for a in s.spec))
         out[name] = (float(m["loss"]), jax.device_get(state["params"]), n_sharded)
-    for name in ("fsdp8", "2x4"):
-        assert abs(out[name][0] - out["one"][0]) < 1e-5, (name, out[name][0], out["one"][0])
-        d = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(out[name][1]), jax.tree.leaves(out["one"][1])))
-        assert d < 1e-5, (name, d)
-    assert out["one"][2] == 0 and out["fsdp8"][2] > 0, (out["one"][2], out["fsdp8"][2])
-    print("OK", out["one"][0], out["fsdp8"][2])
+    assert abs(out["2x4"][0] - out["one"][0]) < 1e-5, (out["2x4"][0], out["one"][0])
+    d = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(out["2x4"][1]), jax.tree.leaves(out["one"][1])))
+    assert d < 1e-5, d
+    assert out["one"][2] == 0 and out["2x4"][2] > 0, (out["one"][2], out["2x4"][2])
+    print("OK", out["one"][0], out["2x4"][2])
 """)
 
 
