@@ -13,6 +13,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@pytest.mark.bench
 def test_train_step_bench_runs_and_writes_json(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "wh0_jax.cli", "bench", "train", "--config", "tiny", "--batch", "2",
@@ -35,6 +36,7 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
     assert row["profile"]["top_ops_ms"] == [] and "by_scope_ms" in row["profile"]
 
 
+@pytest.mark.bench
 def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
     """--layout and --config-variant: one export each (layouts x [base, variants]), each timed and named."""
     out = tmp_path / "infer.json"
@@ -58,6 +60,7 @@ def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
     assert bad.returncode == 2 and "only with a random init" in bad.stderr
 
 
+@pytest.mark.bench
 def test_infer_bench_runs_and_writes_json(tmp_path):
     """bench/infer.py end to end on a tiny random export (CPU), with a config override and the host resize."""
     out = tmp_path / "infer.json"
@@ -89,6 +92,7 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     assert all(p["hlo_read_back_s"] < 0.5 * first[k] for k, p in res["profiles"].items()), (res["profiles"], first)
 
 
+@pytest.mark.bench
 def test_attention_bench_runs_and_writes_json(tmp_path):
     """bench/attention.py at a tiny shape: every implementation row (the Pallas one in the interpreter) times, and
     its gradients agree with the float32 einsum path's to bf16 rounding."""
@@ -107,6 +111,7 @@ def test_attention_bench_runs_and_writes_json(tmp_path):
     assert "TFLOP/s" in r.stdout
 
 
+@pytest.mark.bench
 def test_serve_bench_runs_and_writes_json(tmp_path):
     """bench/serve.py on a tiny random export: robots as client threads against the server, with and without
     batching across connections; every row has its replies, and no call ran at more than --max-batch."""
@@ -137,6 +142,7 @@ def _suite():
     return _bench("suite")
 
 
+@pytest.mark.bench
 def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     """bench/suite.py at a tiny config: the attention stage's fastest matching tiles go to the Pallas step; a
     stage without its inputs is skipped, not failed."""
@@ -178,6 +184,7 @@ def test_suite_picks_matching_tiles_and_runs_the_step_with_them(tmp_path):
     assert "  mu_bf16              | ok" in r.stdout
 
 
+@pytest.mark.bench
 def test_dit_sample_bench_times_each_attention(tmp_path):
     """bench/dit_sample.py, through the suite's dit stage: one row per DiT attention at batch 1, the same actions
     from each (off CUDA the fused kernels are the reduce path, so exactly those); the infer stage after it exports
@@ -219,6 +226,7 @@ def test_dit_rows_name_the_block_tiles():
             dit_block.tiles_of(bad)
 
 
+@pytest.mark.bench
 def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     """--xla-opts: every attention once more, compiled with the options (rows ATTN+opts#i, the same actions);
     --two-pass-norms: every row once more with two-pass LayerNorms (ATTN/two_pass, the same actions to float
@@ -252,6 +260,7 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
         "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
 
 
+@pytest.mark.bench
 def test_rms_norm_bench_runs_and_writes_json(tmp_path):
     """bench/rms_norm.py at a tiny shape: a row per norm kind and implementation (the kernel in the interpreter),
     each timed, the kernel's gradients within bf16 rounding of XLA's."""
@@ -297,6 +306,7 @@ def test_pick_dit_takes_the_fastest_that_matches():
     assert suite.pick_dit(rows[2:4]) is None
 
 
+@pytest.mark.bench
 def test_dispatch_bench_counts_leaves_and_times_calls(tmp_path):
     """bench/dispatch.py at the tiny config: the param leaves of each export layout (unstacking adds leaves), and
     one timed row per argument count."""
@@ -400,6 +410,7 @@ def _has_cuda_plugin() -> bool:
 
 
 @pytest.mark.skipif(not _has_cuda_plugin(), reason="needs jax's CUDA plugin (deviceless GPU compile)")
+@pytest.mark.bench
 def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
     """With the CUDA plugin installed, the tiny config's three programs compile for an H100 without a device."""
     out = tmp_path / "gc.json"
@@ -413,6 +424,7 @@ def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
     assert rows[1]["by_area"].get("dit", 0) > 0 and rows[2]["by_area"].get("llm", 0) > 0
 
 
+@pytest.mark.bench
 def test_train_run_bench_measures_wh0_train_beside_the_bare_step(tmp_path):
     """bench/train_run.py: `wh0 train` over real shards (a tiny demo) and the bare step, with the checkpoint's
     blocking time, its background write and its cost to the run."""
