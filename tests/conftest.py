@@ -18,14 +18,13 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 
-
 # xdist hands whole files to its workers in this order (addopts: --no-loadscope-reorder), the other files after
 # them in collection order: the files with the longest cold run times first, so that none of them is the run's
 # tail with one core idle. (xdist's own order, by the number of tests in a file, put the files of a few long
 # tests last.)
-_LONGEST_FIRST = ("test_train.py", "test_infer.py", "test_bench.py", "test_retarget_solve.py", "test_policy.py",
-                  "test_flash_attention.py", "test_docs.py", "test_preempt.py", "test_paligemma.py",
-                  "test_layer_scan.py", "test_referring.py")
+_LONGEST_FIRST = ("test_train.py", "test_infer.py", "test_retarget_solve.py", "test_policy.py",
+                  "test_flash_attention.py", "test_preempt.py", "test_paligemma.py", "test_layer_scan.py",
+                  "test_referring.py")
 
 
 def pytest_collection_modifyitems(items):
