@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import dit_sampler, header, percentile, times, write_json  # noqa: E402
+from _common import dit_sampler, header, percentile, print_profile, profile_kernels, times, write_json  # noqa: E402
 
 
 # The suffix of a row timed with two-pass LayerNorms (--two-pass-norms).
@@ -122,7 +122,6 @@ def main(argv=None) -> int:
             ref = first.setdefault(b, out)
             prof = None
             if a.profile and b == batches[0]:
-                from _common import print_profile, profile_kernels
                 hlo = f.lower(params, cog, st, sm, am, x).compile().as_text()
                 prof = profile_kernels(lambda: f(params, cog, st, sm, am, x).block_until_ready(), steps=5,
                                        hlo_text=hlo, tag=f"dit_sample_{impl}_b{b}", write_hlo=False)
