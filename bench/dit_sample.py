@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,20 +27,37 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import dit_sampler, header, percentile, print_profile, profile_kernels, times, write_json  # noqa: E402
 
 
-# The suffix of a row timed with two-pass LayerNorms (--two-pass-norms).
+# A row's name: ATTN, or "block[TILES]" for the block kernels with other tiles (--block-tiles), then "+opts#I" when
+# compiled with the I-th --xla-opts, then "/two_pass" with two-pass LayerNorms (--two-pass-norms). `row_name` writes
+# it and `parse_row` reads it back; nothing else parses it (bench/suite.py hands a picked row to the export).
 TWO_PASS = "/two_pass"
+_ROW = re.compile(r"(?P<impl>[a-z_]+)(?:\[(?P<tiles>[^\]]*)\])?(?:\+opts#(?P<opts>\d+))?(?P<two_pass>/two_pass)?")
+
+
+class Row(NamedTuple):
+    impl: str           # policy.dit.attn_impl
+    tiles: str = ""     # policy.dit.block_tiles ("" for the defaults)
+    opts: int = 0       # index of the --xla-opts set compiled with (0: none)
+    two_pass: bool = False
+
+
+def row_name(row: Row) -> str:
+    """The row name of `row`: "block[fc2=64]+opts#1/two_pass"."""
+    return (row.impl + (f"[{row.tiles}]" if row.tiles else "") + (f"+opts#{row.opts}" if row.opts else "")
+            + (TWO_PASS if row.two_pass else ""))
 
 
 def block_row(spec: str) -> str:
     """The row name of the block kernels with tiles `spec` (policy.dit.block_tiles): "block[spec]"."""
-    return f"block[{spec}]"
+    return row_name(Row("block", spec))
 
 
-def split_row(name: str) -> tuple[str, str]:
-    """A row name -> (policy.dit.attn_impl, policy.dit.block_tiles): "block[K=V]" -> ("block", "K=V")."""
-    if name.startswith("block[") and name.endswith("]"):
-        return "block", name[len("block["):-1]
-    return name, ""
+def parse_row(name: str) -> Row:
+    """A row name -> its Row; a name the grammar does not hold is a ValueError naming it."""
+    m = _ROW.fullmatch(name)
+    if m is None:
+        raise ValueError(f"not a dit_sample row name: {name!r} (ATTN[TILES][+opts#I][/two_pass])")
+    return Row(m["impl"], m["tiles"] or "", int(m["opts"] or 0), bool(m["two_pass"]))
 
 
 def main(argv=None) -> int:
@@ -76,6 +95,11 @@ def main(argv=None) -> int:
         except ValueError as e:
             p.error(f"--block-tiles: {e}")
         impls.append(block_row(spec))
+    for name in impls:
+        try:
+            parse_row(name)
+        except ValueError as e:
+            p.error(f"--attn: {e}")
     try:
         opt_sets = [None] + [parse_compiler_options(o.split()) for o in a.xla_opts]
     except ValueError as e:
@@ -106,8 +130,9 @@ def main(argv=None) -> int:
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         norms = (None, True) if a.two_pass_norms else (None,)
         for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
-            impl = (base if opts is None else f"{base}+opts#{oi}") + (TWO_PASS if two_pass else "")
-            f = jax.jit(dit_sampler(cfg, *split_row(base), two_pass=two_pass)[0], compiler_options=opts)
+            row = parse_row(base)._replace(opts=0 if opts is None else oi, two_pass=bool(two_pass))
+            impl = row_name(row)
+            f = jax.jit(dit_sampler(cfg, row.impl, row.tiles, two_pass=two_pass)[0], compiler_options=opts)
             t0 = time.perf_counter()
             try:
                 out = np.asarray(f(params, cog, st, sm, am, x))

@@ -40,7 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import write_json  # noqa: E402
-from dit_sample import TWO_PASS, split_row  # noqa: E402
+from dit_sample import parse_row  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 STAGES = ("attention", "train_pallas", "train_einsum", "peer_step", "dit", "infer", "variants")
@@ -145,13 +145,11 @@ def dit_export_args(picked: str, rows: list[dict]) -> list[str]:
     """The infer stage's options for the dit stage's pick: its attention (and block tiles) as --set, and where
     the row was compiled with XLA options ("ATTN+opts#i"), the export timed without and with them; a row of
     two-pass LayerNorms ("ATTN/two_pass", `dit_sample.py --two-pass-norms`) exports with them."""
-    two_pass = picked.endswith(TWO_PASS)
-    base, _, _ = picked.removesuffix(TWO_PASS).partition("+opts#")
-    impl, tiles = split_row(base)
-    args = ["--set", f"policy.dit.attn_impl={impl}"]
-    if tiles:
-        args += ["--set", f"policy.dit.block_tiles={tiles}"]
-    if two_pass:
+    row = parse_row(picked)
+    args = ["--set", f"policy.dit.attn_impl={row.impl}"]
+    if row.tiles:
+        args += ["--set", f"policy.dit.block_tiles={row.tiles}"]
+    if row.two_pass:
         args += ["--set", "policy.dit.norm_two_pass=true"]
     opts = next((q.get("xla_opts") for q in rows if q.get("attn") == picked), None)
     if opts:

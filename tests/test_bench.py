@@ -215,9 +215,17 @@ def test_dit_rows_name_the_block_tiles():
 
     dit_sample = _bench("dit_sample")
 
-    assert dit_sample.split_row(dit_sample.block_row("fc2_k_step=256,row_loop=false")) == (
+    Row = dit_sample.Row
+    assert dit_sample.parse_row(dit_sample.block_row("fc2_k_step=256,row_loop=false")) == Row(
         "block", "fc2_k_step=256,row_loop=false")
-    assert dit_sample.split_row("reduce") == ("reduce", "") and dit_sample.split_row("block") == ("block", "")
+    assert dit_sample.parse_row("reduce") == Row("reduce") and dit_sample.parse_row("block") == Row("block")
+    # the whole grammar, written and read back by the one pair of functions
+    for row in (Row("reduce", opts=2), Row("pallas", two_pass=True), Row("block", "num_warps=8,fc2=64", 1, True)):
+        assert dit_sample.parse_row(dit_sample.row_name(row)) == row
+    assert dit_sample.row_name(Row("block", "fc2=64", 1, True)) == "block[fc2=64]+opts#1/two_pass"
+    for bad in ("", "reduce+opts#", "block[fc2=64", "reduce/two_pass+opts#1"):
+        with pytest.raises(ValueError, match="row name"):
+            dit_sample.parse_row(bad)
     t = dit_block.tiles_of(" fc2_k_step=256, row_loop=false ,")
     assert t == dit_block.Tiles(fc2_k_step=256, row_loop=False)
     for bad, what in (("nope=1", "nope=1"), ("fc2=x", "integer"), ("row_loop=maybe", "true or false"),
