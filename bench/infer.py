@@ -5,12 +5,15 @@
                           [--xla-opts "" --xla-opts "xla_gpu_graph_min_graph_size=1" ...] [--profile]
                           [--layout unstacked+packed,stacked,unstacked,stacked+packed]
                           [--config-variant "policy.dit.attn_impl=einsum" ...] [--pack-inputs off|on|both]
+                          [--rounds N]
 
 Exports the policy (random init of --config unless --run is given) to a temporary `.wh0`, loads it as the robot PC
 would (`wh0_jax.infer.load`, hash check included) and times, per batch size: the whole call (centre crop + resize
 of a 480x640 frame, tokenisation, state normalisation, the exported sample, un-normalisation; batch 1 with the
 grasp prior), the exported function alone on preprocessed inputs ("fn") and the preprocessing alone ("pre");
-p50 / p90 over --iters calls after warm-up.
+p50 / p90 over --iters calls after warm-up. With more than one export or variant, all are loaded first and timed
+in --rounds rounds (default 2), the order reversed every other round: timed one after the other, the second of two
+exports came out 0.8-1.5 ms slower at batch 1 on an H100, whichever of the two it was (bench/RESULTS.md).
 With --peer, the PyTorch peer script (peer_torch_infer.py) runs first in a child process of this run on the same
 device (before JAX takes the card), once per --peer-args, and the table gives ours / peer.
 Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the artifact once more with them
@@ -75,34 +78,50 @@ def _inputs(b: int, h: int, w: int):
             rng.normal(0, 0.3, (b, 51)).astype(np.float32))
 
 
-def _time_batches(pol, batches, h: int, w: int, iters: int, warmup: int, variant: str) -> list[dict]:
-    """Rows of call / fn / pre latencies per batch size for one loaded policy."""
-    rows = []
-    for b in batches:
-        images, instr, fov, state = _inputs(b, h, w)
-        if b == 1:
-            call = lambda: pol(images[0], instr[0], fov[0], state[0], "right")
-        else:
-            call = lambda: pol.batch(images, instr, fov, state, "right")
-        t0 = time.perf_counter()
-        out = call()
-        first_s = time.perf_counter() - t0
-        for _ in range(warmup):
-            call()
-        ts = times(call, iters)
-        obs = pol.preprocess(images, instr, fov, state, "right")
-        ps = times(lambda: pol.preprocess(images, instr, fov, state, "right"), iters)
+class _Timed:
+    """One loaded policy's calls at each batch size: its first call (the compile), then the wall times of its
+    timed calls, gathered over one or more rounds."""
+
+    def __init__(self, pol, batches, h: int, w: int, warmup: int, variant: str):
+        self.pol, self.variant, self.samples, self.first, self.outs = pol, variant, {}, {}, {}
+        self.calls = {}
         key = np.array([0, 1], np.uint32)
-        pol.sample_normalized(obs, key)
-        fs = times(lambda: pol.sample_normalized(obs, key), iters)
-        rows.append({"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
-                     "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": first_s,
-                     "finite": bool(np.isfinite(out).all()), "xla_opts": variant,
-                     "out_shape": list(np.shape(out))})
-        r = rows[-1]
-        print(f"{variant or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; "
-              f"fn p50 {r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {first_s:.1f} s", flush=True)
-    return rows
+        for b in batches:
+            images, instr, fov, state = _inputs(b, h, w)
+            if b == 1:
+                call = lambda i=images, t=instr, f=fov, s=state: pol(i[0], t[0], f[0], s[0], "right")
+            else:
+                call = lambda i=images, t=instr, f=fov, s=state: pol.batch(i, t, f, s, "right")
+            pre = lambda i=images, t=instr, f=fov, s=state: pol.preprocess(i, t, f, s, "right")
+            t0 = time.perf_counter()
+            self.outs[b] = call()
+            self.first[b] = time.perf_counter() - t0
+            obs = pre()
+            fn = lambda o=obs: pol.sample_normalized(o, key)
+            fn()
+            for _ in range(warmup):
+                call()
+            self.calls[b] = (call, pre, fn)
+            self.samples[b] = ([], [], [])
+
+    def round(self, b: int, iters: int) -> None:
+        """iters more timed calls at batch b: the whole call, the preprocessing alone, the function alone."""
+        for f, ts in zip(self.calls[b], self.samples[b]):
+            ts += times(f, iters)
+
+    def row(self, b: int) -> dict:
+        ts, ps, fs = self.samples[b]
+        out = self.outs[b]
+        return {"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
+                "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": self.first[b],
+                "finite": bool(np.isfinite(out).all()), "xla_opts": self.variant, "out_shape": list(np.shape(out)),
+                "timed_calls": len(ts)}
+
+
+def _rounds_order(n: int, rounds: int) -> list[list[int]]:
+    """The order the n loaded policies are timed in, per round: forward, then backward, and so on (A B, B A, ...),
+    so that a drift of the machine over the run, or a cost of coming first or last, falls on each alike."""
+    return [list(range(n)) if r % 2 == 0 else list(range(n))[::-1] for r in range(rounds)]
 
 
 def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
@@ -169,8 +188,16 @@ def main(argv=None) -> int:
     p.add_argument("--config-variant", action="append", default=[], metavar="'KEY=VALUE [KEY=VALUE ...]'",
                    help="(repeat) one more export per layout with these config overrides on top of --set (random "
                         "init only: the same params), e.g. 'policy.dit.attn_impl=einsum'; timed like the others")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="timed rounds (default: 2 when more than one export or variant is timed, else 1). With 2 or "
+                        "more, every export and variant is loaded first and all stay on the device; each round "
+                        "times each of them --iters/rounds calls per batch size, the order reversed every other "
+                        "round, so that the machine's drift and the cost of going first fall on each alike. 1: each "
+                        "is loaded, timed and freed in turn (the least device memory)")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
+    if a.rounds is not None and a.rounds < 1:
+        p.error(f"--rounds {a.rounds}: expected 1 or more")
     if a.config_variant and a.run:
         p.error("--config-variant changes the model's config: only with a random init (no --run)")
     cvariants = [""] + [v.strip() for v in a.config_variant if v.strip()]
@@ -204,11 +231,33 @@ def main(argv=None) -> int:
         use_compile_cache(cache)
 
     tmp = tempfile.mkdtemp(prefix="wh0_bench_infer_")
-    path = os.path.join(tmp, "policy.wh0")
     h, w = (int(x) for x in a.image_hw.split(","))
-    rows, profiles, exports = [], {}, {}
+    plan = [(lay, cv) for lay in layouts for cv in cvariants]
+    rounds = a.rounds or (2 if len(plan) * len(variants) > 1 else 1)
+    per_round = max(1, -(-a.iters // rounds))
+    rows, profiles, exports, timed = [], {}, {}, []  # timed: (tag, layout, cv, vname, pk, call_args, _Timed)
     load_s = export_s = size_mb = m = None
-    for layout, cv in [(lay, cv) for lay in layouts for cv in cvariants]:
+
+    def partial():  # what is measured so far (a temp file, then a rename): a run stopped from outside keeps it
+        if a.json_out:
+            write_json(a.json_out, {"bench": "infer", "partial": True, "device": device(), "results": rows,
+                                    "exports": exports, "profiles": profiles, "peer": peers, "rounds": rounds})
+
+    def finish(entry):  # one loaded policy's rows (and profile) from its samples
+        tag, layout, cv, vname, pk, nargs, t = entry
+        for b in batches:
+            r = {**t.row(b), "layout": layout, "config_variant": cv, "pack_inputs": pk, "call_args": nargs,
+                 "rounds": rounds}
+            rows.append(r)
+            print(f"{tag or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 "
+                  f"{r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {r['first_call_s']:.1f} s "
+                  f"({r['timed_calls']} calls)", flush=True)
+        if a.profile:
+            hlo_tag = f"infer_b{batches[0]}_{f'{layout} {cv}'.strip()}_{vname or 'default'}"  # a file name by `save_hlo`
+            profiles[tag or "default"] = _profile_fn(t.pol, batches[0], h, w, hlo_tag)
+
+    for i, (layout, cv) in enumerate(plan):
+        path = os.path.join(tmp, f"policy{i}.wh0")
         t0 = time.perf_counter()
         unstack, pack = layout.startswith("unstacked"), layout.endswith("+packed")
         name = f"{layout} {cv}".strip()  # the export's name in rows, profiles and `exports`
@@ -243,18 +292,26 @@ def main(argv=None) -> int:
                 pol.resize_on_device = False
             resize_on_device = bool(pol.resize_on_device)
             tag = vname if len(layouts) == 1 and len(cvariants) == 1 else f"{name} {vname}".strip()
-            new_rows = _time_batches(pol, batches, h, w, a.iters, a.warmup, vname)
-            for r in new_rows:
-                r["layout"], r["config_variant"], r["pack_inputs"], r["call_args"] = layout, cv, pk, len(pol._params)
-            rows += new_rows
-            if a.profile:
-                hlo_tag = f"infer_b{batches[0]}_{name}_{vname or 'default'}"  # a file name by `save_hlo`
-                profiles[tag or "default"] = _profile_fn(pol, batches[0], h, w, hlo_tag)
-            del pol  # its device buffers go before the next variant's
+            entry = (tag, layout, cv, vname, pk, len(pol._params), _Timed(pol, batches, h, w, a.warmup, vname))
+            if rounds == 1:  # timed now, then freed before the next is loaded
+                for b in batches:
+                    entry[-1].round(b, per_round)
+                finish(entry)
+                del pol, entry  # its device buffers go before the next variant's
+            else:
+                timed.append(entry)
         os.remove(path)
-        if a.json_out:  # the exports so far (a temp file, then a rename): a run stopped from outside keeps them
-            write_json(a.json_out, {"bench": "infer", "partial": True, "device": device(), "results": rows,
-                                    "exports": exports, "profiles": profiles, "peer": peers})
+        partial()
+    for r, order in enumerate(_rounds_order(len(timed), rounds) if timed else []):
+        print(f"round {r + 1} of {rounds}: {per_round} calls each, order "
+              f"{', '.join(timed[j][0] or 'default' for j in order)}", flush=True)
+        for j in order:
+            for b in batches:
+                timed[j][-1].round(b, per_round)
+    for entry in timed:
+        finish(entry)
+    timed.clear()
+    partial()
 
     peer_p50 = {}
     for pr in peers:
@@ -276,7 +333,8 @@ def main(argv=None) -> int:
             print(f"peer {pr['args'] or 'default'}: {pr['error'][-400:]}")
     res = {**header("infer", "infer.py", argv), "config": m["config"], "origin": m["origin"], "params_dtype": a.params_dtype,
            "param_count": m["param_count"], "platforms": m["platforms"], "artifact_mib": size_mb,
-           "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "results": rows,
+           "export_s": export_s, "load_s": load_s, "image_hw": [h, w], "iters": a.iters, "rounds": rounds,
+           "results": rows,
            "overrides": a.set, "compile_cache": bool(a.compile_cache), "resize_on_device": resize_on_device,
            "peer": peers, "profiles": profiles, "exports": exports, "total_s": time.perf_counter() - t_start}
     print(f"\nartifact {size_mb:.0f} MiB, export {export_s:.1f} s, load {load_s:.2f} s, total {res['total_s']:.0f} s")

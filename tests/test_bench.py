@@ -36,15 +36,26 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
     assert row["profile"]["top_ops_ms"] == [] and "by_scope_ms" in row["profile"]
 
 
+def test_infer_bench_rounds_alternate_the_order():
+    """The interleaved rounds of bench/infer.py: forward, backward, forward...: every policy is timed first as
+    often as last (to one round)."""
+    order = _bench("infer")._rounds_order
+    assert order(3, 3) == [[0, 1, 2], [2, 1, 0], [0, 1, 2]]
+    assert order(2, 1) == [[0, 1]] and order(1, 2) == [[0], [0]]
+
+
 @pytest.mark.bench
 def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
     """--layout and --config-variant: one export each (layouts x [base, variants]), each timed and named."""
     out = tmp_path / "infer.json"
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1", "--iters", "2",
                         "--warmup", "1", "--layout", "stacked", "--config-variant", "policy.dit.attn_impl=einsum",
-                        "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                        "--rounds", "1", "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
+    # --rounds 1: each export timed (its --iters calls) and freed in turn, no interleaved rounds
+    assert res["rounds"] == 1 and all(row["timed_calls"] == 2 for row in res["results"])
+    assert "round 1 of" not in r.stdout
     assert [(row["layout"], row["config_variant"]) for row in res["results"]] == [
         ("stacked", ""), ("stacked", "policy.dit.attn_impl=einsum")]
     assert all(row["finite"] and row["p50_ms"] > 0 for row in res["results"])
@@ -81,6 +92,10 @@ def test_infer_bench_runs_and_writes_json(tmp_path):
     assert all(row["finite"] and row["p50_ms"] > 0 and row["fn_p50_ms"] > 0 and row["pre_p50_ms"] > 0
                for row in res["results"])
     assert res["results"][1]["out_shape"] == [2, 16, 102]
+    # two variants: timed in 2 rounds by default, the second in the reverse order; --iters 3 -> 2 calls a round
+    assert res["rounds"] == 2 and all(row["timed_calls"] == 4 and row["rounds"] == 2 for row in res["results"])
+    assert "round 1 of 2: 2 calls each, order default, xla_gpu_graph_min_graph_size=1" in r.stdout
+    assert "round 2 of 2: 2 calls each, order xla_gpu_graph_min_graph_size=1, default" in r.stdout
     assert res["overrides"] == ["policy.backbone.fuse_projections=true"] and res["resize_on_device"] is False
     assert "call p50 ms" in r.stdout
     # --profile traces each variant's exported function (no GPU kernels on the CPU, but the trace is read back)
