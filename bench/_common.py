@@ -51,6 +51,13 @@ def times(f, n: int) -> list[float]:
     return ts
 
 
+def rounds_order(n: int, rounds: int) -> list[list[int]]:
+    """The order n timed things (exports, compiled variants) are timed in, per round: forward, then backward, and so
+    on (A B, B A, ...), so that a drift of the machine over the run, or a cost of coming first or last, falls on each
+    alike."""
+    return [list(range(n)) if r % 2 == 0 else list(range(n))[::-1] for r in range(rounds)]
+
+
 def percentile(xs, q: float) -> float:
     """The q-quantile (0..1) of xs, nearest rank."""
     xs = sorted(xs)

@@ -3,14 +3,15 @@ runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per
 
     python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
                                [--block-tiles K=V[,K=V...] ...] [--xla-opts "K=V [K=V ...]" ...]
-                               [--two-pass-norms] [--profile] [--iters 50] [--json-out FILE]
+                               [--two-pass-norms] [--profile] [--iters 50] [--rounds N] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
 call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
 The DiT is the launch-bound part of the exported function at batch 1 (about 2,500 of its 3,436 kernels), so this
 times an attention kernel where it matters without exporting the 3B model. Each --xla-opts (space-separated XLA
 options, as `bench/infer.py --xla-opts` and `infer.load(compiler_options=...)` take them) times every attention
-once more compiled with them (rows "ATTN+opts#i").
+once more compiled with them (rows "ATTN+opts#i"). The rows of a batch size are all compiled first, then timed in
+interleaved rounds (--rounds), so that none gains from its place in the order.
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ from typing import NamedTuple
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import dit_sampler, header, percentile, print_profile, profile_kernels, times, write_json  # noqa: E402
+from _common import (dit_sampler, header, percentile, print_profile, profile_kernels, rounds_order, times,  # noqa: E402
+                     write_json)
 
 
 # A row's name: ATTN, or "block[TILES]" for the block kernels with other tiles (--block-tiles), then "+opts#I" when
@@ -78,8 +80,13 @@ def main(argv=None) -> int:
     p.add_argument("--profile", action="store_true",
                    help="trace each row at the first batch size and print its kernel breakdown (by HLO instruction "
                         "and model scope)")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="timed rounds per batch size (default 2 when more than one row, else 1): every row compiled "
+                        "first, then each timed --iters/rounds calls a round, the order reversed every other round")
     p.add_argument("--json-out", default=None)
     a = p.parse_args(argv)
+    if a.rounds is not None and a.rounds < 1:
+        p.error(f"--rounds {a.rounds}: expected 1 or more")
     import jax
     import jax.numpy as jnp
 
@@ -129,6 +136,7 @@ def main(argv=None) -> int:
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
         norms = (None, True) if a.two_pass_norms else (None,)
+        compiled = []  # (row name, opts, jitted sampler, actions, first call s): every row compiled, then timed
         for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
             row = parse_row(base)._replace(opts=0 if opts is None else oi, two_pass=bool(two_pass))
             impl = row_name(row)
@@ -143,7 +151,16 @@ def main(argv=None) -> int:
             first_s = time.perf_counter() - t0
             for _ in range(a.warmup):
                 f(params, cog, st, sm, am, x).block_until_ready()
-            ts = times(lambda: f(params, cog, st, sm, am, x).block_until_ready(), a.iters)
+            compiled.append((impl, opts, f, out, first_s))
+        # the rows timed in rounds, the order reversed every other round (bench/_common.rounds_order)
+        rounds = a.rounds or (2 if len(compiled) > 1 else 1)
+        per_round = max(1, -(-a.iters // rounds))
+        samples = [[] for _ in compiled]
+        for order in rounds_order(len(compiled), rounds):
+            for j in order:
+                f = compiled[j][2]
+                samples[j] += times(lambda: f(params, cog, st, sm, am, x).block_until_ready(), per_round)
+        for (impl, opts, f, out, first_s), ts in zip(compiled, samples):
             ref = first.setdefault(b, out)
             prof = None
             if a.profile and b == batches[0]:
@@ -152,12 +169,14 @@ def main(argv=None) -> int:
                                        hlo_text=hlo, tag=f"dit_sample_{impl}_b{b}", write_hlo=False)
                 print_profile(prof, f"DiT sampler {impl}, batch {b}")
             rows.append({"batch": b, "attn": impl, "xla_opts": opts or {}, "p50_ms": 1e3 * percentile(ts, 0.5),
-                         "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s,
-                         "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max()),
-                         "finite": bool(np.isfinite(out).all()), **({"profile": prof} if prof else {})})
+                         "p90_ms": 1e3 * percentile(ts, 0.9), "first_call_s": first_s, "rounds": rounds,
+                         "timed_calls": len(ts), "max_abs_diff": float(np.abs(out - ref).max()),
+                         "max_abs": float(np.abs(ref).max()), "finite": bool(np.isfinite(out).all()),
+                         **({"profile": prof} if prof else {})})
             q = rows[-1]
             print(f"batch {b} {impl}: p50 {q['p50_ms']:.3f} ms, p90 {q['p90_ms']:.3f}, first call {first_s:.1f} s, "
-                  f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g}", flush=True)
+                  f"|diff| {q['max_abs_diff']:.3g} of {q['max_abs']:.3g} ({len(ts)} calls in {rounds} rounds)",
+                  flush=True)
     print(f"\n{'batch':>5} | {'attention':<24} | {'p50 ms':>8} | {'p90 ms':>8} | {'first s':>7} | {'vs first':>8}")
     for q in rows:
         if "error" in q:

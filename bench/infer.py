@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import device, header, percentile, times, write_json  # noqa: E402
+from _common import device, header, percentile, rounds_order, times, write_json  # noqa: E402
 
 
 def _pct(ts, q) -> float:
@@ -116,12 +116,6 @@ class _Timed:
                 "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": self.first[b],
                 "finite": bool(np.isfinite(out).all()), "xla_opts": self.variant, "out_shape": list(np.shape(out)),
                 "timed_calls": len(ts)}
-
-
-def _rounds_order(n: int, rounds: int) -> list[list[int]]:
-    """The order the n loaded policies are timed in, per round: forward, then backward, and so on (A B, B A, ...),
-    so that a drift of the machine over the run, or a cost of coming first or last, falls on each alike."""
-    return [list(range(n)) if r % 2 == 0 else list(range(n))[::-1] for r in range(rounds)]
 
 
 def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
@@ -302,7 +296,7 @@ def main(argv=None) -> int:
                 timed.append(entry)
         os.remove(path)
         partial()
-    for r, order in enumerate(_rounds_order(len(timed), rounds) if timed else []):
+    for r, order in enumerate(rounds_order(len(timed), rounds) if timed else []):
         print(f"round {r + 1} of {rounds}: {per_round} calls each, order "
               f"{', '.join(timed[j][0] or 'default' for j in order)}", flush=True)
         for j in order:

@@ -37,9 +37,9 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
 
 
 def test_infer_bench_rounds_alternate_the_order():
-    """The interleaved rounds of bench/infer.py: forward, backward, forward...: every policy is timed first as
+    """The interleaved rounds of bench/infer.py and bench/dit_sample.py: forward, backward, forward...: every policy is timed first as
     often as last (to one round)."""
-    order = _bench("infer")._rounds_order
+    order = _bench("_common").rounds_order
     assert order(3, 3) == [[0, 1, 2], [2, 1, 0], [0, 1, 2]]
     assert order(2, 1) == [[0, 1]] and order(1, 2) == [[0], [0]]
 
@@ -264,6 +264,8 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     res = json.loads(out.read_text())
     rows = res["results"]
     assert [q["attn"] for q in rows] == ["reduce", "reduce/two_pass", "reduce+opts#1", "reduce+opts#1/two_pass"]
+    # four rows: timed in 2 interleaved rounds by default, --iters 3 -> 2 calls a round
+    assert all(q["rounds"] == 2 and q["timed_calls"] == 4 for q in rows)
     assert rows[0]["xla_opts"] == {} and rows[2]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
     assert rows[2]["max_abs_diff"] == 0 and rows[2]["p50_ms"] > 0
     for q in (rows[1], rows[3]):  # another variance formula: float32 rounding away, not more
