@@ -247,7 +247,8 @@ def main(argv=None) -> int:
                   f"{r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {r['first_call_s']:.1f} s "
                   f"({r['timed_calls']} calls)", flush=True)
         if a.profile:
-            hlo_tag = f"infer_b{batches[0]}_{f'{layout} {cv}'.strip()}_{vname or 'default'}"  # a file name by `save_hlo`
+            export_name = f"{layout} {cv}".strip()
+            hlo_tag = f"infer_b{batches[0]}_{export_name}_{vname or 'default'}"  # a file name by `save_hlo`
             profiles[tag or "default"] = _profile_fn(t.pol, batches[0], h, w, hlo_tag)
 
     for i, (layout, cv) in enumerate(plan):

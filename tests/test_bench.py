@@ -37,8 +37,8 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
 
 
 def test_infer_bench_rounds_alternate_the_order():
-    """The interleaved rounds of bench/infer.py and bench/dit_sample.py: forward, backward, forward...: every policy is timed first as
-    often as last (to one round)."""
+    """The interleaved rounds of bench/infer.py and bench/dit_sample.py: forward, backward, forward...: each timed
+    thing goes first as often as last (to one round)."""
     order = _bench("_common").rounds_order
     assert order(3, 3) == [[0, 1, 2], [2, 1, 0], [0, 1, 2]]
     assert order(2, 1) == [[0, 1]] and order(1, 2) == [[0], [0]]
