@@ -33,7 +33,8 @@ from _common import (dit_sampler, header, percentile, print_profile, profile_ker
 # compiled with the I-th --xla-opts, then "/two_pass" with two-pass LayerNorms (--two-pass-norms). `row_name` writes
 # it and `parse_row` reads it back; nothing else parses it (bench/suite.py hands a picked row to the export).
 TWO_PASS = "/two_pass"
-_ROW = re.compile(r"(?P<impl>[a-z_]+)(?:\[(?P<tiles>[^\]]*)\])?(?:\+opts#(?P<opts>\d+))?(?P<two_pass>/two_pass)?")
+_ROW = re.compile(r"(?P<impl>[a-z_]+)(?:\[(?P<tiles>[^\]]*)\])?(?:\+opts#(?P<opts>\d+))?"
+                  rf"(?P<two_pass>{re.escape(TWO_PASS)})?")
 
 
 class Row(NamedTuple):

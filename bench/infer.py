@@ -80,11 +80,12 @@ def _inputs(b: int, h: int, w: int):
 
 class _Timed:
     """One loaded policy's calls at each batch size: its first call (the compile), then the wall times of its
-    timed calls, gathered over one or more rounds."""
+    timed calls, gathered over one or more rounds. `tag` names it in the output; `meta` goes into each of its rows
+    (the export's layout and config variant, the XLA-option variant, packed inputs, arguments a call)."""
 
-    def __init__(self, pol, batches, h: int, w: int, warmup: int, variant: str):
-        self.pol, self.variant, self.samples, self.first, self.outs = pol, variant, {}, {}, {}
-        self.calls = {}
+    def __init__(self, pol, batches, h: int, w: int, warmup: int, tag: str, hlo_tag: str, meta: dict):
+        self.pol, self.tag, self.hlo_tag, self.meta = pol, tag, hlo_tag, meta
+        self.samples, self.first, self.outs, self.calls = {}, {}, {}, {}
         key = np.array([0, 1], np.uint32)
         for b in batches:
             images, instr, fov, state = _inputs(b, h, w)
@@ -114,8 +115,8 @@ class _Timed:
         out = self.outs[b]
         return {"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
                 "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": self.first[b],
-                "finite": bool(np.isfinite(out).all()), "xla_opts": self.variant, "out_shape": list(np.shape(out)),
-                "timed_calls": len(ts)}
+                "finite": bool(np.isfinite(out).all()), "out_shape": list(np.shape(out)), "timed_calls": len(ts),
+                **self.meta}
 
 
 def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
@@ -229,7 +230,7 @@ def main(argv=None) -> int:
     plan = [(lay, cv) for lay in layouts for cv in cvariants]
     rounds = a.rounds or (2 if len(plan) * len(variants) > 1 else 1)
     per_round = max(1, -(-a.iters // rounds))
-    rows, profiles, exports, timed = [], {}, {}, []  # timed: (tag, layout, cv, vname, pk, call_args, _Timed)
+    rows, profiles, exports, timed = [], {}, {}, []  # timed: the loaded _Timed policies of the rounds
     load_s = export_s = size_mb = m = None
 
     def partial():  # what is measured so far (a temp file, then a rename): a run stopped from outside keeps it
@@ -237,19 +238,15 @@ def main(argv=None) -> int:
             write_json(a.json_out, {"bench": "infer", "partial": True, "device": device(), "results": rows,
                                     "exports": exports, "profiles": profiles, "peer": peers, "rounds": rounds})
 
-    def finish(entry):  # one loaded policy's rows (and profile) from its samples
-        tag, layout, cv, vname, pk, nargs, t = entry
+    def finish(t):  # one loaded policy's rows (and profile) from its samples
         for b in batches:
-            r = {**t.row(b), "layout": layout, "config_variant": cv, "pack_inputs": pk, "call_args": nargs,
-                 "rounds": rounds}
+            r = {**t.row(b), "rounds": rounds}
             rows.append(r)
-            print(f"{tag or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 "
+            print(f"{t.tag or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 "
                   f"{r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {r['first_call_s']:.1f} s "
                   f"({r['timed_calls']} calls)", flush=True)
         if a.profile:
-            export_name = f"{layout} {cv}".strip()
-            hlo_tag = f"infer_b{batches[0]}_{export_name}_{vname or 'default'}"  # a file name by `save_hlo`
-            profiles[tag or "default"] = _profile_fn(t.pol, batches[0], h, w, hlo_tag)
+            profiles[t.tag or "default"] = _profile_fn(t.pol, batches[0], h, w, t.hlo_tag)
 
     for i, (layout, cv) in enumerate(plan):
         path = os.path.join(tmp, f"policy{i}.wh0")
@@ -287,24 +284,27 @@ def main(argv=None) -> int:
                 pol.resize_on_device = False
             resize_on_device = bool(pol.resize_on_device)
             tag = vname if len(layouts) == 1 and len(cvariants) == 1 else f"{name} {vname}".strip()
-            entry = (tag, layout, cv, vname, pk, len(pol._params), _Timed(pol, batches, h, w, a.warmup, vname))
+            hlo_tag = f"infer_b{batches[0]}_{name}_{vname or 'default'}"  # a file name by `save_hlo`
+            t = _Timed(pol, batches, h, w, a.warmup, tag, hlo_tag,
+                       {"xla_opts": vname, "layout": layout, "config_variant": cv, "pack_inputs": pk,
+                        "call_args": len(pol._params)})
             if rounds == 1:  # timed now, then freed before the next is loaded
                 for b in batches:
-                    entry[-1].round(b, per_round)
-                finish(entry)
-                del pol, entry  # its device buffers go before the next variant's
+                    t.round(b, per_round)
+                finish(t)
+                del pol, t  # its device buffers go before the next variant's
             else:
-                timed.append(entry)
+                timed.append(t)
         os.remove(path)
         partial()
     for r, order in enumerate(rounds_order(len(timed), rounds) if timed else []):
         print(f"round {r + 1} of {rounds}: {per_round} calls each, order "
-              f"{', '.join(timed[j][0] or 'default' for j in order)}", flush=True)
+              f"{', '.join(timed[j].tag or 'default' for j in order)}", flush=True)
         for j in order:
             for b in batches:
-                timed[j][-1].round(b, per_round)
-    for entry in timed:
-        finish(entry)
+                timed[j].round(b, per_round)
+    for t in timed:
+        finish(t)
     timed.clear()
     partial()
 

@@ -95,8 +95,9 @@ DIT_ATTN = "reduce"
 # formula; `DiTConfig.norm_two_pass`) whatever the run trained with (flax's E[x^2] - E[x]^2 by default): the same
 # function to float rounding. On CUDA, XLA then fuses each residual add, LayerNorm and modulation into one kernel
 # where the one-pass statistics take three: 1,176 kernels for the batch-1 sampler against 1,546 in XLA's deviceless
-# compile for an H200 (bench/RESULTS.md, "The DiT's sampler alone"). Off: measured in the whole export on an H100,
-# the fewer kernels took longer (the batch-1 function 15.39 against 14.37 ms, bench/RESULTS.md, 2026-12-23).
+# compile for an H200 (bench/RESULTS.md, "The DiT's sampler alone"). Off until the whole export is timed both ways in
+# interleaved rounds: the DiT's sampler alone was 1.12x faster with it at batch 1 on an H100, but two exports timed
+# one after the other differed mostly by their order (bench/RESULTS.md, 2026-12-23).
 DIT_NORM_TWO_PASS = False
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
 import subprocess
 import sys
@@ -13,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cpu_devices import env_with_cpu_devices
 from jaxpr_walk import all_eqns
 from wh0_jax import paligemma, policy, remat
 from wh0_jax.kernels import flash_attention
@@ -211,10 +211,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
 def test_kernels_run_per_batch_shard_under_a_mesh():
     """XLA does not partition a pallas_call: inside `batch_sharded` (which the train step enters) the kernels run
     on each device's batch shard through shard_map, with the unsharded results (8 CPU devices, interpreter)."""
-    # the suite's XLA_FLAGS (see conftest.py) stay: only the device count is added
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
-                                      " --xla_force_host_platform_device_count=8").strip(),
-           "JAX_PLATFORMS": "cpu"}
+    env = env_with_cpu_devices(8)
     r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
 

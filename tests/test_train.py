@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from cpu_devices import env_with_cpu_devices
 from wh0_jax import configs, policy
 from wh0_jax.train import checkpoint as ckpt
 from wh0_jax.train.loop import NonFiniteLoss, train
@@ -134,10 +135,7 @@ FSDP_SCRIPT = textwrap.dedent("""
 
 
 def test_fsdp_on_8_devices_matches_one_device():
-    # the suite's XLA_FLAGS (see conftest.py) stay: only the device count is added
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
-                                      " --xla_force_host_platform_device_count=8").strip(),
-           "JAX_PLATFORMS": "cpu"}
+    env = env_with_cpu_devices(8)
     r = subprocess.run([sys.executable, "-c", FSDP_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
 
