@@ -66,6 +66,10 @@ class Tiles:
     # The attention inside the projection's kernel (each program computes every head of its rows, the 18 tokens'
     # attention being cheap next to a launch) instead of a kernel of its own (one program per head).
     fuse_attention: bool = True
+    # The LayerNorm statistics' K loops written out, every chunk's load issued at once (else a loop whose every
+    # step waits on its own load). The matmuls' K loops stay loops, which Triton pipelines through shared memory:
+    # written out, each chunk keeps its own buffers (over the card's 227 KB in XLA's compile for an H100).
+    unroll_stats: bool = False
 
 
 TILES = Tiles()
@@ -121,6 +125,16 @@ def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
     return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
 
 
+def _loop(n: int, body, init, unroll: bool):
+    """fori_loop(0, n, body, init), or written out as n static steps when unroll (static bounds)."""
+    if not unroll:
+        return jax.lax.fori_loop(0, n, body, init)
+    c = init
+    for i in range(n):
+        c = body(i, c)
+    return c
+
+
 def _plus_bias(acc, b_ref, dt):
     """A matmul's float32 tile plus its bias, rounded to the layer's dtype as nn.Dense's output is -> float32."""
     return (acc + b_ref[...].astype(jnp.float32)[None, :]).astype(dt).astype(jnp.float32)
@@ -172,7 +186,7 @@ class _Rows:
 
 
 def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_step, shift_col, scale_col,
-                      two_pass, gelu, eps, rows):
+                      two_pass, gelu, eps, rows, unroll_stats=False):
     """Column tile j: for each group of rows, LayerNorm(x) modulated by mod -> @ w[:, tile] + b (-> tanh-GELU)."""
     f32 = jnp.float32
     rows = _Rows(n_ref, **rows)
@@ -189,11 +203,11 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
             return c[0] + jnp.sum(xk, axis=-1), c[1] + jnp.sum(xk * xk, axis=-1)
 
         zero = jnp.zeros((m,), f32)
-        s1, s2 = jax.lax.fori_loop(0, nk, sums, (zero, zero))
+        s1, s2 = _loop(nk, sums, (zero, zero), unroll_stats)
         mean = s1 / width
         if two_pass:
-            var = jax.lax.fori_loop(0, nk, lambda k, c: c + jnp.sum(jnp.square(chunk(k) - mean[:, None]), axis=-1),
-                                    zero) / width
+            var = _loop(nk, lambda k, c: c + jnp.sum(jnp.square(chunk(k) - mean[:, None]), axis=-1), zero,
+                        unroll_stats) / width
         else:  # flax's fast variance E[x^2] - E[x]^2
             var = jnp.maximum(s2 / width - mean * mean, 0.0)
         rstd = jax.lax.rsqrt(var + eps)
@@ -361,7 +375,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
         qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
         info = jnp.stack([n32, jnp.int32(layer)])
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
-                               eps=LN_EPS, **where)
+                               eps=LN_EPS, unroll_stats=tiles.unroll_stats, **where)
         att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, qk_norm=cfg.qk_norm, **where)
         qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
                    [full(d), mods, cols(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
