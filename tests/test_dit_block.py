@@ -41,24 +41,16 @@ def _leaves(layers):
     return [t[m][k] for t in layers for m, k in db.LEAVES]
 
 
-@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group,fc2_k,qk_norm,extra", [
-    ("float32", 1e-5, False, True, True, 2, 0, "vitra", {}),
-    ("float32", 1e-5, True, True, False, 1, 0, "vitra", {}),
-    ("float32", 1e-5, False, False, True, 4, 0, "vitra", {}),
-    ("float32", 1e-5, False, False, False, 2, 0, "vitra", {}),
-    ("float32", 1e-5, False, True, True, 1, 0, "vitra", {}),
-    ("bfloat16", 2e-2, False, True, True, 2, 0, "vitra", {}),
-    ("float32", 1e-5, False, True, True, 2, 256, "vitra", {}),
-    ("float32", 1e-5, False, True, True, 2, 0, "rms", {}),
-    ("float32", 1e-5, False, True, False, 1, 0, "rms", {}),
-    ("float32", 1e-5, True, True, True, 2, 0, "vitra", {"unroll_stats": True}),
-    ("float32", 1e-5, False, False, False, 1, 256, "vitra", {"unroll_stats": True, "prefetch_mod": True}),
-    ("float32", 1e-5, True, True, False, 4, 0, "vitra", {"prefetch_mod": True})])
-def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group, fc2_k, qk_norm, extra):
+@pytest.mark.parametrize("dtype,tol,two_pass,row_loop,fuse,group,fc2_k,qk_norm", [
+    ("float32", 1e-5, False, True, True, 2, 0, "vitra"), ("float32", 1e-5, True, True, False, 1, 0, "vitra"),
+    ("float32", 1e-5, False, False, True, 4, 0, "vitra"), ("float32", 1e-5, False, False, False, 2, 0, "vitra"),
+    ("float32", 1e-5, False, True, True, 1, 0, "vitra"), ("bfloat16", 2e-2, False, True, True, 2, 0, "vitra"),
+    ("float32", 1e-5, False, True, True, 2, 256, "vitra"), ("float32", 1e-5, False, True, True, 2, 0, "rms"),
+    ("float32", 1e-5, False, True, False, 1, 0, "rms")])
+def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, group, fc2_k, qk_norm):
     """Each way of running the rows (a loop in each program, or a grid axis; 1, 2 or 4 rows a matmul tile, the
-    3 rows padded to whole groups), the attention (in the projection's kernel, or its own), fc2's K step, the
-    LayerNorm statistics' loops written out, the modulation prefetched, and either QK-norm computes the flax
-    blocks."""
+    3 rows padded to whole groups), the attention (in the projection's kernel, or its own), fc2's K step and
+    either QK-norm computes the flax blocks."""
     cfg = dataclasses.replace(CFG, dtype=dtype, norm_two_pass=two_pass, qk_norm=qk_norm)
     h, mod, layers = _layers(cfg, 2, 3)
     want = np.asarray(blocks_reference(h, mod, layers, cfg), np.float32)
@@ -67,8 +59,7 @@ def test_kernels_compute_the_flax_blocks(dtype, tol, two_pass, row_loop, fuse, g
     for i, p in enumerate(layers):
         x, _ = DiTBlock(dataclasses.replace(cfg, attn_impl="reduce")).apply({"params": p}, x, None, mod[i])
     np.testing.assert_array_equal(np.asarray(x, np.float32), want)
-    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse, group=group, fc2_k_step=fc2_k,
-                                **extra)
+    tiles = dataclasses.replace(SMALL, row_loop=row_loop, fuse_attention=fuse, group=group, fc2_k_step=fc2_k)
     got = jax.jit(lambda *a: db.pallas_blocks(*a, cfg=cfg, tiles=tiles, interpret=True))(h, mod, *_leaves(layers))
     got = np.asarray(got, np.float32)
     assert got.shape == (3, 18, 128) and np.isfinite(got).all()

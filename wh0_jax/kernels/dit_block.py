@@ -66,12 +66,6 @@ class Tiles:
     # The attention inside the projection's kernel (each program computes every head of its rows, the 18 tokens'
     # attention being cheap next to a launch) instead of a kernel of its own (one program per head).
     fuse_attention: bool = True
-    # The LayerNorm statistics' K loops written out, every chunk's load issued at once (else a loop whose every
-    # step waits on its own load). The matmuls' K loops stay loops, which Triton pipelines through shared memory:
-    # written out, each chunk keeps its own buffers (over the card's 227 KB in XLA's compile for an H100).
-    unroll_stats: bool = False
-    # The LayerNorm kernels' K loop loads the next chunk's shift and scale while it works on this one's.
-    prefetch_mod: bool = False
 
 
 TILES = Tiles()
@@ -127,16 +121,6 @@ def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
     return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
 
 
-def _loop(n: int, body, init, unroll: bool):
-    """fori_loop(0, n, body, init), or written out as n static steps when unroll (static bounds)."""
-    if not unroll:
-        return jax.lax.fori_loop(0, n, body, init)
-    c = init
-    for i in range(n):
-        c = body(i, c)
-    return c
-
-
 def _plus_bias(acc, b_ref, dt):
     """A matmul's float32 tile plus its bias, rounded to the layer's dtype as nn.Dense's output is -> float32."""
     return (acc + b_ref[...].astype(jnp.float32)[None, :]).astype(dt).astype(jnp.float32)
@@ -169,24 +153,18 @@ class _Rows:
             g = self.grid_group
             pl.when(g < n_groups)(lambda: body(g))
 
-    def mod_rows(self, mod_ref, g, start, width) -> tuple:
-        """mod[row, start:start + width] of each row of group g: `group` vectors [width], as stored."""
-        return tuple(mod_ref[self.layer, g * self.group + i, pl.ds(start, width)] for i in range(self.group))
-
-    def expand(self, vecs: tuple, width) -> jax.Array:
-        """`mod_rows`' vectors -> [lines, width] float32: each line its row's."""
-        f32 = jnp.float32
-        if self.group == 1:
-            return jnp.broadcast_to(vecs[0].astype(f32)[None, :], (self.lines, width))
-        row = jax.lax.broadcasted_iota(jnp.int32, (self.lines, width), 0) // self.tokens
-        out = jnp.zeros((self.lines, width), f32)
-        for i, v in enumerate(vecs):
-            out = jnp.where(row == i, v.astype(f32)[None, :], out)
-        return out
-
     def per_line(self, mod_ref, g, start, width):
         """mod[row, start:start + width] of each line's row -> [lines, width] float32."""
-        return self.expand(self.mod_rows(mod_ref, g, start, width), width)
+        f32 = jnp.float32
+        if self.group == 1:
+            return jnp.broadcast_to(mod_ref[self.layer, g, pl.ds(start, width)].astype(f32)[None, :],
+                                    (self.lines, width))
+        row = jax.lax.broadcasted_iota(jnp.int32, (self.lines, width), 0) // self.tokens
+        out = jnp.zeros((self.lines, width), f32)
+        for i in range(self.group):
+            v = mod_ref[self.layer, g * self.group + i, pl.ds(start, width)].astype(f32)
+            out = jnp.where(row == i, v[None, :], out)
+        return out
 
     def valid(self, width, s_valid):
         """[lines, width]: the line is one of its row's s_valid real tokens (the rest is padding, kept zero)."""
@@ -194,11 +172,8 @@ class _Rows:
 
 
 def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_step, shift_col, scale_col,
-                      two_pass, gelu, eps, rows, unroll_stats=False, prefetch_mod=False):
-    """Column tile j: for each group of rows, LayerNorm(x) modulated by mod -> @ w[:, tile] + b (-> tanh-GELU).
-
-    prefetch_mod: the K loop loads the next chunk's shift and scale while it works on this one's (carried in the
-    loop), so the modulation's loads are off the loop's critical path."""
+                      two_pass, gelu, eps, rows):
+    """Column tile j: for each group of rows, LayerNorm(x) modulated by mod -> @ w[:, tile] + b (-> tanh-GELU)."""
     f32 = jnp.float32
     rows = _Rows(n_ref, **rows)
     dt, m, nk = x_ref.dtype, rows.lines, width // k_step
@@ -214,34 +189,23 @@ def _ln_linear_kernel(n_ref, x_ref, mod_ref, w_ref, b_ref, o_ref, *, width, k_st
             return c[0] + jnp.sum(xk, axis=-1), c[1] + jnp.sum(xk * xk, axis=-1)
 
         zero = jnp.zeros((m,), f32)
-        s1, s2 = _loop(nk, sums, (zero, zero), unroll_stats)
+        s1, s2 = jax.lax.fori_loop(0, nk, sums, (zero, zero))
         mean = s1 / width
         if two_pass:
-            var = _loop(nk, lambda k, c: c + jnp.sum(jnp.square(chunk(k) - mean[:, None]), axis=-1), zero,
-                        unroll_stats) / width
+            var = jax.lax.fori_loop(0, nk, lambda k, c: c + jnp.sum(jnp.square(chunk(k) - mean[:, None]), axis=-1),
+                                    zero) / width
         else:  # flax's fast variance E[x^2] - E[x]^2
             var = jnp.maximum(s2 / width - mean * mean, 0.0)
         rstd = jax.lax.rsqrt(var + eps)
 
-        def mods(k):  # (shift rows, scale rows) of chunk k
-            return (rows.mod_rows(mod_ref, g, shift_col + k * k_step, k_step),
-                    rows.mod_rows(mod_ref, g, scale_col + k * k_step, k_step))
-
-        def step(k, acc, mk):
+        def matmul(k, acc):
             y = ((chunk(k) - mean[:, None]) * rstd[:, None]).astype(dt)           # the LayerNorm's output dtype
-            shift, scale = rows.expand(mk[0], k_step), rows.expand(mk[1], k_step)
+            shift = rows.per_line(mod_ref, g, shift_col + k * k_step, k_step)
+            scale = rows.per_line(mod_ref, g, scale_col + k * k_step, k_step)
             y = (y.astype(f32) * (1.0 + scale) + shift).astype(dt)
             return acc + jnp.dot(y, w_ref[pl.ds(k * k_step, k_step), :].astype(dt), preferred_element_type=f32)
 
-        acc0 = jnp.zeros((m, o_ref.shape[-1]), f32)
-        if prefetch_mod:
-            def matmul(k, c):
-                nxt = mods(jnp.minimum(k + 1, nk - 1))   # issued before this chunk's work (the last reloads itself)
-                return step(k, c[0], c[1]), nxt
-
-            acc = jax.lax.fori_loop(0, nk, matmul, (acc0, mods(0)))[0]
-        else:
-            acc = jax.lax.fori_loop(0, nk, lambda k, a: step(k, a, mods(k)), acc0)
+        acc = jax.lax.fori_loop(0, nk, matmul, jnp.zeros((m, o_ref.shape[-1]), f32))
         y = _plus_bias(acc, b_ref, dt)
         o_ref[lines, :] = (_gelu_tanh(y) if gelu else y).astype(o_ref.dtype)
 
@@ -397,8 +361,7 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
         qkv_w, qkv_b, wq, wk, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b = leaves[layer * per:(layer + 1) * per]
         info = jnp.stack([n32, jnp.int32(layer)])
         ln = functools.partial(_ln_linear_kernel, width=d, k_step=tiles.k_step, two_pass=cfg.norm_two_pass,
-                               eps=LN_EPS, unroll_stats=tiles.unroll_stats, prefetch_mod=tiles.prefetch_mod,
-                               **where)
+                               eps=LN_EPS, **where)
         att = dict(heads=heads, head_dim=head_dim, s_valid=s, eps=QK_EPS, qk_norm=cfg.qk_norm, **where)
         qkv = call(functools.partial(ln, shift_col=0, scale_col=d, gelu=False), "dit_block_qkv", 3 * d, tiles.qkv,
                    [full(d), mods, cols(d, tiles.qkv), bias(tiles.qkv)], x, modp, qkv_w, qkv_b)
