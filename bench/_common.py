@@ -76,13 +76,12 @@ def device() -> str:
 def dit_sampler(cfg, attn: str, tiles: str = "", two_pass: bool | None = None):
     """The DiT's guided DDIM as exported -> (fn(params, cog, state, state_mask, action_mask, x_T), policy config):
     `policy.sample_head` of the unrolled, unstacked inference config with DiT attention `attn`, block tiles `tiles`,
-    two-pass LayerNorms or not (None: the export's choice, `export.DIT_NORM_TWO_PASS`)."""
+    two-pass LayerNorms or one-pass (None: the export's choice, `export.norm_two_pass`)."""
     import dataclasses
 
     from wh0_jax import policy
     from wh0_jax.infer import export as ex
 
-    two_pass = ex.DIT_NORM_TWO_PASS if two_pass is None else two_pass
     c = ex.inference_config(cfg, unstack=True, pack=True, dit_attn=attn, dit_norm_two_pass=two_pass).policy
     if tiles:
         c = dataclasses.replace(c, dit=dataclasses.replace(c.dit, block_tiles=tiles))

@@ -3,7 +3,7 @@ runs it (every loop unrolled, each layer its own arrays, bf16 kernels), once per
 
     python bench/dit_sample.py [--config paligemma2_3b_224] [--batch 1,4] [--attn reduce,pallas,block]
                                [--block-tiles K=V[,K=V...] ...] [--xla-opts "K=V [K=V ...]" ...]
-                               [--two-pass-norms] [--profile] [--iters 50] [--rounds N] [--json-out FILE]
+                               [--other-norms] [--profile] [--iters 50] [--rounds N] [--json-out FILE]
 
 Random head params and a random cognition feature already on the device; per batch size and attention: the first
 call (compile), p50 / p90 of warm calls, and the largest difference of the actions from the first attention's.
@@ -30,7 +30,7 @@ from _common import (dit_sampler, header, percentile, print_profile, profile_ker
 
 
 # A row's name: ATTN, or "block[TILES]" for the block kernels with other tiles (--block-tiles), then "+opts#I" when
-# compiled with the I-th --xla-opts, then "/two_pass" with two-pass LayerNorms (--two-pass-norms). `row_name` writes
+# compiled with the I-th --xla-opts, then "/two_pass" with two-pass LayerNorms (one-pass: nothing). `row_name` writes
 # it and `parse_row` reads it back; nothing else parses it (bench/suite.py hands a picked row to the export).
 TWO_PASS = "/two_pass"
 _ROW = re.compile(r"(?P<impl>[a-z_]+)(?:\[(?P<tiles>[^\]]*)\])?(?:\+opts#(?P<opts>\d+))?"
@@ -75,9 +75,10 @@ def main(argv=None) -> int:
                    help="(repeat) every attention once more, compiled with these XLA options; rows ATTN+opts#i")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--two-pass-norms", action="store_true",
-                   help="time every row once more with the DiT's LayerNorms two-pass (E[(x - E[x])^2], "
-                        "export.inference_config's dit_norm_two_pass) beside the export's choice; rows ATTN/two_pass")
+    p.add_argument("--other-norms", action="store_true",
+                   help="time every row once more with the DiT's other LayerNorm formula than the export's "
+                        "(one-pass E[x^2] - E[x]^2 beside two-pass E[(x - E[x])^2], export.norm_two_pass); "
+                        "two-pass rows are named ATTN/two_pass")
     p.add_argument("--profile", action="store_true",
                    help="trace each row at the first batch size and print its kernel breakdown (by HLO instruction "
                         "and model scope)")
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
         sm = jnp.ones((b, pcfg.state_dim), jnp.float32)
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
-        norms = (None, True) if a.two_pass_norms else (None,)
+        ours = ex.norm_two_pass(cfg)  # the export's formula, then (--other-norms) the other one
+        norms = (ours, not ours) if a.other_norms else (ours,)
         compiled = []  # (row name, opts, jitted sampler, actions, first call s): every row compiled, then timed
         for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
             row = parse_row(base)._replace(opts=0 if opts is None else oi, two_pass=bool(two_pass))

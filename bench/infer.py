@@ -262,13 +262,16 @@ def main(argv=None) -> int:
             cfg = configs.override(configs.get(a.config), sets)
             # a variant that names the DiT's attention gets it (None: the config's); the others the export's default
             dit_attn = None if "policy.dit.attn_impl" in sets else ex.DIT_ATTN
+            # one that names the DiT's LayerNorm formula gets it, one-pass included (None: the export's choice)
+            two_pass = cfg.policy.dit.norm_two_pass if "policy.dit.norm_two_pass" in sets else None
             m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack,
-                                 dit_attn=dit_attn)
+                                 dit_attn=dit_attn, dit_norm_two_pass=two_pass)
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {name}) in "
               f"{export_s:.1f} s", flush=True)
-        exports[name] = {"export_s": export_s, "artifact_mib": size_mb, "dit_attention": m["dit_attention"]}
+        exports[name] = {"export_s": export_s, "artifact_mib": size_mb, "dit_attention": m["dit_attention"],
+                         "dit_norm": m["dit_norm"]}
         load_s = None
         for vname, opts, pk in variants:
             t0 = time.perf_counter()

@@ -144,13 +144,12 @@ def pick_dit(rows: list[dict], max_rel_diff: float = 0.05) -> str | None:
 def dit_export_args(picked: str, rows: list[dict]) -> list[str]:
     """The infer stage's options for the dit stage's pick: its attention (and block tiles) as --set, and where
     the row was compiled with XLA options ("ATTN+opts#i"), the export timed without and with them; a row of
-    two-pass LayerNorms ("ATTN/two_pass", `dit_sample.py --two-pass-norms`) exports with them."""
+    two-pass LayerNorms ("ATTN/two_pass") exports with them, any other row with one-pass LayerNorms."""
     row = parse_row(picked)
     args = ["--set", f"policy.dit.attn_impl={row.impl}"]
     if row.tiles:
         args += ["--set", f"policy.dit.block_tiles={row.tiles}"]
-    if row.two_pass:
-        args += ["--set", "policy.dit.norm_two_pass=true"]
+    args += ["--set", f"policy.dit.norm_two_pass={str(row.two_pass).lower()}"]
     opts = next((q.get("xla_opts") for q in rows if q.get("attn") == picked), None)
     if opts:
         args += ["--xla-opts", "", "--xla-opts", " ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}"

@@ -95,10 +95,10 @@ DIT_ATTN = "reduce"
 # formula; `DiTConfig.norm_two_pass`) whatever the run trained with (flax's E[x^2] - E[x]^2 by default): the same
 # function to float rounding. On CUDA, XLA then fuses each residual add, LayerNorm and modulation into one kernel
 # where the one-pass statistics take three: 1,176 kernels for the batch-1 sampler against 1,546 in XLA's deviceless
-# compile for an H200 (bench/RESULTS.md, "The DiT's sampler alone"). Off until the whole export is timed both ways in
-# interleaved rounds: the DiT's sampler alone was 1.12x faster with it at batch 1 on an H100, but two exports timed
-# one after the other differed mostly by their order (bench/RESULTS.md, 2026-12-23).
-DIT_NORM_TWO_PASS = False
+# compile for an H200. On one H100 the sampler alone was 1.12x (batch 1) and 1.04x (batch 4) faster with it, and the
+# whole export at batch 1, both exports timed in four interleaved rounds, 14.66 against 14.88 ms a call
+# (bench/RESULTS.md, "The DiT's sampler alone" and "Exported inference on the GPU", 2026-12-23).
+DIT_NORM_TWO_PASS = True
 
 
 # The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
@@ -108,7 +108,7 @@ VISION_MLP_MULTIPLE = 128
 
 
 def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = False,
-                     dit_attn: str | None = None, dit_norm_two_pass: bool = DIT_NORM_TWO_PASS) -> configs.Config:
+                     dit_attn: str | None = None, dit_norm_two_pass: bool | None = None) -> configs.Config:
     """cfg with every layer stack and the DDIM loop unrolled: one straight-line program.
 
     At batch 1 a call is bound by kernel count and by the loops' per-iteration work (the dynamic slice that copies
@@ -120,7 +120,8 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
     pack: the backbone's q|k|v and gate|up kernels packed into one leaf each (`policy.packed_config`; params of
     `policy.pack_projections`): one wider matmul each, nothing concatenated per call.
     dit_attn: the DiT blocks' attention (`DiTConfig.attn_impl`) in place of the config's (None: the config's).
-    dit_norm_two_pass: the DiT's LayerNorms two-pass (default `DIT_NORM_TWO_PASS`); False keeps the config's.
+    dit_norm_two_pass: the DiT's LayerNorms two-pass (True) or one-pass (False); None: two-pass when the config or
+    `DIT_NORM_TWO_PASS` says so.
     The vision MLP is `VISION_MLP_MULTIPLE`-padded (`inference_params` gives the params of this config).
     """
     p = cfg.policy
@@ -132,9 +133,17 @@ def inference_config(cfg: configs.Config, unstack: bool = False, pack: bool = Fa
                              remat_policy="none", vision_mlp=policy.padded_vision_mlp(p, VISION_MLP_MULTIPLE))
     dit = dataclasses.replace(p.dit, scan_unroll=p.dit.depth, remat_policy="none",
                               attn_impl=dit_attn or p.dit.attn_impl,
-                              norm_two_pass=p.dit.norm_two_pass or dit_norm_two_pass)
+                              norm_two_pass=norm_two_pass(cfg, dit_norm_two_pass))
     diff = dataclasses.replace(p.diffusion, sample_unroll=True)
     return dataclasses.replace(cfg, policy=dataclasses.replace(p, backbone=bb, dit=dit, diffusion=diff))
+
+
+def norm_two_pass(cfg: configs.Config, dit_norm_two_pass: bool | None = None) -> bool:
+    """Whether an export of cfg takes the DiT's LayerNorms two-pass: dit_norm_two_pass, or (None) the config's
+    `policy.dit.norm_two_pass` or `DIT_NORM_TWO_PASS`."""
+    if dit_norm_two_pass is None:
+        return bool(cfg.policy.dit.norm_two_pass or DIT_NORM_TWO_PASS)
+    return bool(dit_norm_two_pass)
 
 
 def inference_params(params: dict, cfg: configs.Config, unstack: bool = False, pack: bool = False) -> dict:
@@ -164,13 +173,13 @@ def portable_config(cfg: configs.Config) -> configs.Config:
 
 
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = True,
-          pack: bool = True, dit_attn: str | None = DIT_ATTN):
+          pack: bool = True, dit_attn: str | None = DIT_ATTN, dit_norm_two_pass: bool | None = None):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`,
     the leaves those of `inference_params`: unstacked and packed as asked, the vision MLP padded)."""
     if unroll:
         params = inference_params(params, cfg, unstack, pack)
     leaves, treedef = jax.tree.flatten(params)
-    run_cfg = inference_config(cfg, unstack, pack, dit_attn) if unroll else cfg
+    run_cfg = inference_config(cfg, unstack, pack, dit_attn, dit_norm_two_pass) if unroll else cfg
     fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
     # The DiT's fused attention is a Triton kernel on CUDA: jax.export does not promise that Triton's IR
@@ -229,7 +238,8 @@ def _aval_json(a) -> dict:
 def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
                   origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
-                  unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN) -> dict:
+                  unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
+                  dit_norm_two_pass: bool | None = None) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
@@ -239,6 +249,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     Both are the default: a faster call and half the first compile of the stacked layout with separate projections
     (bench/RESULTS.md, "Exported inference on the GPU").
     dit_attn: the DiT's attention in the export (default `DIT_ATTN`; None: the config's `policy.dit.attn_impl`).
+    dit_norm_two_pass: the DiT's LayerNorms two-pass or one-pass (None: `norm_two_pass`'s choice).
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -247,7 +258,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
-    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn)
+    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn,
+                        dit_norm_two_pass=dit_norm_two_pass)
     kernel_cfg = inference_config(cfg, dit_attn=dit_attn)  # what max_batch and uses_triton read: the DiT's attention
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
@@ -265,7 +277,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
-        "dit_attention": dit_attn, "max_batch": max_batch(kernel_cfg),
+        "dit_attention": dit_attn, "dit_norm": "two_pass" if norm_two_pass(cfg, dit_norm_two_pass) else "one_pass",
+        "max_batch": max_batch(kernel_cfg),
         **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
            if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
         "kernels": ["triton"] if uses_triton(kernel_cfg) else [],

@@ -48,24 +48,24 @@ def test_infer_bench_rounds_alternate_the_order():
 def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
     """--layout and --config-variant: one export each (layouts x [base, variants]), each timed and named."""
     out = tmp_path / "infer.json"
+    variant = "policy.dit.attn_impl=einsum policy.dit.norm_two_pass=false"
     r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1", "--iters", "2",
-                        "--warmup", "1", "--layout", "stacked", "--config-variant", "policy.dit.attn_impl=einsum",
+                        "--warmup", "1", "--layout", "stacked", "--config-variant", variant,
                         "--rounds", "1", "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     # --rounds 1: each export timed (its --iters calls) and freed in turn, no interleaved rounds
     assert res["rounds"] == 1 and all(row["timed_calls"] == 2 for row in res["results"])
     assert "round 1 of" not in r.stdout
-    assert [(row["layout"], row["config_variant"]) for row in res["results"]] == [
-        ("stacked", ""), ("stacked", "policy.dit.attn_impl=einsum")]
+    assert [(row["layout"], row["config_variant"]) for row in res["results"]] == [("stacked", ""), ("stacked", variant)]
     assert all(row["finite"] and row["p50_ms"] > 0 for row in res["results"])
-    assert set(res["exports"]) == {"stacked", "stacked policy.dit.attn_impl=einsum"}
-    assert res["exports"]["stacked"]["param_leaves"] == res["exports"]["stacked policy.dit.attn_impl=einsum"][
-        "param_leaves"]  # the same params
-    assert "stacked policy.dit.attn_impl=einsum" in r.stdout
-    # the export's default DiT attention, unless the variant names one
-    assert res["exports"]["stacked"]["dit_attention"] == "reduce"
-    assert res["exports"]["stacked policy.dit.attn_impl=einsum"]["dit_attention"] == "einsum"
+    base, var = res["exports"]["stacked"], res["exports"][f"stacked {variant}"]
+    assert set(res["exports"]) == {"stacked", f"stacked {variant}"}
+    assert base["param_leaves"] == var["param_leaves"]  # the same params
+    assert f"stacked {variant}" in r.stdout
+    # the export's default DiT attention and LayerNorms (two-pass), unless the variant names them
+    assert (base["dit_attention"], base["dit_norm"]) == ("reduce", "two_pass")
+    assert (var["dit_attention"], var["dit_norm"]) == ("einsum", "one_pass")
     bad = subprocess.run([sys.executable, "bench/infer.py", "--run", str(tmp_path), "--config-variant", "a=b"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode == 2 and "only with a random init" in bad.stderr
@@ -252,18 +252,18 @@ def test_dit_rows_name_the_block_tiles():
 @pytest.mark.bench
 def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     """--xla-opts: every attention once more, compiled with the options (rows ATTN+opts#i, the same actions);
-    --two-pass-norms: every row once more with two-pass LayerNorms (ATTN/two_pass, the same actions to float
-    rounding); --profile traces each; a malformed option is refused; the suite hands such picks to the export
-    with and without their options, and with two-pass norms."""
+    --other-norms: every row once more with the other LayerNorm formula (the export's is two-pass, ATTN/two_pass;
+    the other one-pass, ATTN: the same actions to float rounding); --profile traces each; a malformed option is
+    refused; the suite hands such picks to the export with and without their options, and with their norms."""
     out = tmp_path / "dit.json"
     r = subprocess.run([sys.executable, "bench/dit_sample.py", "--config", "tiny", "--batch", "1", "--attn", "reduce",
-                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--profile", "--two-pass-norms",
+                        "--iters", "3", "--xla-opts", "xla_cpu_enable_fast_math=false", "--profile", "--other-norms",
                         "--json-out", str(out)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     rows = res["results"]
-    assert [q["attn"] for q in rows] == ["reduce", "reduce/two_pass", "reduce+opts#1", "reduce+opts#1/two_pass"]
+    assert [q["attn"] for q in rows] == ["reduce/two_pass", "reduce", "reduce+opts#1/two_pass", "reduce+opts#1"]
     # four rows: timed in 2 interleaved rounds by default, --iters 3 -> 2 calls a round
     assert all(q["rounds"] == 2 and q["timed_calls"] == 4 for q in rows)
     assert rows[0]["xla_opts"] == {} and rows[2]["xla_opts"] == {"xla_cpu_enable_fast_math": False}
@@ -277,12 +277,14 @@ def test_dit_sample_times_each_attention_again_with_xla_options(tmp_path):
     assert bad.returncode != 0 and "--xla-opts" in bad.stderr and "KEY=VALUE" in bad.stderr
     suite = _suite()
     assert suite.dit_export_args("reduce+opts#1", rows) == [
-        "--set", "policy.dit.attn_impl=reduce", "--xla-opts", "", "--xla-opts", "xla_cpu_enable_fast_math=false"]
+        "--set", "policy.dit.attn_impl=reduce", "--set", "policy.dit.norm_two_pass=false", "--xla-opts", "",
+        "--xla-opts", "xla_cpu_enable_fast_math=false"]
     assert suite.dit_export_args("block[row_loop=false]/two_pass", []) == [
         "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=row_loop=false",
         "--set", "policy.dit.norm_two_pass=true"]
     assert suite.dit_export_args("block[num_warps=8]", []) == [
-        "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8"]
+        "--set", "policy.dit.attn_impl=block", "--set", "policy.dit.block_tiles=num_warps=8",
+        "--set", "policy.dit.norm_two_pass=false"]
 
 
 @pytest.mark.bench

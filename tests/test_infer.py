@@ -432,7 +432,7 @@ def _live_head(params: dict) -> dict:
                                            params["head"])}
 
 
-def test_reduce_attention_export_gives_the_same_actions(tmp_path):
+def test_reduce_attention_export_gives_the_same_actions(tmp_path, monkeypatch):
     """The export's default DiT attention, fused reductions (`export.DIT_ATTN` = "reduce"), samples the actions of
     an export with training's einsum attention from the same params (float32, to rounding); the manifest names
     each; dit_attn=None takes the config's."""
@@ -457,11 +457,17 @@ def test_reduce_attention_export_gives_the_same_actions(tmp_path):
     assert ex.inference_config(red, dit_attn=None).policy.dit.attn_impl == "reduce"
     assert ex.inference_config(red, dit_attn="einsum").policy.dit.attn_impl == "einsum"
     assert ex.inference_config(cfg, dit_attn=None).policy.dit.attn_impl == "einsum"
-    # the DiT's LayerNorms: the export's choice, two-pass on request, a two-pass run's kept
-    assert ex.inference_config(cfg).policy.dit.norm_two_pass == (cfg.policy.dit.norm_two_pass or ex.DIT_NORM_TWO_PASS)
-    assert ex.inference_config(cfg, dit_norm_two_pass=True).policy.dit.norm_two_pass
+    # the DiT's LayerNorms: the export's choice (two-pass) whatever the run trained with, a two-pass run's kept,
+    # either formula on request
+    assert ex.DIT_NORM_TWO_PASS and not cfg.policy.dit.norm_two_pass
+    assert ex.inference_config(cfg).policy.dit.norm_two_pass
     two = configs.override(cfg, {"policy.dit.norm_two_pass": "true"})
-    assert ex.inference_config(two, dit_norm_two_pass=False).policy.dit.norm_two_pass
+    assert ex.inference_config(two).policy.dit.norm_two_pass
+    for want in (True, False):
+        assert ex.inference_config(cfg, dit_norm_two_pass=want).policy.dit.norm_two_pass == want
+        assert ex.inference_config(two, dit_norm_two_pass=want).policy.dit.norm_two_pass == want
+    monkeypatch.setattr(ex, "DIT_NORM_TWO_PASS", False)
+    assert not ex.inference_config(cfg).policy.dit.norm_two_pass and ex.inference_config(two).policy.dit.norm_two_pass
 
 
 def test_fused_block_export(tmp_path, monkeypatch):
