@@ -216,7 +216,8 @@ def test_dit_sample_bench_times_each_attention(tmp_path):
     assert st["picked"] == _suite().pick_dit(st["results"]) and stages["infer"]["dit_attention"] == st["picked"]
     assert "error" not in stages["infer"] and stages["infer"]["results"][0]["p50_ms"] > 0
     attns = ("reduce", "pallas", "block", "block[fc2_k_step=256,row_loop=false]")
-    assert [(q["batch"], q["attn"]) for q in st["results"]] == [(1, a) for a in attns]
+    # each row in the export's LayerNorm formula (two-pass), as its name says
+    assert [(q["batch"], q["attn"]) for q in st["results"]] == [(1, a + "/two_pass") for a in attns]
     assert all(q["finite"] and q["p50_ms"] > 0 and q["max_abs"] > 0 for q in st["results"])
     for q in st["results"]:
         assert q["max_abs_diff"] == 0, q
