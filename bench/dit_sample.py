@@ -129,6 +129,8 @@ def main(argv=None) -> int:
     params = {"head": params}
     print(f"DiT: width {w.width}, depth {w.depth}, heads {w.heads}, {pcfg.diffusion.sample_steps} DDIM steps, "
           f"CFG {pcfg.diffusion.cfg_scale}; {sum(x.size for x in jax.tree.leaves(params)):,} params", flush=True)
+    ours = ex.norm_two_pass(cfg)  # the export's LayerNorm formula, then (--other-norms) the other one
+    norms = (ours, not ours) if a.other_norms else (ours,)
     rows, first = [], {}
     for b in batches:
         r = np.random.default_rng(b)
@@ -137,11 +139,9 @@ def main(argv=None) -> int:
         sm = jnp.ones((b, pcfg.state_dim), jnp.float32)
         am = jnp.ones((b, pcfg.chunk, pcfg.action_dim), jnp.float32)
         x = jnp.asarray(r.normal(size=(b, pcfg.chunk, pcfg.action_dim)), jnp.float32)
-        ours = ex.norm_two_pass(cfg)  # the export's formula, then (--other-norms) the other one
-        norms = (ours, not ours) if a.other_norms else (ours,)
         compiled = []  # (row name, opts, jitted sampler, actions, first call s): every row compiled, then timed
         for (oi, opts), base, two_pass in ((o, i, n) for o in enumerate(opt_sets) for i in impls for n in norms):
-            row = parse_row(base)._replace(opts=0 if opts is None else oi, two_pass=bool(two_pass))
+            row = parse_row(base)._replace(opts=0 if opts is None else oi, two_pass=two_pass)
             impl = row_name(row)
             f = jax.jit(dit_sampler(cfg, row.impl, row.tiles, two_pass=two_pass)[0], compiler_options=opts)
             t0 = time.perf_counter()

@@ -260,7 +260,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
     exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn,
                         dit_norm_two_pass=dit_norm_two_pass)
-    kernel_cfg = inference_config(cfg, dit_attn=dit_attn)  # what max_batch and uses_triton read: the DiT's attention
+    # what max_batch, uses_triton and the manifest read: the DiT's attention and LayerNorms, as the export runs them
+    kernel_cfg = inference_config(cfg, dit_attn=dit_attn, dit_norm_two_pass=dit_norm_two_pass)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
     stats_json = stats_to_json(stats if stats is not None else identity_stats(),
                                {"source": "run" if stats is not None else "identity"})
@@ -277,7 +278,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         "sampler": {"ddim_steps": p.diffusion.sample_steps, "cfg_scale": p.diffusion.cfg_scale},
         "compute_dtype": {"backbone": p.backbone.dtype, "dit": p.dit.dtype}, "params_dtype": params_dtype,
         "layers": "unstacked" if unstack else "stacked", "projections": "packed" if pack else "separate",
-        "dit_attention": dit_attn, "dit_norm": "two_pass" if norm_two_pass(cfg, dit_norm_two_pass) else "one_pass",
+        "dit_attention": dit_attn, "dit_norm": "two_pass" if kernel_cfg.policy.dit.norm_two_pass else "one_pass",
         "max_batch": max_batch(kernel_cfg),
         **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
            if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
