@@ -71,12 +71,14 @@ def test_encode_matches_transformers(tiny_ckpt, scan, packed):
     np.testing.assert_allclose(ours2[valid], ours[valid], atol=1e-5)
 
 
-def test_vision_tower_matches_transformers(tiny_ckpt):
+@pytest.mark.parametrize("two_pass", [False, True])
+def test_vision_tower_matches_transformers(tiny_ckpt, two_pass):
+    """Either LayerNorm formula (`vision_norm_two_pass`) gives transformers' tower."""
     import torch
 
     path, model = tiny_ckpt
     cfg, params = hf.load_paligemma(path, remat_policy="none")
-    cfg = dataclasses.replace(cfg, dtype="float32")
+    cfg = dataclasses.replace(cfg, dtype="float32", vision_norm_two_pass=two_pass)
     pix, _, _ = _inputs(cfg)
     ours = np.asarray(paligemma.encode_vision(params, cfg, pix))
     with torch.no_grad():

@@ -52,6 +52,10 @@ class PaliGemmaConfig:
     vision_mlp: int = 4304
     vision_heads: int = 16
     vision_eps: float = 1e-6
+    # The tower's LayerNorms' variance as E[(x - E[x])^2] (two passes, PyTorch's formula, as transformers' SigLIP
+    # computes it) instead of flax's one-pass E[x^2] - E[x]^2: on a GPU XLA makes each one normalisation kernel
+    # where the one-pass statistics take a reduction and a second kernel (as `DiTConfig.norm_two_pass`).
+    vision_norm_two_pass: bool = False
     # Patch positions: "learn" is SigLIP's learned table (what checkpoints hold); "sincos2d" is a fixed 2-D sin-cos
     # table (big_vision ViT's option, no parameter) for towers trained from scratch, where a random learned table
     # leaves the patch position hard to read out early in training.
@@ -290,6 +294,12 @@ def vision_attn_impl(cfg: PaliGemmaConfig) -> str:
     return "einsum" if cfg.attn_impl == "pallas" else cfg.attn_impl
 
 
+def _vision_layer_norm(cfg: PaliGemmaConfig, name: str) -> nn.LayerNorm:
+    """The tower's LayerNorm (`vision_norm_two_pass` picks the variance formula)."""
+    return nn.LayerNorm(epsilon=cfg.vision_eps, dtype=jnp.dtype(cfg.dtype), param_dtype=jnp.dtype(cfg.param_dtype),
+                        use_fast_variance=not cfg.vision_norm_two_pass, name=name)
+
+
 class VisionBlock(nn.Module):
     cfg: PaliGemmaConfig
 
@@ -300,7 +310,7 @@ class VisionBlock(nn.Module):
         pdt = jnp.dtype(cfg.param_dtype)
         n, h = cfg.vision_heads, cfg.vision_head_dim
         dense = lambda feats, name, axis=-1: nn.DenseGeneral(feats, axis=axis, dtype=dt, param_dtype=pdt, name=name)
-        y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln1")(x)
+        y = _vision_layer_norm(cfg, "ln1")(x)
         if cfg.packed_projections:
             w, b = DenseParams(cfg.vision_width, (3 * n, h), param_dtype=pdt, name="qkv")()
             q, k, v = packed_projection(y, w, b, (n, n, n), dt)
@@ -313,7 +323,7 @@ class VisionBlock(nn.Module):
             v = dense((n, h), "v")(y)
         a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None, impl=vision_attn_impl(cfg))
         x = x + dense(cfg.vision_width, "o", axis=(-2, -1))(a)
-        y = nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="ln2")(x)
+        y = _vision_layer_norm(cfg, "ln2")(x)
         y = dense(cfg.vision_mlp, "fc1")(y)
         y = nn.gelu(y, approximate=True)
         x = x + dense(cfg.vision_width, "fc2")(y)
@@ -363,7 +373,7 @@ class VisionTower(nn.Module):
             block = remat_block(VisionBlock, cfg)
             for i in range(cfg.vision_depth):
                 x, _ = block(cfg, name=f"blocks_{i}")(x, None)
-        return nn.LayerNorm(epsilon=cfg.vision_eps, dtype=dt, param_dtype=pdt, name="post_ln")(x)
+        return _vision_layer_norm(cfg, "post_ln")(x)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -465,7 +465,7 @@ def architecture_diff(a: PolicyConfig, b: PolicyConfig) -> list[str]:
     """The fields in which two policy configs compute different functions (numerics and memory fields aside)."""
     skip = {"dtype", "param_dtype", "init_std", "remat_policy", "attn_impl", "vision_attn_impl", "attn_blocks",
             "attn_logits_dtype", "scan_layers", "scan_unroll", "scan_impl", "fuse_projections",
-            "packed_projections", "norm_two_pass"}
+            "packed_projections", "norm_two_pass", "vision_norm_two_pass"}
     diff = []
     for part in ("backbone", "dit"):
         x, y = getattr(a, part), getattr(b, part)
