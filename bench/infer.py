@@ -20,7 +20,9 @@ Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the ar
 (`load(..., compiler_options=...)`) and times it again: one row per variant and batch size. Each --layout is one
 export (the param layout of `export_policy(..., unstack=..., pack=...)`), timed with every variant; each
 --config-variant is one more export per layout, of the same random params under those config overrides (the DiT's
-attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl).
+attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl). --fused both
+loads each variant once more without the artifact's fused CUDA function (`load(..., fused=False)`, rows "portable");
+a row's "function" says which of the two served it.
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`), then the whole call,
 and prints their GPU kernel time by kind and their top kernels; with WH0_BENCH_HLO_DIR set, the optimised HLO and
 the kernels of one traced call are written there (gzip).
@@ -85,7 +87,7 @@ class _Timed:
 
     def __init__(self, pol, batches, h: int, w: int, warmup: int, tag: str, hlo_tag: str, meta: dict):
         self.pol, self.tag, self.hlo_tag, self.meta = pol, tag, hlo_tag, meta
-        self.samples, self.first, self.outs, self.calls = {}, {}, {}, {}
+        self.samples, self.first, self.outs, self.calls, self.function = {}, {}, {}, {}, {}
         key = np.array([0, 1], np.uint32)
         for b in batches:
             images, instr, fov, state = _inputs(b, h, w)
@@ -100,6 +102,7 @@ class _Timed:
             obs = pre()
             fn = lambda o=obs: pol.sample_normalized(o, key)
             fn()
+            self.function[b] = pol.last_info.get("function")  # which of the artifact's functions served batch b
             for _ in range(warmup):
                 call()
             self.calls[b] = (call, pre, fn)
@@ -116,7 +119,7 @@ class _Timed:
         return {"batch": b, "p50_ms": _pct(ts, 0.5), "p90_ms": _pct(ts, 0.9), "fn_p50_ms": _pct(fs, 0.5),
                 "fn_p90_ms": _pct(fs, 0.9), "pre_p50_ms": _pct(ps, 0.5), "first_call_s": self.first[b],
                 "finite": bool(np.isfinite(out).all()), "out_shape": list(np.shape(out)), "timed_calls": len(ts),
-                **self.meta}
+                "function": self.function[b], **self.meta}
 
 
 def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
@@ -170,6 +173,10 @@ def main(argv=None) -> int:
     p.add_argument("--pack-inputs", default="off", choices=("off", "on", "both"),
                    help="load with `pack_inputs` (the small param leaves packed: fewer arguments a call; the obs "
                         "travel as one array either way); both: each XLA-option variant once without, once with")
+    p.add_argument("--fused", default="on", choices=("on", "off", "both"),
+                   help="on (the default, as `load` does): calls run the artifact's fused CUDA function where this "
+                        "machine can (`runtime.fused_choice`); off: the portable function only (`load(..., "
+                        "fused=False)`); both: each XLA-option variant once with, once without it")
     p.add_argument("--profile", action="store_true",
                    help="trace the exported function at the first batch size and print its kernel breakdown (by "
                         "model scope too: its optimised HLO is read back through the compilation cache)")
@@ -203,8 +210,10 @@ def main(argv=None) -> int:
     from wh0_jax.infer.runtime import parse_compiler_options
 
     packs = {"off": [False], "on": [True], "both": [False, True]}[a.pack_inputs]
-    variants = [((v + " packed-inputs").strip() if pk else v, parse_compiler_options(v.split()), pk)
-                for v in (a.xla_opts or [""]) for pk in packs]
+    fuses = {"on": [None], "off": [False], "both": [None, False]}[a.fused]
+    variants = [(" ".join(x for x in (v, "packed-inputs" if pk else "", "portable" if fz is False else "") if x),
+                 parse_compiler_options(v.split()), pk, fz)
+                for v in (a.xla_opts or [""]) for pk in packs for fz in fuses]
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
     t_start = time.perf_counter()
 
@@ -244,7 +253,7 @@ def main(argv=None) -> int:
             rows.append(r)
             print(f"{t.tag or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 "
                   f"{r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {r['first_call_s']:.1f} s "
-                  f"({r['timed_calls']} calls)", flush=True)
+                  f"({r['timed_calls']} calls; function {r['function']})", flush=True)
         if a.profile:
             profiles[t.tag or "default"] = _profile_fn(t.pol, batches[0], h, w, t.hlo_tag)
 
@@ -271,11 +280,12 @@ def main(argv=None) -> int:
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {name}) in "
               f"{export_s:.1f} s", flush=True)
         exports[name] = {"export_s": export_s, "artifact_mib": size_mb, "dit_attention": m["dit_attention"],
-                         "dit_norm": m["dit_norm"]}
+                         "dit_norm": m["dit_norm"], "fused": m.get("fused")}
         load_s = None
-        for vname, opts, pk in variants:
+        for vname, opts, pk, fz in variants:
             t0 = time.perf_counter()
-            pol = load(path, compiler_options=opts, verify=load_s is None, pack_inputs=pk)  # hash checked once
+            pol = load(path, compiler_options=opts, verify=load_s is None, pack_inputs=pk,  # hash checked once
+                       fused=fz)
             jax.block_until_ready(pol._params)
             if load_s is None:
                 load_s = time.perf_counter() - t0
@@ -290,7 +300,7 @@ def main(argv=None) -> int:
             hlo_tag = f"infer_b{batches[0]}_{name}_{vname or 'default'}"  # a file name by `save_hlo`
             t = _Timed(pol, batches, h, w, a.warmup, tag, hlo_tag,
                        {"xla_opts": vname, "layout": layout, "config_variant": cv, "pack_inputs": pk,
-                        "call_args": len(pol._params)})
+                        "call_args": len(pol._params), "function": pol.function})
             if rounds == 1:  # timed now, then freed before the next is loaded
                 for b in batches:
                     t.round(b, per_round)

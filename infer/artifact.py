@@ -31,6 +31,7 @@ FORMAT = "wh0-policy"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 FUNCTION = "sample.jaxexport"
+FUNCTION_FUSED = "sample_cuda_fused.jaxexport"  # optional: the same function with fused CUDA kernels (manifest "fused")
 PARAMS = "params.bin"
 STATS = "stats.json"
 CONFIG = "config.json"

@@ -101,6 +101,17 @@ DIT_ATTN = "reduce"
 DIT_NORM_TWO_PASS = True
 
 
+# The DiT attention of a second function the export writes beside the portable one, for CUDA only (None: none):
+# "pallas", the QK-norm and attention of each block as one Triton kernel. Its actions are the main function's to
+# bf16 rounding. The runtime runs it where it can (`runtime.fused_choice`: a CUDA machine with the jax that wrote
+# the artifact, Triton's IR being read back only by that jax; a call of at most its `max_batch` observations) and
+# the portable function everywhere else, so the artifact stays loadable by any jax. Measured before it was the
+# default (bench/RESULTS.md, "Exported inference on the GPU"): the DiT's sampler 1.08x at batch 1 and 1.19x at
+# batch 4 on an H100, the whole call 15.29 against 16.90 ms (batch 1) and 27.01 against 28.24 (batch 4) on an H200.
+FUSED_ATTN = "pallas"
+FUSED_PLATFORMS = ("cuda",)
+
+
 # The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
 # SigLIP's 4304 is not a multiple of the GEMM tiles, and XLA padded fc2's kernel to 4352 inside every call (27
 # pad kernels a call for the 3B export, bench/RESULTS.md).
@@ -172,22 +183,52 @@ def portable_config(cfg: configs.Config) -> configs.Config:
     return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, backbone=dataclasses.replace(bb, **swap)))
 
 
+def _lower(run_cfg: configs.Config, treedef, leaves, platforms) -> export.Exported:
+    """The sample function of run_cfg on param leaves of `treedef`, exported for `platforms`."""
+    fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
+    spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    # The DiT's fused attention is a Triton kernel on CUDA: jax.export does not promise that Triton's IR
+    # deserializes under another jax, so the runtime runs such a function only with the jax that wrote it.
+    checks = [export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if uses_triton(run_cfg) else []
+    return export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
+        spec, obs_spec(run_cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = True,
           pack: bool = True, dit_attn: str | None = DIT_ATTN, dit_norm_two_pass: bool | None = None):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`,
     the leaves those of `inference_params`: unstacked and packed as asked, the vision MLP padded)."""
+    exp, _, leaves = build_with_fused(cfg, params, platforms, unroll, unstack, pack, dit_attn, dit_norm_two_pass,
+                                      fused_attn=None)
+    return exp, leaves
+
+
+def fused_attn_of(dit_attn: str | None, platforms, fused_attn: str | None) -> str | None:
+    """The DiT attention of the fused CUDA function an export writes beside its main one, or None: only when the
+    export is for CUDA and its main function is not fused already."""
+    if fused_attn is None or "cuda" not in tuple(platforms) or dit_attn in FUSED_DIT_ATTN:
+        return None
+    if fused_attn not in FUSED_DIT_ATTN:
+        raise ExportError(f"fused_attn: {fused_attn!r}; expected one of {FUSED_DIT_ATTN} or None")
+    return fused_attn
+
+
+def build_with_fused(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True,
+                     unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
+                     dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN):
+    """-> (main Exported for `platforms`, the fused Exported for `FUSED_PLATFORMS` or None, param leaves): `build`'s
+    function, and (`fused_attn_of`) the same function with the DiT's attention `fused_attn` on the same leaves."""
     if unroll:
         params = inference_params(params, cfg, unstack, pack)
     leaves, treedef = jax.tree.flatten(params)
     run_cfg = inference_config(cfg, unstack, pack, dit_attn, dit_norm_two_pass) if unroll else cfg
-    fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
-    spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-    # The DiT's fused attention is a Triton kernel on CUDA: jax.export does not promise that Triton's IR
-    # deserializes under another jax, so the runtime loads such an artifact only with the jax that wrote it.
-    checks = [export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if uses_triton(run_cfg) else []
-    exp = export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
-        spec, obs_spec(run_cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
-    return exp, leaves
+    exp = _lower(run_cfg, treedef, leaves, platforms)
+    fused = fused_attn_of(run_cfg.policy.dit.attn_impl, platforms, fused_attn) if unroll else None
+    fused_exp = None
+    if fused is not None:
+        fused_cfg = inference_config(cfg, unstack, pack, fused, dit_norm_two_pass)
+        fused_exp = _lower(fused_cfg, treedef, leaves, FUSED_PLATFORMS)
+    return exp, fused_exp, leaves
 
 
 def _tokenizer_members(tok_dir: str | None, cfg: configs.Config, probes) -> tuple[dict, dict]:
@@ -239,7 +280,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
                   origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
                   unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
-                  dit_norm_two_pass: bool | None = None) -> dict:
+                  dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
@@ -250,6 +291,9 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     (bench/RESULTS.md, "Exported inference on the GPU").
     dit_attn: the DiT's attention in the export (default `DIT_ATTN`; None: the config's `policy.dit.attn_impl`).
     dit_norm_two_pass: the DiT's LayerNorms two-pass or one-pass (None: `norm_two_pass`'s choice).
+    fused_attn: the DiT attention of the CUDA-only function written beside the main one (default `FUSED_ATTN`;
+    None: none; also none when the export is not for CUDA or its main function is fused itself); the manifest's
+    "fused" entry describes it, and the runtime picks between the two (`runtime.fused_choice`).
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -258,8 +302,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
-    exp, leaves = build(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn,
-                        dit_norm_two_pass=dit_norm_two_pass)
+    exp, fused_exp, leaves = build_with_fused(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn,
+                                              dit_norm_two_pass=dit_norm_two_pass, fused_attn=fused_attn)
     # what max_batch, uses_triton and the manifest read: the DiT's attention and LayerNorms, as the export runs them
     kernel_cfg = inference_config(cfg, dit_attn=dit_attn, dit_norm_two_pass=dit_norm_two_pass)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
@@ -283,6 +327,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
            if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
         "kernels": ["triton"] if uses_triton(kernel_cfg) else [],
+        **({"fused": _fused_manifest(cfg, fused_exp, fused_attn, dit_norm_two_pass)} if fused_exp is not None
+           else {}),
         "param_count": int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))),  # the model's, unpadded
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order
@@ -297,9 +343,19 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     }
     members = {art.FUNCTION: bytes(exp.serialize()), art.STATS: json.dumps(stats_json, indent=1).encode(),
                art.CONFIG: cfg.to_json().encode(), **tok_members}
+    if fused_exp is not None:
+        members[art.FUNCTION_FUSED] = bytes(fused_exp.serialize())
     host = [np.asarray(jax.device_get(x)) for x in leaves]
     art.write(out, members, host, manifest)
     return art.Reader(out).manifest
+
+
+def _fused_manifest(cfg: configs.Config, fused_exp: export.Exported, fused: str,
+                    dit_norm_two_pass: bool | None) -> dict:
+    """The manifest's "fused" entry: which member, the DiT attention, platforms, batch bound and kernels."""
+    kcfg = inference_config(cfg, dit_attn=fused, dit_norm_two_pass=dit_norm_two_pass)
+    return {"member": art.FUNCTION_FUSED, "dit_attention": fused, "platforms": list(fused_exp.platforms),
+            "max_batch": max_batch(kcfg), "kernels": ["triton"] if uses_triton(kcfg) else []}
 
 
 def _probes_of(cfg: configs.Config) -> list[str]:

@@ -35,6 +35,11 @@ def main(argv: list[str]) -> int:
                         "call, and loaded only by the jax that exported it), block (each whole block as four "
                         "fused Triton kernels at sampling on CUDA, reduce elsewhere; the same bounds), config (the "
                         "run's policy.dit.attn_impl)")
+    p.add_argument("--fused-attention", default="pallas", choices=["pallas", "block", "none"],
+                   help="a second function for CUDA alone, with the DiT's attention as fused Triton kernels "
+                        "(default pallas), written beside the portable one; the runtime runs it on CUDA with the jax "
+                        "that exported it, for calls of at most policy.dit.attn_max_rows / 2 observations, and the "
+                        "portable function everywhere else; none: the portable function only")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
@@ -44,7 +49,8 @@ def main(argv: list[str]) -> int:
     prior = dict(ex.DEFAULT_PRIOR, enabled=not a.no_prior)
     kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior,
               unstack=a.layers == "unstacked", pack=a.projections == "packed",
-              dit_attn=None if a.dit_attention == "config" else a.dit_attention)
+              dit_attn=None if a.dit_attention == "config" else a.dit_attention,
+              fused_attn=None if a.fused_attention == "none" else a.fused_attention)
     t0 = time.perf_counter()
     try:
         if a.run:
@@ -63,6 +69,8 @@ def main(argv: list[str]) -> int:
     size = os.path.getsize(a.out) / 2 ** 20
     print(f"wrote {a.out} ({size:.1f} MiB) in {time.perf_counter() - t0:.1f} s: config {m['config']}, step "
           f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}, {m['layers']} layers, "
-          f"{m['projections']} projections, {m['dit_attention']} DiT attention), platforms {m['platforms']}, "
+          f"{m['projections']} projections, {m['dit_attention']} DiT attention"
+          f"{', fused ' + m['fused']['dit_attention'] + ' beside it for ' + str(m['fused']['platforms']) if 'fused' in m else ''}"
+          f"), platforms {m['platforms']}, "
           f"sha256 {m['hash'][:16]}")
     return 0

@@ -286,7 +286,8 @@ class Policy:
     """
 
     def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
-                 seed: int = 0, compiler_options: dict | None = None, pack_inputs: bool = False):
+                 seed: int = 0, compiler_options: dict | None = None, pack_inputs: bool = False,
+                 fused=None):
         self.manifest = manifest
         self.source = source
         self.image_size = int(manifest["image_size"])
@@ -314,6 +315,12 @@ class Policy:
                             ("state_mask", (types.STATE_DIM,), "float32"),
                             ("action_mask", (self.chunk, self.action_dim), "float32"))
         self._fn = jax.jit(self._program, compiler_options=self.compiler_options or None)
+        # fused: the artifact's fused CUDA function (`fused_choice`), run for calls of at most its max_batch
+        # observations; the portable function (`exported`) takes every other call.
+        self._exported_fused = fused
+        self.fused_max_batch = int(manifest["fused"]["max_batch"] or 0) if fused is not None else 0
+        self._fn_fused = (jax.jit(self._program_fused, compiler_options=self.compiler_options or None)
+                          if fused is not None else None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -353,6 +360,17 @@ class Policy:
         """The exported function on `_pack_obs`'s arrays (and packed params; traced once per batch size)."""
         leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
         return self._exported.call(leaves, *self._unpack_obs(image, small))
+
+    def _program_fused(self, bufs, image, small):
+        """`_program` with the artifact's fused function."""
+        leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
+        return self._exported_fused.call(leaves, *self._unpack_obs(image, small))
+
+    @property
+    def function(self) -> str:
+        """"fused" when calls of up to `fused_max_batch` observations run the artifact's fused CUDA function, else
+        "portable" (the main function, which every call runs when there is no fused one)."""
+        return "fused" if self._exported_fused is not None else "portable"
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _tokenize(self, text: str):
@@ -460,6 +478,8 @@ class Policy:
         batch in chunks of that size; chunk j > 0 draws its noise from key data mixed with j.
         """
         b, mb = len(obs["tokens"]), self.manifest.get("max_batch")
+        fused = self._fn_fused is not None and b <= self.fused_max_batch
+        self.last_info["function"] = "fused" if fused else "portable"
         if mb and b > mb:
             parts, bad = [], []
             for j, lo in enumerate(range(0, b, mb)):
@@ -469,7 +489,7 @@ class Policy:
                 bad += self.last_info["nonfinite"]
             self.last_info["nonfinite"] = bad
             return np.concatenate(parts, axis=0)
-        out = self._fn(self._params, *self._pack_obs(obs, key))
+        out = (self._fn_fused if fused else self._fn)(self._params, *self._pack_obs(obs, key))
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
@@ -611,8 +631,27 @@ def use_compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def fused_choice(manifest: dict, platform: str | None = None) -> tuple[bool, str]:
+    """Whether this machine can run an artifact's fused function (manifest "fused") -> (yes, why not).
+
+    It needs one of its platforms (CUDA) and the jax that exported it: its Triton kernels are serialised as
+    Triton's IR, which only the jax that wrote it reads back.
+    """
+    f = manifest.get("fused")
+    if not f:
+        return False, "the artifact holds no fused function"
+    plat = platform or platform_name()
+    if plat not in f.get("platforms", []):
+        return False, f"its fused function is for {f.get('platforms')}, and this machine's jax runs on {plat!r}"
+    made_by = manifest.get("versions", {}).get("jax")
+    if made_by != jax.__version__:
+        return False, (f"its fused function's Triton kernels were exported with jax {made_by}, and this is jax "
+                       f"{jax.__version__} (re-export here to run them)")
+    return True, ""
+
+
 def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None,
-         compiler_options: dict | None = None, pack_inputs: bool = False) -> Policy:
+         compiler_options: dict | None = None, pack_inputs: bool = False, fused: bool | None = None) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
 
     verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
@@ -624,6 +663,9 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     an unknown option raises at the first call.
     pack_inputs: the small param leaves passed to the function packed, one buffer per dtype (`Policy`; the obs
     always travel as one array); the same actions.
+    fused: run the artifact's fused CUDA function (manifest "fused", `export.FUSED_ATTN`) for calls it serves:
+    None (default) where this machine can (`fused_choice`), True or an ArtifactError saying why not, False never
+    (the portable function only). `Policy.function` says which was taken.
     """
     from jax import export
 
@@ -653,8 +695,21 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
                                         f"expects {a.dtype}{list(a.shape)}")
         stats = _read_stats(path, r.read(art.STATS))
         tok = FastTokenizer(r.read(art.TOKENIZER + m["tokenizer"]["runtime"]).decode(), m["tokenizer"]["pad_id"])
+        can, why = fused_choice(m)
+        if fused and not can:
+            raise art.ArtifactError(f"{path}: fused=True, but {why}")
+        fused_exp = None
+        if can and fused is not False:
+            member = m["fused"]["member"]
+            try:
+                fused_exp = export.deserialize(bytearray(r.read(member)))
+            except Exception as e:  # as for the main function
+                raise art.ArtifactError(f"{path}: {member} cannot be deserialized by jax {jax.__version__}: "
+                                        f"{type(e).__name__}: {e}") from e
+            if list(fused_exp.in_avals[: len(params)]) != list(want):
+                raise art.ArtifactError(f"{path}: {member} takes other params than {art.FUNCTION}")
         return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
-                      pack_inputs=pack_inputs)
+                      pack_inputs=pack_inputs, fused=fused_exp)
     finally:
         r.close()
 

@@ -608,3 +608,59 @@ def test_vitra_framing_export_and_loader_give_the_same_input(run, trained, tmp_p
         via_fov = pol_v.preprocess([bgr[..., ::-1].copy()], ["pick up the red cup"], obs["fov"].astype(np.float64),
                                    None, "right", resize_on_device=False)
         np.testing.assert_array_equal(via_fov["fov"][0], obs["fov"][0])
+
+
+def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
+    """A CUDA export holds, beside its portable function, the same function with the DiT's fused attention
+    (`export.FUSED_ATTN`) for CUDA alone; the runtime runs it only where it can (CUDA and the exporting jax) and
+    for calls of at most its max_batch observations, the portable function otherwise."""
+    cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4})
+    params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    m = ex.export_policy(cfg, params, str(tmp_path / "f.wh0"), tokenizer_dir=tok)
+    assert (m["dit_attention"], m["kernels"], m["max_batch"]) == ("reduce", [], None)
+    assert m["fused"] == {"member": art.FUNCTION_FUSED, "dit_attention": "pallas", "platforms": ["cuda"],
+                          "max_batch": 2, "kernels": ["triton"]}
+    r = art.Reader(str(tmp_path / "f.wh0"))
+    main, fused = r.read(art.FUNCTION), r.read(art.FUNCTION_FUSED)
+    assert b"xla.gpu.triton" in fused and b"xla.gpu.triton" not in main
+    assert art.FUNCTION_FUSED in m["files"]  # hashed, so `verify` covers it
+    from jax import export as jexport
+
+    fe, me = jexport.deserialize(bytearray(fused)), jexport.deserialize(bytearray(main))
+    n = len(jax.tree.leaves(ex.inference_params(params, cfg, True, True)))
+    assert fe.in_avals[:n] == me.in_avals[:n] and fe.platforms == ("cuda",)
+    # no fused function without CUDA, when asked for none, or when the main function is fused already
+    for kw in ({"platforms": ("cpu",)}, {"fused_attn": None}, {"dit_attn": "pallas"}):
+        mk = ex.export_policy(cfg, params, str(tmp_path / "n.wh0"), tokenizer_dir=tok, **kw)
+        assert "fused" not in mk and art.FUNCTION_FUSED not in mk["files"], kw
+    with pytest.raises(ex.ExportError, match="fused_attn"):
+        ex.export_policy(cfg, params, str(tmp_path / "x.wh0"), tokenizer_dir=tok, fused_attn="einsum")
+    # who runs it
+    assert runtime.fused_choice(m) == (False, runtime.fused_choice(m)[1]) and "cpu" in runtime.fused_choice(m)[1]
+    assert runtime.fused_choice(m, "cuda") == (True, "")
+    old = {**m, "versions": {**m["versions"], "jax": "0.0.1"}}
+    ok, why = runtime.fused_choice(old, "cuda")
+    assert not ok and "0.0.1" in why and jax.__version__ in why
+    assert runtime.fused_choice(mk, "cuda")[0] is False
+    pol = load(str(tmp_path / "f.wh0"))  # on this CPU: the portable function
+    assert pol.function == "portable"
+    pol.sample_normalized(pol.preprocess(*_inputs(1)), np.array([1, 2], np.uint32))
+    assert pol.last_info["function"] == "portable"
+    with pytest.raises(ArtifactError, match="fused=True.*cpu"):
+        load(str(tmp_path / "f.wh0"), fused=True)
+    # The dispatch, with the fused function exported for this CPU (where Pallas falls back to XLA's reduce path):
+    # batches up to max_batch take it, a larger one the portable function, each giving the portable actions.
+    monkeypatch.setattr(ex, "FUSED_PLATFORMS", ("cpu",))
+    mc = ex.export_policy(cfg, params, str(tmp_path / "c.wh0"), tokenizer_dir=tok, platforms=("cpu", "cuda"))
+    assert mc["fused"]["platforms"] == ["cpu"]
+    pf, pp = load(str(tmp_path / "c.wh0")), load(str(tmp_path / "c.wh0"), fused=False)
+    assert (pf.function, pp.function, pf.fused_max_batch) == ("fused", "portable", 2)
+    obs = pp.preprocess(*_inputs(3))
+    key = np.array([5, 6], np.uint32)
+    for b, want_fn in ((1, "fused"), (2, "fused"), (3, "portable")):
+        o = {k: v[:b] for k, v in obs.items()}
+        want = pp.sample_normalized(o, key)
+        got = pf.sample_normalized(o, key)
+        assert pf.last_info["function"] == want_fn and pp.last_info["function"] == "portable"
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
