@@ -318,6 +318,7 @@ class Policy:
         # fused: the artifact's fused CUDA function (`fused_choice`), run for calls of at most its max_batch
         # observations; the portable function (`exported`) takes every other call.
         self._exported_fused = fused
+        self.fused_required = False  # `load(..., fused=True)`: a failure of the fused function raises
         self.fused_max_batch = int(manifest["fused"]["max_batch"] or 0) if fused is not None else 0
         self._fn_fused = (jax.jit(self._program_fused, compiler_options=self.compiler_options or None)
                           if fused is not None else None)
@@ -489,7 +490,20 @@ class Policy:
                 bad += self.last_info["nonfinite"]
             self.last_info["nonfinite"] = bad
             return np.concatenate(parts, axis=0)
-        out = (self._fn_fused if fused else self._fn)(self._params, *self._pack_obs(obs, key))
+        args = (self._params, *self._pack_obs(obs, key))
+        if fused:
+            try:
+                out = self._fn_fused(*args)
+            except Exception as e:  # its Triton kernels failed to compile or run on this GPU: the portable one
+                if self.fused_required:
+                    raise
+                log.warning("%s: the fused function failed (%s: %.300s); running the portable one from now on",
+                            self.source or "policy", type(e).__name__, e)
+                self._exported_fused = self._fn_fused = None
+                self.last_info["function"] = "portable"
+                out = self._fn(*args)
+        else:
+            out = self._fn(*args)
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
@@ -665,7 +679,8 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     always travel as one array); the same actions.
     fused: run the artifact's fused CUDA function (manifest "fused", `export.FUSED_ATTN`) for calls it serves:
     None (default) where this machine can (`fused_choice`), True or an ArtifactError saying why not, False never
-    (the portable function only). `Policy.function` says which was taken.
+    (the portable function only). `Policy.function` says which was taken. With None, a fused function that fails
+    to compile or run on this GPU is logged and replaced by the portable one; with True the error is raised.
     """
     from jax import export
 
@@ -708,8 +723,10 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
                                         f"{type(e).__name__}: {e}") from e
             if list(fused_exp.in_avals[: len(params)]) != list(want):
                 raise art.ArtifactError(f"{path}: {member} takes other params than {art.FUNCTION}")
-        return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
-                      pack_inputs=pack_inputs, fused=fused_exp)
+        pol = Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
+                     pack_inputs=pack_inputs, fused=fused_exp)
+        pol.fused_required = bool(fused)
+        return pol
     finally:
         r.close()
 

@@ -664,3 +664,15 @@ def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
         got = pf.sample_normalized(o, key)
         assert pf.last_info["function"] == want_fn and pp.last_info["function"] == "portable"
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    # a fused function that fails on this machine is replaced by the portable one (loaded with fused=True: raised)
+    pr = load(str(tmp_path / "c.wh0"), fused=True)
+
+    def broken(*_):
+        raise RuntimeError("no kernel image for this GPU")
+
+    o = {k: v[:1] for k, v in obs.items()}
+    pf._fn_fused = pr._fn_fused = broken
+    np.testing.assert_allclose(pf.sample_normalized(o, key), pp.sample_normalized(o, key), rtol=1e-6)
+    assert pf.function == "portable" and pf.last_info["function"] == "portable"
+    with pytest.raises(RuntimeError, match="no kernel image"):
+        pr.sample_normalized(o, key)
