@@ -6,7 +6,9 @@
 The exported function is `sample(params, obs, key)` of wh0_jax.policy with the config's DDIM steps and CFG scale
 (one compiled loop, cond and uncond in one DiT batch per step), a symbolic batch `b`, and one guard: a non-finite
 action value (a numerical overflow; never seen for in-range inputs) is returned as 0 and counted per row, so the
-function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module.
+function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module;
+for a CUDA export, also once more for CUDA alone with the DiT's attention as fused Triton kernels (`FUSED_ATTN`),
+on the same params, which the runtime runs where it can (`runtime.fused_choice`).
 """
 from __future__ import annotations
 

@@ -544,6 +544,12 @@ def test_export_cli(run, tmp_path, capsys):
                      "--layers", "stacked", "--projections", "separate"]) == 0
     assert "stacked layers, separate projections" in capsys.readouterr().out
     assert load(path).manifest["layers"] == "stacked"
+    # a CUDA export writes the fused function beside the portable one unless told not to
+    assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok]) == 0
+    assert "fused pallas beside it for ['cuda']" in capsys.readouterr().out
+    assert load(path).manifest["fused"]["dit_attention"] == "pallas"
+    assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--fused-attention", "none"]) == 0
+    assert "fused" not in capsys.readouterr().out and "fused" not in load(path).manifest
     assert cli.main(["export", "--run", str(tmp_path / "nope"), "--out", path]) == 2
     assert cli.main(["export", "--run", out, "--out", path]) == 1        # no tokenizer at hand
     assert "pass --tokenizer" in capsys.readouterr().err
