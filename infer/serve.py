@@ -278,7 +278,8 @@ class PolicyServer:
         async with serve(self._handler, self.host, self.port, max_size=None, compression=None) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
-            log.info("serving %s on ws://%s:%d", self.policy.manifest.get("config"), self.host, self.port)
+            log.info("serving %s (%s function) on ws://%s:%d", self.policy.manifest.get("config"),
+                     getattr(self.policy, "function", "portable"), self.host, self.port)
             await self._stop.wait()
 
     def serve_forever(self) -> None:
