@@ -131,7 +131,7 @@ def _profile_fn(pol, b: int, h: int, w: int, tag: str = "infer") -> dict:
     pol.sample_normalized(obs, key)  # compiled (and cached) for this batch size
     t0 = time.perf_counter()
     try:  # the optimised HLO of what runs, for the model scopes: the same compile, read back from the cache
-        hlo = pol._fn.lower(pol._params, *pol._pack_obs(obs, key)).compile().as_text()
+        hlo = pol.fn_for(b).lower(pol._params, *pol._pack_obs(obs, key)).compile().as_text()
     except Exception as e:  # the breakdown by kernel kind stands without it
         print(f"optimised HLO not read back ({type(e).__name__}: {str(e)[:200]}): no model scopes", flush=True)
         hlo = None
@@ -300,7 +300,7 @@ def main(argv=None) -> int:
             hlo_tag = f"infer_b{batches[0]}_{name}_{vname or 'default'}"  # a file name by `save_hlo`
             t = _Timed(pol, batches, h, w, a.warmup, tag, hlo_tag,
                        {"xla_opts": vname, "layout": layout, "config_variant": cv, "pack_inputs": pk,
-                        "call_args": len(pol._params), "function": pol.function})
+                        "call_args": len(pol._params)})
             if rounds == 1:  # timed now, then freed before the next is loaded
                 for b in batches:
                     t.round(b, per_round)

@@ -287,7 +287,7 @@ class Policy:
 
     def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
                  seed: int = 0, compiler_options: dict | None = None, pack_inputs: bool = False,
-                 fused=None):
+                 fused=None, fused_required: bool = False):
         self.manifest = manifest
         self.source = source
         self.image_size = int(manifest["image_size"])
@@ -295,9 +295,8 @@ class Policy:
         self.chunk = int(manifest["chunk"])
         self.action_dim = int(manifest["action_dim"])
         self.framing = framing_lib.check(manifest.get("framing"), f"{source or 'artifact'}: manifest 'framing'")
-        self._exported = exported
         # Every call hands the executable the obs' small arrays and the key as one int32 array (float32 fields
-        # bit-cast, the mask as 0 / 1), split back inside the compiled program (`_program`): one host-to-device copy
+        # bit-cast, the mask as 0 / 1), split back inside the compiled program (`_compiled`): one host-to-device copy
         # where there were seven, for the same function bit for bit.
         # pack_inputs: the small param leaves (norm scales, biases: 445 of the 3B export's 712) live on the device
         # as one buffer per dtype, sliced back inside the same program: ~270 arrays a call instead of ~720.
@@ -314,14 +313,13 @@ class Policy:
                             ("fov", (types.FOV_DIM,), "float32"), ("state", (types.STATE_DIM,), "float32"),
                             ("state_mask", (types.STATE_DIM,), "float32"),
                             ("action_mask", (self.chunk, self.action_dim), "float32"))
-        self._fn = jax.jit(self._program, compiler_options=self.compiler_options or None)
+        self._fn = self._compiled(exported)
         # fused: the artifact's fused CUDA function (`fused_choice`), run for calls of at most its max_batch
-        # observations; the portable function (`exported`) takes every other call.
-        self._exported_fused = fused
-        self.fused_required = False  # `load(..., fused=True)`: a failure of the fused function raises
+        # observations; the portable function (`exported`) takes every other call. fused_required (`load(...,
+        # fused=True)`): a failure of the fused function raises instead of falling back to the portable one.
+        self._fn_fused = self._compiled(fused) if fused is not None else None
+        self.fused_required = bool(fused_required)
         self.fused_max_batch = int(manifest["fused"]["max_batch"] or 0) if fused is not None else 0
-        self._fn_fused = (jax.jit(self._program_fused, compiler_options=self.compiler_options or None)
-                          if fused is not None else None)
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -357,21 +355,24 @@ class Policy:
                       else x != 0 if kind == "bool" else x)
         return {k: obs[k] for k in OBS_ORDER}, key
 
-    def _program(self, bufs, image, small):
-        """The exported function on `_pack_obs`'s arrays (and packed params; traced once per batch size)."""
-        leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
-        return self._exported.call(leaves, *self._unpack_obs(image, small))
+    def _compiled(self, exported):
+        """An exported function on `_pack_obs`'s arrays (and packed params), jitted: traced once per batch size."""
+        def program(bufs, image, small):
+            leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
+            return exported.call(leaves, *self._unpack_obs(image, small))
 
-    def _program_fused(self, bufs, image, small):
-        """`_program` with the artifact's fused function."""
-        leaves = bufs if self._plan is None else unpack_leaves(self._plan, bufs)
-        return self._exported_fused.call(leaves, *self._unpack_obs(image, small))
+        return jax.jit(program, compiler_options=self.compiler_options or None)
+
+    def fn_for(self, b: int):
+        """The jitted function a call of b observations runs: the fused one for up to `fused_max_batch`, else the
+        portable one."""
+        return self._fn_fused if self._fn_fused is not None and b <= self.fused_max_batch else self._fn
 
     @property
     def function(self) -> str:
         """"fused" when calls of up to `fused_max_batch` observations run the artifact's fused CUDA function, else
         "portable" (the main function, which every call runs when there is no fused one)."""
-        return "fused" if self._exported_fused is not None else "portable"
+        return "fused" if self._fn_fused is not None else "portable"
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _tokenize(self, text: str):
@@ -479,7 +480,8 @@ class Policy:
         batch in chunks of that size; chunk j > 0 draws its noise from key data mixed with j.
         """
         b, mb = len(obs["tokens"]), self.manifest.get("max_batch")
-        fused = self._fn_fused is not None and b <= self.fused_max_batch
+        fn = self.fn_for(b)
+        fused = fn is self._fn_fused
         self.last_info["function"] = "fused" if fused else "portable"
         if mb and b > mb:
             parts, bad = [], []
@@ -493,13 +495,13 @@ class Policy:
         args = (self._params, *self._pack_obs(obs, key))
         if fused:
             try:
-                out = self._fn_fused(*args)
+                out = fn(*args)
             except Exception as e:  # its Triton kernels failed to compile or run on this GPU: the portable one
                 if self.fused_required:
                     raise
                 log.warning("%s: the fused function failed (%s: %.300s); running the portable one from now on",
                             self.source or "policy", type(e).__name__, e)
-                self._exported_fused = self._fn_fused = None
+                self._fn_fused = None
                 self.last_info["function"] = "portable"
                 out = self._fn(*args)
         else:
@@ -723,10 +725,8 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
                                         f"{type(e).__name__}: {e}") from e
             if list(fused_exp.in_avals[: len(params)]) != list(want):
                 raise art.ArtifactError(f"{path}: {member} takes other params than {art.FUNCTION}")
-        pol = Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
-                     pack_inputs=pack_inputs, fused=fused_exp)
-        pol.fused_required = bool(fused)
-        return pol
+        return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
+                      pack_inputs=pack_inputs, fused=fused_exp, fused_required=bool(fused))
     finally:
         r.close()
 
