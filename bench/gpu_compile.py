@@ -1,6 +1,6 @@
 """Compile the policy's GPU programs for an NVIDIA target on a machine without a GPU, and read what XLA made.
 
-    python bench/gpu_compile.py [--target h100|h200|FILE.txtpb] [--what dit,export,train]
+    python bench/gpu_compile.py [--target h100|h200|FILE.txtpb] [--what dit,export,export_fixed,train]
                                 [--config paligemma2_3b_224] [--batch 1] [--train-batch 64]
                                 [--dit-attention reduce,pallas] [--set KEY=VALUE ...] [--xla-opts "K=V [K=V ...]" ...]
                                 [--hlo-dir DIR] [--json-out FILE]
@@ -15,7 +15,8 @@ runs and nothing is autotuned (XLA's default tiles instead), so this gives no ti
 - the compile time on this machine.
 
 Programs: "dit" (the DiT's guided DDIM alone, as `bench/dit_sample.py` times it), "export" (the exported
-function at a fixed batch, as `infer.export` builds it), "train" (the train step at --train-batch, as
+function at a fixed batch, as `infer.export` builds it), "export_fixed" (the fixed-batch fused function of
+`export_policy(..., fused_batches=...)`: the decoder's flash kernels kept), "train" (the train step at --train-batch, as
 `bench/train_step.py` times it). Each --xla-opts compiles every program once more with those options.
 
 Needs the CUDA plugin of the installed jax (`pip install jax-cuda12-plugin==<jax version>`; no GPU, driver or
@@ -154,7 +155,9 @@ def _sds(x, sharding):
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
 
-def export_program(cfg, batch: int, attn: str, sharding):
+def export_program(cfg, batch: int, attn: str, sharding, fixed: bool = False):
+    """The exported function at `batch` (fixed: the fixed-batch fused function, `export.static_fused_config`: the
+    decoder's flash kernels kept where the config has them)."""
     import jax
     import jax.numpy as jnp
 
@@ -167,7 +170,8 @@ def export_program(cfg, batch: int, attn: str, sharding):
 
     leaves, treedef = jax.tree.flatten(jax.eval_shape(shapes))
     run_cfg = ex.inference_config(cfg, True, True, attn)
-    fn = jax.jit(ex.sample_function(ex.portable_config(run_cfg), treedef))
+    fn_cfg = ex.static_fused_config(run_cfg) if fixed else ex.portable_config(run_cfg)
+    fn = jax.jit(ex.sample_function(fn_cfg, treedef))
     obs = {k: _sds(v, sharding) for k, v in ex.obs_spec(run_cfg, batch=batch).items()}
     return fn, ([_sds(x, sharding) for x in leaves], obs, jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=sharding))
 
@@ -206,7 +210,7 @@ def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", default="h100", help="h100, h200 (bench/gpu_targets) or a target description file")
-    p.add_argument("--what", default="dit,export", help="comma list of dit, export, train")
+    p.add_argument("--what", default="dit,export", help="comma list of dit, export, export_fixed, train")
     p.add_argument("--config", default="paligemma2_3b_224")
     p.add_argument("--batch", type=int, default=1, help="batch of the dit and export programs")
     p.add_argument("--train-batch", type=int, default=64)
@@ -227,9 +231,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         p.error(str(e))
     whats = [w.strip() for w in a.what.split(",") if w.strip()]
-    bad = sorted(set(whats) - {"dit", "export", "train"})
+    bad = sorted(set(whats) - {"dit", "export", "export_fixed", "train"})
     if bad:
-        p.error(f"--what: unknown {bad}; expected dit, export, train")
+        p.error(f"--what: unknown {bad}; expected dit, export, export_fixed, train")
     import jax
 
     devices = gpu_devices(text)
@@ -259,8 +263,8 @@ def main(argv=None) -> int:
             if what == "dit":
                 fn, args = dit_sampler_program(cfg, attn, batch=a.batch, sharding=sharding)
                 fn = jax.jit(fn)
-            elif what == "export":
-                fn, args = export_program(cfg, a.batch, attn, sharding)
+            elif what in ("export", "export_fixed"):
+                fn, args = export_program(cfg, a.batch, attn, sharding, fixed=what == "export_fixed")
             else:
                 fn, args = train_program(cfg, a.train_batch, devices)
             hlo = os.path.join(a.hlo_dir, re.sub(r"[^\w.\-]", "_", name) + ".hlo.txt") if a.hlo_dir else None

@@ -21,8 +21,9 @@ Each --xla-opts (space-separated XLA options, e.g. command buffers) loads the ar
 export (the param layout of `export_policy(..., unstack=..., pack=...)`), timed with every variant; each
 --config-variant is one more export per layout, of the same random params under those config overrides (the DiT's
 attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl). --fused both
-loads each variant once more without the artifact's fused CUDA function (`load(..., fused=False)`, rows "portable");
-a row's "function" says which of the two served it.
+loads each variant once more without the artifact's fused CUDA functions (`load(..., fused=False)`, rows "portable"),
+--fused all also once with the fused function of the symbolic batch only (rows "symbolic"; `--fused-batches B,...`
+has the export write fixed-batch fused functions); a row's "function" says which function served it.
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`), then the whole call,
 and prints their GPU kernel time by kind and their top kernels; with WH0_BENCH_HLO_DIR set, the optimised HLO and
 the kernels of one traced call are written there (gzip).
@@ -173,10 +174,15 @@ def main(argv=None) -> int:
     p.add_argument("--pack-inputs", default="off", choices=("off", "on", "both"),
                    help="load with `pack_inputs` (the small param leaves packed: fewer arguments a call; the obs "
                         "travel as one array either way); both: each XLA-option variant once without, once with")
-    p.add_argument("--fused", default="on", choices=("on", "off", "both"),
-                   help="on (the default, as `load` does): calls run the artifact's fused CUDA function where this "
+    p.add_argument("--fused", default="on", choices=("on", "off", "both", "all"),
+                   help="on (the default, as `load` does): calls run the artifact's fused CUDA functions where this "
                         "machine can (`runtime.fused_choice`); off: the portable function only (`load(..., "
-                        "fused=False)`); both: each XLA-option variant once with, once without it")
+                        "fused=False)`); both: each XLA-option variant once with, once without them; all: as both, "
+                        "and once more with the fused function of the symbolic batch only (`load(..., "
+                        "fused_static=False)`, rows \"symbolic\")")
+    p.add_argument("--fused-batches", default=None, metavar="B[,B...]",
+                   help="batch sizes the export also writes fixed-batch fused functions for (`export_policy(..., "
+                        "fused_batches=...)`; default: the export's, `export.FUSED_BATCHES`); 'none' for none")
     p.add_argument("--profile", action="store_true",
                    help="trace the exported function at the first batch size and print its kernel breakdown (by "
                         "model scope too: its optimised HLO is read back through the compilation cache)")
@@ -210,8 +216,16 @@ def main(argv=None) -> int:
     from wh0_jax.infer.runtime import parse_compiler_options
 
     packs = {"off": [False], "on": [True], "both": [False, True]}[a.pack_inputs]
-    fuses = {"on": [None], "off": [False], "both": [None, False]}[a.fused]
-    variants = [(" ".join(x for x in (v, "packed-inputs" if pk else "", "portable" if fz is False else "") if x),
+    fuses = {"on": [None], "off": [False], "both": [None, False], "all": [None, "symbolic", False]}[a.fused]
+    fused_batches = None
+    if a.fused_batches is not None:
+        try:
+            fused_batches = () if a.fused_batches == "none" else tuple(
+                int(x) for x in a.fused_batches.split(",") if x.strip())
+        except ValueError:
+            p.error(f"--fused-batches {a.fused_batches!r}: expected a comma list of batch sizes or 'none'")
+    variants = [(" ".join(x for x in (v, "packed-inputs" if pk else "",
+                                      {False: "portable", "symbolic": "symbolic"}.get(fz, "")) if x),
                  parse_compiler_options(v.split()), pk, fz)
                 for v in (a.xla_opts or [""]) for pk in packs for fz in fuses]
     batches = [int(b) for b in a.batch.split(",") if b.strip()]
@@ -263,7 +277,8 @@ def main(argv=None) -> int:
         unstack, pack = layout.startswith("unstacked"), layout.endswith("+packed")
         name = f"{layout} {cv}".strip()  # the export's name in rows, profiles and `exports`
         if a.run:
-            m = ex.export_run(a.run, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack)
+            m = ex.export_run(a.run, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack,
+                              **({} if fused_batches is None else {"fused_batches": fused_batches}))
         else:
             from wh0_jax import configs
 
@@ -274,7 +289,8 @@ def main(argv=None) -> int:
             # one that names the DiT's LayerNorm formula gets it, one-pass included (None: the export's choice)
             two_pass = cfg.policy.dit.norm_two_pass if "policy.dit.norm_two_pass" in sets else None
             m = ex.export_random(cfg, path, params_dtype=a.params_dtype, unstack=unstack, pack=pack,
-                                 dit_attn=dit_attn, dit_norm_two_pass=two_pass)
+                                 dit_attn=dit_attn, dit_norm_two_pass=two_pass,
+                                 **({} if fused_batches is None else {"fused_batches": fused_batches}))
         export_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 2 ** 20
         print(f"exported {m['config']} ({m['param_count']:,} params, {size_mb:.0f} MiB, {name}) in "
@@ -285,7 +301,7 @@ def main(argv=None) -> int:
         for vname, opts, pk, fz in variants:
             t0 = time.perf_counter()
             pol = load(path, compiler_options=opts, verify=load_s is None, pack_inputs=pk,  # hash checked once
-                       fused=fz)
+                       fused=None if fz == "symbolic" else fz, fused_static=fz != "symbolic")
             jax.block_until_ready(pol._params)
             if load_s is None:
                 load_s = time.perf_counter() - t0

@@ -8,10 +8,12 @@ The exported function is `sample(params, obs, key)` of wh0_jax.policy with the c
 action value (a numerical overflow; never seen for in-range inputs) is returned as 0 and counted per row, so the
 function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module;
 for a CUDA export, also once more for CUDA alone with the DiT's attention as fused Triton kernels (`FUSED_ATTN`),
-on the same params, which the runtime runs where it can (`runtime.fused_choice`).
+on the same params, which the runtime runs where it can (`runtime.fused_choice`), and (`FUSED_BATCHES`, none by
+default) for fixed batch sizes with the decoder's flash attention too.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -113,6 +115,20 @@ DIT_NORM_TWO_PASS = True
 FUSED_ATTN = "pallas"
 FUSED_PLATFORMS = ("cuda",)
 
+# Batch sizes for which a CUDA export also writes the fused function with that batch fixed (none by default: not yet
+# timed against the symbolic one). A fixed batch lets the decoder's attention run as the Pallas flash kernels with
+# the soft-cap that training runs (`attn_impl="pallas"`, where the config has it; a Triton grid cannot take the
+# symbolic batch), and the DiT's attention kernel take its rows as they are, not padded to `attn_max_rows`: XLA's
+# deviceless compile of the 3B export at batch 1 for an H100 makes 2,193 kernels a call of it against 2,341 of the
+# symbolic fused function (bench/RESULTS.md). The runtime runs such a function for calls of exactly that many
+# observations, under the same conditions as the fused one (`runtime.fused_choice`).
+FUSED_BATCHES: tuple[int, ...] = ()
+
+
+def fused_static_member(batch: int) -> str:
+    """The artifact member of the fused CUDA function of one fixed batch size."""
+    return f"sample_cuda_fused_b{int(batch)}.jaxexport"
+
 
 # The vision MLP's width in the export, rounded up to this multiple with zero weights (`policy.pad_vision_mlp`):
 # SigLIP's 4304 is not a multiple of the GEMM tiles, and XLA padded fc2's kernel to 4352 inside every call (27
@@ -185,23 +201,45 @@ def portable_config(cfg: configs.Config) -> configs.Config:
     return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, backbone=dataclasses.replace(bb, **swap)))
 
 
-def _lower(run_cfg: configs.Config, treedef, leaves, platforms) -> export.Exported:
-    """The sample function of run_cfg on param leaves of `treedef`, exported for `platforms`."""
-    fn = jax.jit(sample_function(portable_config(run_cfg), treedef))
+def static_fused_config(cfg: configs.Config) -> configs.Config:
+    """`portable_config(cfg)` with the decoder's attention kept as the config has it: "pallas" (the flash kernels
+    with the soft-cap; Triton, so only for a function of a fixed batch lowered for CUDA alone) stays "pallas"."""
+    out = portable_config(cfg)
+    if cfg.policy.backbone.attn_impl != "pallas":
+        return out
+    bb = dataclasses.replace(out.policy.backbone, attn_impl="pallas")
+    return dataclasses.replace(out, policy=dataclasses.replace(out.policy, backbone=bb))
+
+
+def decoder_attention(cfg: configs.Config, batch="b", platforms=("cuda",)) -> str:
+    """The decoder attention a function of cfg lowered at `batch` for `platforms` runs: the config's "pallas" for
+    a fixed batch lowered for CUDA alone, else the portable path's."""
+    if isinstance(batch, int) and tuple(platforms) == ("cuda",):
+        return static_fused_config(cfg).policy.backbone.attn_impl
+    return portable_config(cfg).policy.backbone.attn_impl
+
+
+def _lower(run_cfg: configs.Config, treedef, leaves, platforms, batch="b") -> export.Exported:
+    """The sample function of run_cfg on param leaves of `treedef`, exported for `platforms` at `batch` (a symbolic
+    dimension when a str; a fixed batch for CUDA alone also keeps the decoder's flash kernels, `decoder_attention`)."""
+    flash = decoder_attention(run_cfg, batch, platforms) == "pallas"
+    fn_cfg = static_fused_config(run_cfg) if flash else portable_config(run_cfg)
+    fn = jax.jit(sample_function(fn_cfg, treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-    # The DiT's fused attention is a Triton kernel on CUDA: jax.export does not promise that Triton's IR
-    # deserializes under another jax, so the runtime runs such a function only with the jax that wrote it.
-    checks = [export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if uses_triton(run_cfg) else []
-    return export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
-        spec, obs_spec(run_cfg), jax.ShapeDtypeStruct((2,), jnp.uint32))
+    # The fused attentions are Triton kernels on CUDA: jax.export does not promise that Triton's IR deserializes
+    # under another jax, so the runtime runs such a function only with the jax that wrote it.
+    checks = [export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if uses_triton(run_cfg) or flash else []
+    with paligemma.lowering_for_gpu() if flash else contextlib.nullcontext():
+        return export.export(fn, platforms=tuple(platforms), disabled_checks=checks)(
+            spec, obs_spec(run_cfg, batch), jax.ShapeDtypeStruct((2,), jnp.uint32))
 
 
 def build(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True, unstack: bool = True,
           pack: bool = True, dit_attn: str | None = DIT_ATTN, dit_norm_two_pass: bool | None = None):
     """-> (jax.export.Exported, param leaves) of the policy's sample for `platforms` (unrolled: `inference_config`,
     the leaves those of `inference_params`: unstacked and packed as asked, the vision MLP padded)."""
-    exp, _, leaves = build_with_fused(cfg, params, platforms, unroll, unstack, pack, dit_attn, dit_norm_two_pass,
-                                      fused_attn=None)
+    exp, _, leaves, _ = build_with_fused(cfg, params, platforms, unroll, unstack, pack, dit_attn, dit_norm_two_pass,
+                                         fused_attn=None)
     return exp, leaves
 
 
@@ -217,20 +255,35 @@ def fused_attn_of(dit_attn: str | None, platforms, fused_attn: str | None) -> st
 
 def build_with_fused(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"), unroll: bool = True,
                      unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
-                     dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN):
-    """-> (main Exported for `platforms`, the fused Exported for `FUSED_PLATFORMS` or None, param leaves): `build`'s
-    function, and (`fused_attn_of`) the same function with the DiT's attention `fused_attn` on the same leaves."""
+                     dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN,
+                     fused_batches=FUSED_BATCHES):
+    """-> (main Exported for `platforms`, the fused Exported for `FUSED_PLATFORMS` or None, param leaves, {batch:
+    fixed-batch fused Exported}): `build`'s function, (`fused_attn_of`) the same function with the DiT's attention
+    `fused_attn` on the same leaves, and that fused function once more per size of `fused_batches` with the batch
+    fixed (none without a fused function)."""
+    batches = check_fused_batches(fused_batches)
     if unroll:
         params = inference_params(params, cfg, unstack, pack)
     leaves, treedef = jax.tree.flatten(params)
     run_cfg = inference_config(cfg, unstack, pack, dit_attn, dit_norm_two_pass) if unroll else cfg
     exp = _lower(run_cfg, treedef, leaves, platforms)
     fused = fused_attn_of(run_cfg.policy.dit.attn_impl, platforms, fused_attn) if unroll else None
-    fused_exp = None
+    fused_exp, static = None, {}
     if fused is not None:
         fused_cfg = inference_config(cfg, unstack, pack, fused, dit_norm_two_pass)
         fused_exp = _lower(fused_cfg, treedef, leaves, FUSED_PLATFORMS)
-    return exp, fused_exp, leaves
+        static = {n: _lower(fused_cfg, treedef, leaves, FUSED_PLATFORMS, batch=n) for n in batches}
+    return exp, fused_exp, leaves, static
+
+
+def check_fused_batches(batches) -> tuple[int, ...]:
+    """fused_batches -> sorted distinct positive ints (an ExportError names a bad entry)."""
+    out = set()
+    for n in batches or ():
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 1:
+            raise ExportError(f"fused_batches: {n!r} is not a positive batch size")
+        out.add(int(n))
+    return tuple(sorted(out))
 
 
 def _tokenizer_members(tok_dir: str | None, cfg: configs.Config, probes) -> tuple[dict, dict]:
@@ -282,7 +335,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
                   origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
                   unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
-                  dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN) -> dict:
+                  dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN,
+                  fused_batches=FUSED_BATCHES) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
     stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
@@ -296,6 +350,9 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     fused_attn: the DiT attention of the CUDA-only function written beside the main one (default `FUSED_ATTN`;
     None: none; also none when the export is not for CUDA or its main function is fused itself); the manifest's
     "fused" entry describes it, and the runtime picks between the two (`runtime.fused_choice`).
+    fused_batches: batch sizes for which the fused function is also written with the batch fixed (default
+    `FUSED_BATCHES`), the decoder's flash kernels in it where the config has them; the "fused" entry's "static" list
+    names each (batch, member, decoder attention), and the runtime runs one for calls of exactly its batch.
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -304,8 +361,9 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     elif params_dtype != "stored":
         raise ExportError(f"params_dtype: {params_dtype!r}; expected 'stored' or 'compute'")
     dit_attn = dit_attn or cfg.policy.dit.attn_impl  # the attention the export runs, as the manifest names it
-    exp, fused_exp, leaves = build_with_fused(cfg, params, platforms, unstack=unstack, pack=pack, dit_attn=dit_attn,
-                                              dit_norm_two_pass=dit_norm_two_pass, fused_attn=fused_attn)
+    exp, fused_exp, leaves, static = build_with_fused(cfg, params, platforms, unstack=unstack, pack=pack,
+                                                      dit_attn=dit_attn, dit_norm_two_pass=dit_norm_two_pass,
+                                                      fused_attn=fused_attn, fused_batches=fused_batches)
     # what max_batch, uses_triton and the manifest read: the DiT's attention and LayerNorms, as the export runs them
     kernel_cfg = inference_config(cfg, dit_attn=dit_attn, dit_norm_two_pass=dit_norm_two_pass)
     tok_members, tok_info = _tokenizer_members(tokenizer_dir, cfg, probe_texts)
@@ -329,8 +387,8 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
         **({"dit_block_tiles": kernel_cfg.policy.dit.block_tiles}
            if kernel_cfg.policy.dit.attn_impl == "block" and kernel_cfg.policy.dit.block_tiles else {}),
         "kernels": ["triton"] if uses_triton(kernel_cfg) else [],
-        **({"fused": _fused_manifest(cfg, fused_exp, fused_attn, dit_norm_two_pass)} if fused_exp is not None
-           else {}),
+        **({"fused": _fused_manifest(cfg, fused_exp, fused_attn, dit_norm_two_pass, static)}
+           if fused_exp is not None else {}),
         "param_count": int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))),  # the model's, unpadded
         "inputs": {"params": f"{n_params} leaves (params index)",
                    **{k: _aval_json(a) for k, a in zip(sorted(OBS_ORDER), exp.in_avals[n_params:])},  # jax's dict order
@@ -347,17 +405,24 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
                art.CONFIG: cfg.to_json().encode(), **tok_members}
     if fused_exp is not None:
         members[art.FUNCTION_FUSED] = bytes(fused_exp.serialize())
+    for n, e in static.items():
+        members[fused_static_member(n)] = bytes(e.serialize())
     host = [np.asarray(jax.device_get(x)) for x in leaves]
     art.write(out, members, host, manifest)
     return art.Reader(out).manifest
 
 
 def _fused_manifest(cfg: configs.Config, fused_exp: export.Exported, fused: str,
-                    dit_norm_two_pass: bool | None) -> dict:
-    """The manifest's "fused" entry: which member, the DiT attention, platforms, batch bound and kernels."""
+                    dit_norm_two_pass: bool | None, static: dict | None = None) -> dict:
+    """The manifest's "fused" entry: which member, the DiT attention, platforms, batch bound and kernels; with
+    fixed-batch functions, "static": [{batch, member, decoder_attention}] for each."""
     kcfg = inference_config(cfg, dit_attn=fused, dit_norm_two_pass=dit_norm_two_pass)
-    return {"member": art.FUNCTION_FUSED, "dit_attention": fused, "platforms": list(fused_exp.platforms),
-            "max_batch": max_batch(kcfg), "kernels": ["triton"] if uses_triton(kcfg) else []}
+    out = {"member": art.FUNCTION_FUSED, "dit_attention": fused, "platforms": list(fused_exp.platforms),
+           "max_batch": max_batch(kcfg), "kernels": ["triton"] if uses_triton(kcfg) else []}
+    if static:
+        out["static"] = [{"batch": n, "member": fused_static_member(n),
+                          "decoder_attention": decoder_attention(kcfg, n, e.platforms)} for n, e in static.items()]
+    return out
 
 
 def _probes_of(cfg: configs.Config) -> list[str]:

@@ -40,6 +40,10 @@ def main(argv: list[str]) -> int:
                         "(default pallas), written beside the portable one; the runtime runs it on CUDA with the jax "
                         "that exported it, for calls of at most policy.dit.attn_max_rows / 2 observations, and the "
                         "portable function everywhere else; none: the portable function only")
+    p.add_argument("--fused-batches", default=None, metavar="B[,B...]",
+                   help="batch sizes for which the fused function is also written with the batch fixed, the "
+                        "decoder's flash kernels in it where the config has them (default: none); the runtime runs "
+                        "one for calls of exactly that many observations")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
@@ -51,6 +55,13 @@ def main(argv: list[str]) -> int:
               unstack=a.layers == "unstacked", pack=a.projections == "packed",
               dit_attn=None if a.dit_attention == "config" else a.dit_attention,
               fused_attn=None if a.fused_attention == "none" else a.fused_attention)
+    if a.fused_batches is not None:
+        try:
+            kw["fused_batches"] = tuple(int(x) for x in a.fused_batches.split(",") if x.strip())
+        except ValueError:
+            print(f"wh0 export: --fused-batches {a.fused_batches!r}: expected a comma list of batch sizes",
+                  file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     try:
         if a.run:
@@ -71,6 +82,7 @@ def main(argv: list[str]) -> int:
           f"{m['step']}, {m['param_count']:,} params ({m['params_dtype']}, {m['layers']} layers, "
           f"{m['projections']} projections, {m['dit_attention']} DiT attention"
           f"{', fused ' + m['fused']['dit_attention'] + ' beside it for ' + str(m['fused']['platforms']) if 'fused' in m else ''}"
+          f"{', fixed batches ' + str([x['batch'] for x in m['fused']['static']]) if m.get('fused', {}).get('static') else ''}"
           f"), platforms {m['platforms']}, "
           f"sha256 {m['hash'][:16]}")
     return 0

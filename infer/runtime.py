@@ -287,7 +287,7 @@ class Policy:
 
     def __init__(self, exported, params: list, manifest: dict, stats: dict, tokenizer, source: str = "",
                  seed: int = 0, compiler_options: dict | None = None, pack_inputs: bool = False,
-                 fused=None, fused_required: bool = False):
+                 fused=None, fused_required: bool = False, fused_static: dict | None = None):
         self.manifest = manifest
         self.source = source
         self.image_size = int(manifest["image_size"])
@@ -320,6 +320,9 @@ class Policy:
         self._fn_fused = self._compiled(fused) if fused is not None else None
         self.fused_required = bool(fused_required)
         self.fused_max_batch = int(manifest["fused"]["max_batch"] or 0) if fused is not None else 0
+        # fused_static: {batch: the fused function with that batch fixed} (manifest "fused" "static"), run for
+        # calls of exactly that many observations before the fused one.
+        self._fn_static = {int(n): self._compiled(e) for n, e in (fused_static or {}).items()}
         # The crop's resize to the model's size on the accelerator (a few microseconds there, about a
         # millisecond per frame of OpenCV on the host); on a CPU-only machine OpenCV stays faster.
         self.resize_on_device = platform_name() != "cpu"
@@ -364,15 +367,29 @@ class Policy:
         return jax.jit(program, compiler_options=self.compiler_options or None)
 
     def fn_for(self, b: int):
-        """The jitted function a call of b observations runs: the fused one for up to `fused_max_batch`, else the
-        portable one."""
+        """The jitted function a call of b observations runs: the fused one of that fixed batch where the artifact
+        has it, else the fused one for up to `fused_max_batch`, else the portable one."""
+        if b in self._fn_static:
+            return self._fn_static[b]
         return self._fn_fused if self._fn_fused is not None and b <= self.fused_max_batch else self._fn
+
+    def function_for(self, b: int) -> str:
+        """The name of `fn_for(b)`: "fused_static", "fused" or "portable"."""
+        fn = self.fn_for(b)
+        return "portable" if fn is self._fn else "fused" if fn is self._fn_fused else "fused_static"
 
     @property
     def function(self) -> str:
-        """"fused" when calls of up to `fused_max_batch` observations run the artifact's fused CUDA function, else
-        "portable" (the main function, which every call runs when there is no fused one)."""
-        return "fused" if self._fn_fused is not None else "portable"
+        """"fused" when calls of up to `fused_max_batch` observations (or of a fixed batch of the artifact's) run
+        a fused CUDA function, else "portable" (the main function, which every call runs when there is no fused
+        one)."""
+        return "fused" if self._fn_fused is not None or self._fn_static else "portable"
+
+    def _drop(self, fn) -> None:
+        """A fused function that failed: later calls take the next choice of `fn_for`."""
+        self._fn_static = {n: f for n, f in self._fn_static.items() if f is not fn}
+        if fn is self._fn_fused:
+            self._fn_fused = None
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _tokenize(self, text: str):
@@ -480,9 +497,7 @@ class Policy:
         batch in chunks of that size; chunk j > 0 draws its noise from key data mixed with j.
         """
         b, mb = len(obs["tokens"]), self.manifest.get("max_batch")
-        fn = self.fn_for(b)
-        fused = fn is self._fn_fused
-        self.last_info["function"] = "fused" if fused else "portable"
+        self.last_info["function"] = self.function_for(b)
         if mb and b > mb:
             parts, bad = [], []
             for j, lo in enumerate(range(0, b, mb)):
@@ -493,19 +508,22 @@ class Policy:
             self.last_info["nonfinite"] = bad
             return np.concatenate(parts, axis=0)
         args = (self._params, *self._pack_obs(obs, key))
-        if fused:
+        while True:
+            fn = self.fn_for(b)
+            if fn is self._fn:
+                out = fn(*args)
+                break
             try:
                 out = fn(*args)
-            except Exception as e:  # its Triton kernels failed to compile or run on this GPU: the portable one
+                break
+            except Exception as e:  # its Triton kernels failed to compile or run on this GPU: the next choice
                 if self.fused_required:
                     raise
-                log.warning("%s: the fused function failed (%s: %.300s); running the portable one from now on",
-                            self.source or "policy", type(e).__name__, e)
-                self._fn_fused = None
-                self.last_info["function"] = "portable"
-                out = self._fn(*args)
-        else:
-            out = self._fn(*args)
+                name = self.function_for(b)
+                self._drop(fn)
+                log.warning("%s: the %s function failed (%s: %.300s); running the %s one from now on",
+                            self.source or "policy", name, type(e).__name__, e, self.function_for(b))
+                self.last_info["function"] = self.function_for(b)
         actions, bad = (np.asarray(x) for x in jax.device_get(out))  # both outputs in one transfer wait
         if bad.any():
             log.warning("policy produced %s non-finite action values (set to 0) in rows %s", bad.sum().tolist(),
@@ -667,7 +685,8 @@ def fused_choice(manifest: dict, platform: str | None = None) -> tuple[bool, str
 
 
 def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | None = None,
-         compiler_options: dict | None = None, pack_inputs: bool = False, fused: bool | None = None) -> Policy:
+         compiler_options: dict | None = None, pack_inputs: bool = False, fused: bool | None = None,
+         fused_static: bool = True) -> Policy:
     """Loads a `.wh0` artifact -> Policy (params put on jax's default device; nothing is compiled yet).
 
     verify: recompute the sha256 of every member against the manifest (seconds for a 3B model).
@@ -683,6 +702,8 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
     None (default) where this machine can (`fused_choice`), True or an ArtifactError saying why not, False never
     (the portable function only). `Policy.function` says which was taken. With None, a fused function that fails
     to compile or run on this GPU is logged and replaced by the portable one; with True the error is raised.
+    fused_static: with a fused function, also run the artifact's fixed-batch ones (manifest "fused" "static") for
+    calls of exactly their batch (False: the fused function of the symbolic batch only).
     """
     from jax import export
 
@@ -715,18 +736,24 @@ def load(path: str, *, verify: bool = True, seed: int = 0, compile_cache: str | 
         can, why = fused_choice(m)
         if fused and not can:
             raise art.ArtifactError(f"{path}: fused=True, but {why}")
-        fused_exp = None
-        if can and fused is not False:
-            member = m["fused"]["member"]
+        fused_exp, static = None, {}
+
+        def read_fn(member):
             try:
-                fused_exp = export.deserialize(bytearray(r.read(member)))
-            except Exception as e:  # as for the main function
+                e = export.deserialize(bytearray(r.read(member)))
+            except Exception as err:  # as for the main function
                 raise art.ArtifactError(f"{path}: {member} cannot be deserialized by jax {jax.__version__}: "
-                                        f"{type(e).__name__}: {e}") from e
-            if list(fused_exp.in_avals[: len(params)]) != list(want):
+                                        f"{type(err).__name__}: {err}") from err
+            if list(e.in_avals[: len(params)]) != list(want):
                 raise art.ArtifactError(f"{path}: {member} takes other params than {art.FUNCTION}")
+            return e
+
+        if can and fused is not False:
+            fused_exp = read_fn(m["fused"]["member"])
+            if fused_static:
+                static = {int(x["batch"]): read_fn(x["member"]) for x in m["fused"].get("static", [])}
         return Policy(exported, params, m, stats, tok, source=path, seed=seed, compiler_options=compiler_options,
-                      pack_inputs=pack_inputs, fused=fused_exp, fused_required=bool(fused))
+                      pack_inputs=pack_inputs, fused=fused_exp, fused_required=bool(fused), fused_static=static)
     finally:
         r.close()
 

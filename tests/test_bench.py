@@ -72,6 +72,25 @@ def test_infer_bench_times_each_layout_and_config_variant(tmp_path):
 
 
 @pytest.mark.bench
+def test_infer_bench_fused_all_and_fixed_batches(tmp_path):
+    """--fused all --fused-batches: an export with a fixed-batch fused function, loaded three ways (every fused
+    function, the symbolic one only, the portable one), each row naming what served it (on a CPU: the portable)."""
+    out = tmp_path / "infer.json"
+    r = subprocess.run([sys.executable, "bench/infer.py", "--config", "tiny", "--batch", "1", "--iters", "2",
+                        "--warmup", "1", "--fused", "all", "--fused-batches", "1", "--rounds", "1",
+                        "--json-out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [row["xla_opts"] for row in res["results"]] == ["", "symbolic", "portable"]
+    assert all(row["function"] == "portable" and row["finite"] for row in res["results"])
+    fused = res["exports"]["unstacked+packed"]["fused"]
+    assert [x["batch"] for x in fused["static"]] == [1]
+    bad = subprocess.run([sys.executable, "bench/infer.py", "--fused-batches", "one"], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode == 2 and "--fused-batches" in bad.stderr
+
+
+@pytest.mark.bench
 def test_infer_bench_runs_and_writes_json(tmp_path):
     """bench/infer.py end to end on a tiny random export (CPU), with a config override and the host resize."""
     out = tmp_path / "infer.json"

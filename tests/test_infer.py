@@ -682,3 +682,55 @@ def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
     assert pf.function == "portable" and pf.last_info["function"] == "portable"
     with pytest.raises(RuntimeError, match="no kernel image"):
         pr.sample_normalized(o, key)
+
+
+def test_fixed_batch_fused_functions(tmp_path, monkeypatch):
+    """`fused_batches`: the fused function once more per batch size with the batch fixed, for CUDA alone, the
+    decoder's flash kernels in it where the config has attn_impl "pallas"; the runtime runs one for calls of exactly
+    its batch, before the symbolic fused function, with the portable actions, and drops it when it fails."""
+    cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4, "data.prompt_len": 16,
+                                                 "policy.backbone.attn_impl": "pallas"})  # 22 tokens: flash
+    params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
+    tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
+    m = ex.export_policy(cfg, params, str(tmp_path / "s.wh0"), tokenizer_dir=tok, fused_batches=(1,))
+    assert m["fused"]["static"] == [{"batch": 1, "member": ex.fused_static_member(1), "decoder_attention": "pallas"}]
+    r = art.Reader(str(tmp_path / "s.wh0"))
+    sym, fixed = r.read(art.FUNCTION_FUSED), r.read(ex.fused_static_member(1))
+    assert ex.fused_static_member(1) in m["files"]
+    from jax import export as jexport
+
+    fe, se = jexport.deserialize(bytearray(fixed)), jexport.deserialize(bytearray(sym))
+    # the decoder's flash kernels are Triton calls beside the DiT's: more of them in the fixed-batch function
+    calls = [e.mlir_module().count("xla.gpu.triton") for e in (fe, se)]
+    assert calls[0] > calls[1] > 0, calls
+    n = len(jax.tree.leaves(ex.inference_params(params, cfg, True, True)))
+    assert fe.in_avals[:n] == se.in_avals[:n] and fe.platforms == ("cuda",)
+    assert fe.in_avals[n].shape[0] == 1 and not isinstance(se.in_avals[n].shape[0], int)
+    for bad in ((0,), ("2",), (True,)):
+        with pytest.raises(ex.ExportError, match="fused_batches"):
+            ex.export_policy(cfg, params, str(tmp_path / "x.wh0"), tokenizer_dir=tok, fused_batches=bad)
+    # The dispatch, with every fused function exported for this CPU (the decoder then takes its einsum path).
+    monkeypatch.setattr(ex, "FUSED_PLATFORMS", ("cpu",))
+    mc = ex.export_policy(cfg, params, str(tmp_path / "c.wh0"), tokenizer_dir=tok, fused_batches=(3, 1))
+    assert [(x["batch"], x["decoder_attention"]) for x in mc["fused"]["static"]] == [(1, "einsum"), (3, "einsum")]
+    pf, pp = load(str(tmp_path / "c.wh0")), load(str(tmp_path / "c.wh0"), fused=False)
+    ps = load(str(tmp_path / "c.wh0"), fused_static=False)
+    obs = pp.preprocess(*_inputs(4))
+    key = np.array([5, 6], np.uint32)
+    assert (pf.function_for(4), ps.function_for(3)) == ("portable", "portable")  # past both bounds; not loaded
+    for b, runs in ((1, ((pf, "fused_static"), (ps, "fused"))), (2, ((pf, "fused"),)), (3, ((pf, "fused_static"),))):
+        o = {k: v[:b] for k, v in obs.items()}
+        want = pp.sample_normalized(o, key)
+        for pol, name in runs:
+            got = pol.sample_normalized(o, key)
+            assert pol.last_info["function"] == name, (b, name)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    # a fixed-batch function that fails is dropped: its batch goes to the symbolic fused function
+    def broken(*_):
+        raise RuntimeError("no kernel image for this GPU")
+
+    pf._fn_static[1] = broken
+    o = {k: v[:1] for k, v in obs.items()}
+    np.testing.assert_allclose(pf.sample_normalized(o, key), pp.sample_normalized(o, key), rtol=1e-5,
+                               atol=1e-6)
+    assert pf.last_info["function"] == "fused" and 1 not in pf._fn_static and 3 in pf._fn_static

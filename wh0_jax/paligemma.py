@@ -25,6 +25,8 @@ as PaliGemma's prefix and as transformers 4.x did for a forward without labels; 
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import math
 from typing import Literal
@@ -217,6 +219,21 @@ def make_attn_mask(input_mask: Bool[Array, "b s"], mask_ar: Int[Array, "b s"] | 
 
 _FLASH_MIN_QUERIES = 16  # fewer query rows (the one-query last layer) take the einsum path
 
+# True while a function is traced for CUDA alone on a host whose jax is not on a GPU (`lowering_for_gpu`).
+_LOWERING_FOR_GPU: contextvars.ContextVar = contextvars.ContextVar("paligemma_lowering_for_gpu", default=False)
+
+
+@contextlib.contextmanager
+def lowering_for_gpu():
+    """While active, attn_impl "pallas" takes its GPU path (the Triton kernels, not the einsum fallback) whatever
+    `jax.default_backend()` is: for tracing a function that is lowered for CUDA alone (`jax.export` with
+    platforms=("cuda",)), as the export's fused CUDA functions are, from any host."""
+    token = _LOWERING_FOR_GPU.set(True)
+    try:
+        yield
+    finally:
+        _LOWERING_FOR_GPU.reset(token)
+
 
 def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32", kv_valid=None, blocks=None):
     """Multi-head attention with grouped kv heads.
@@ -229,7 +246,7 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
     `blocks` (`flash_attention.Blocks`).
     """
     if impl == "pallas":
-        on_gpu = jax.default_backend() == "gpu"
+        on_gpu = jax.default_backend() == "gpu" or _LOWERING_FOR_GPU.get()
         if q.shape[1] >= _FLASH_MIN_QUERIES and (on_gpu or flash_attention.INTERPRET_OFF_GPU):
             if kv_valid is None:
                 raise ValueError("attn_impl='pallas' needs the key-validity mask kv_valid [b, s]")
