@@ -118,10 +118,11 @@ FUSED_PLATFORMS = ("cuda",)
 # Batch sizes for which a CUDA export also writes the fused function with that batch fixed (none by default: not yet
 # timed against the symbolic one). A fixed batch lets the decoder's attention run as the Pallas flash kernels with
 # the soft-cap that training runs (`attn_impl="pallas"`, where the config has it; a Triton grid cannot take the
-# symbolic batch), and the DiT's attention kernel take its rows as they are, not padded to `attn_max_rows`: XLA's
-# deviceless compile of the 3B export at batch 1 for an H100 makes 2,193 kernels a call of it against 2,341 of the
-# symbolic fused function (bench/RESULTS.md). The runtime runs such a function for calls of exactly that many
-# observations, under the same conditions as the fused one (`runtime.fused_choice`).
+# symbolic batch), and the DiT's attention kernel read and write its 18 tokens in place, with neither the padding to
+# `attn_max_rows` rows nor a slice after it: XLA's deviceless compile of the 3B export at batch 1 for an H100 makes
+# 2,073 kernels a call of it against 2,341 of the symbolic fused function (bench/RESULTS.md, "Deviceless GPU
+# compiles"). The runtime runs such a function for calls of exactly that many observations, under the same
+# conditions as the fused one (`runtime.fused_choice`).
 FUSED_BATCHES: tuple[int, ...] = ()
 
 

@@ -3,6 +3,8 @@ path, padded symbolic rows included; the primitive lowers to the Triton kernel f
 CPU in one multi-platform export; it has no gradient."""
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,6 +92,15 @@ def test_primitive_lowers_per_platform(qk_norm):
     assert exp.platforms == ("cpu", "cuda") and "__gpu$xla.gpu.triton" in exp.mlir_module()
     cpu_only = export.export(f, platforms=["cpu"])(*spec)
     assert "triton" not in cpu_only.mlir_module()
+    # A symbolic row count pads qkv (rows and tokens) for the kernel and slices its output; a static one neither:
+    # the kernel masks its loads and stores past the 18th token.
+    def ops(*sp):  # the StableHLO ops of the function lowered for CUDA at these shapes
+        text = export.export(f, platforms=["cuda"], disabled_checks=CHECKS)(*sp).mlir_module()
+        return set(re.findall(r"stablehlo\.(\w+)", text)) | ({"triton"} if "xla.gpu.triton" in text else set())
+
+    sym, fixed = ops(*spec), ops(jax.ShapeDtypeStruct((4, 18, 3, 12, 64), jnp.bfloat16), *spec[1:])
+    assert {"dynamic_pad", "real_dynamic_slice", "triton"} <= sym
+    assert "triton" in fixed and not {op for op in fixed if "pad" in op or "slice" in op}, fixed
     qkv, wq, wk = _inputs(n=4, heads=12, h=64, dtype=jnp.bfloat16)
     want = np.asarray(jax.jit(lambda *a: attention_reference(*a, kind=qk_norm))(qkv, wq, wk), np.float32)
     np.testing.assert_array_equal(np.asarray(exp.call(qkv, wq, wk), np.float32), want)

@@ -9,9 +9,10 @@
 So a multi-platform `jax.export` holds both, and each platform runs its own. The kernel takes plain arrays; the
 model that calls it owns the reference.
 
-Triton kernels take static shapes: the tokens are padded to a power of two, and a symbolic row count (an export's
-2 x batch) to `max_rows`, so such an export's batch is bounded (`export.symbolic_shape(..., constraints=...)`).
-Padded rows are skipped. Forward only: training uses "einsum" or "reduce".
+Triton kernels take static shapes and power-of-two blocks: a program's block spans the tokens rounded up to a power
+of two. With a static row count its loads and stores past the last token are masked (no padded copy of qkv, no
+slice of the output); a symbolic row count (an export's 2 x batch) is padded to `max_rows`, the tokens with it, so
+such an export's batch is bounded (`export.symbolic_shape(..., constraints=...)`). Padded rows are skipped. Forward only: training uses "einsum" or "reduce".
 """
 from __future__ import annotations
 
@@ -77,18 +78,32 @@ def attend(q, k, v, w_q, w_k, keep, eps: float, qk_norm: str):
     return jnp.dot(p, v, preferred_element_type=f32).astype(dt)
 
 
-def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float, qk_norm: str):
-    """Program (row r, head i): q, k, v [S, h] of the padded block -> o [S, h] (rows past n_ref[0] skipped)."""
+def _kernel(n_ref, qkv_ref, wq_ref, wk_ref, o_ref, *, s: int, eps: float, qk_norm: str, masked: bool):
+    """Program (row r, head i): q, k, v [S, h] of the row's block -> o [S, h] (rows past n_ref[0] skipped).
+
+    The block spans S = `padded_tokens(s)` tokens. masked: the arrays hold s tokens, and the loads past token s
+    (zeros) and the stores are masked; else they hold S (padded)."""
     r = pl.program_id(0)
 
     @pl.when(r < n_ref[0])
     def _():
-        tokens = qkv_ref.shape[1]
+        from jax.experimental.pallas import triton as pltriton
+
+        tokens, h = qkv_ref.shape[1], qkv_ref.shape[-1]
+        live = jax.lax.broadcasted_iota(jnp.int32, (1, tokens, 1, 1, h), 1) < s
+
+        def load(j):  # slices of length one, not integer indices: masked loads take those on every backend
+            if not masked:
+                return qkv_ref[0, :, j, 0, :]
+            return pltriton.load(qkv_ref.at[:, :, j:j + 1, :, :], mask=live, other=0).reshape(tokens, h)
+
         rows = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 0)
         cols = jax.lax.broadcasted_iota(jnp.int32, (tokens, tokens), 1)
-        o = attend(qkv_ref[0, :, 0, 0, :], qkv_ref[0, :, 1, 0, :], qkv_ref[0, :, 2, 0, :], wq_ref[...],
-                   wk_ref[...], (cols <= rows) & (cols < s), eps, qk_norm)
-        o_ref[0, :, 0, :] = o.astype(o_ref.dtype)
+        o = attend(load(0), load(1), load(2), wq_ref[...], wk_ref[...], (cols <= rows) & (cols < s), eps, qk_norm)
+        if masked:
+            pltriton.store(o_ref, o.astype(o_ref.dtype).reshape(1, tokens, 1, h), mask=live.reshape(1, tokens, 1, h))
+        else:
+            o_ref[0, :, 0, :] = o.astype(o_ref.dtype)
 
 
 def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k: Float[Array, "h"],
@@ -112,19 +127,25 @@ def pallas_attention(qkv: Float[Array, "n s 3 H h"], w_q: Float[Array, "h"], w_k
         raise ValueError("dit_attention: the row count is symbolic (an export); the kernel needs max_rows, the "
                          "most rows (2 x batch) the export serves")
     sp = padded_tokens(s)
-    padded = jax.lax.pad(qkv, jnp.zeros((), qkv.dtype), ((0, rows - n, 0), (0, sp - s, 0)) + ((0, 0, 0),) * 3)
+    # A static row count (a fixed-batch function): the blocks' loads and stores masked past the last token, so no
+    # padded copy of qkv and no slice of the output. A symbolic one: the rows padded anyway, the tokens with them.
+    masked = rows == n
+    x = qkv if masked else jax.lax.pad(qkv, jnp.zeros((), qkv.dtype),
+                                       ((0, rows - n, 0), (0, sp - s, 0)) + ((0, 0, 0),) * 3)
     count = jnp.asarray(n, jnp.int32).reshape(1)
     out = pl.pallas_call(
-        functools.partial(_kernel, s=s, eps=eps, qk_norm=qk_norm),
-        out_shape=jax.ShapeDtypeStruct((rows, sp, heads, h), qkv.dtype),
+        functools.partial(_kernel, s=s, eps=eps, qk_norm=qk_norm, masked=masked),
+        out_shape=jax.ShapeDtypeStruct((rows, s if masked else sp, heads, h), qkv.dtype),
         grid=(rows, heads),
         in_specs=[pl.BlockSpec((1,), lambda r, i: (0,)),
                   pl.BlockSpec((1, sp, 3, 1, h), lambda r, i: (r, 0, 0, i, 0)),
                   pl.BlockSpec((h,), lambda r, i: (0,)), pl.BlockSpec((h,), lambda r, i: (0,))],
         out_specs=pl.BlockSpec((1, sp, 1, h), lambda r, i: (r, 0, i, 0)),
         compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
-        interpret=interpret, name="dit_attention")(count, padded, w_q, w_k)
-    return jax.lax.slice_in_dim(jax.lax.slice_in_dim(out, 0, n, axis=0), 0, s, axis=1).reshape(n, s, heads * h)
+        interpret=interpret, name="dit_attention")(count, x, w_q, w_k)
+    if not masked:
+        out = jax.lax.slice_in_dim(jax.lax.slice_in_dim(out, 0, n, axis=0), 0, s, axis=1)
+    return out.reshape(n, s, heads * h)
 
 
 # ---- the primitive: the kernel on CUDA, the caller's XLA path on every other platform ---------------------------
