@@ -9,7 +9,7 @@ action value (a numerical overflow; never seen for in-range inputs) is returned 
 function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module;
 for a CUDA export, also once more for CUDA alone with the DiT's attention as fused Triton kernels (`FUSED_ATTN`),
 on the same params, which the runtime runs where it can (`runtime.fused_choice`), and (`FUSED_BATCHES`, none by
-default) for fixed batch sizes with the decoder's flash attention too.
+default) for fixed batch sizes with the backbone's attention as flash kernels too.
 """
 from __future__ import annotations
 
@@ -116,13 +116,13 @@ FUSED_ATTN = "pallas"
 FUSED_PLATFORMS = ("cuda",)
 
 # Batch sizes for which a CUDA export also writes the fused function with that batch fixed (none by default: not yet
-# timed against the symbolic one). A fixed batch lets the decoder's attention run as the Pallas flash kernels with
-# the soft-cap that training runs (`attn_impl="pallas"`, where the config has it; a Triton grid cannot take the
-# symbolic batch), and the DiT's attention kernel read and write its 18 tokens in place, with neither the padding to
-# `attn_max_rows` rows nor a slice after it: XLA's deviceless compile of the 3B export at batch 1 for an H100 makes
-# 2,073 kernels a call of it against 2,341 of the symbolic fused function (bench/RESULTS.md, "Deviceless GPU
-# compiles"). The runtime runs such a function for calls of exactly that many observations, under the same
-# conditions as the fused one (`runtime.fused_choice`).
+# timed against the symbolic one). A Triton grid cannot take the symbolic batch; with it fixed, the backbone's
+# attention runs as the Pallas flash kernels (`static_fused_config`: the decoder's soft-capped ones where the config
+# has `attn_impl="pallas"`, the vision tower's), and the DiT's attention kernel reads and writes its 18 tokens in
+# place, with neither the padding to `attn_max_rows` rows nor a slice after it: XLA's deviceless compile of the 3B
+# export at batch 1 for an H100 makes 1,993 kernels a call of it against 2,341 of the symbolic fused function
+# (bench/RESULTS.md, "Deviceless GPU compiles"). The runtime runs such a function for calls of exactly that many
+# observations, under the same conditions as the fused one (`runtime.fused_choice`).
 FUSED_BATCHES: tuple[int, ...] = ()
 
 
@@ -203,27 +203,30 @@ def portable_config(cfg: configs.Config) -> configs.Config:
 
 
 def static_fused_config(cfg: configs.Config) -> configs.Config:
-    """`portable_config(cfg)` with the decoder's attention kept as the config has it: "pallas" (the flash kernels
-    with the soft-cap; Triton, so only for a function of a fixed batch lowered for CUDA alone) stays "pallas"."""
+    """`portable_config(cfg)` with the backbone's attention on the Pallas flash kernels (Triton, so only for a
+    function of a fixed batch lowered for CUDA alone): the decoder's where the config has "pallas" (the soft-capped
+    kernels it trained with), the vision tower's always (no soft-cap and no mask; its head dim padded with zeros to a
+    power of two). The same function to float rounding."""
     out = portable_config(cfg)
-    if cfg.policy.backbone.attn_impl != "pallas":
-        return out
-    bb = dataclasses.replace(out.policy.backbone, attn_impl="pallas")
+    swap = {"vision_attn_impl": "pallas"}
+    if cfg.policy.backbone.attn_impl == "pallas":
+        swap["attn_impl"] = "pallas"
+    bb = dataclasses.replace(out.policy.backbone, **swap)
     return dataclasses.replace(out, policy=dataclasses.replace(out.policy, backbone=bb))
 
 
-def decoder_attention(cfg: configs.Config, batch="b", platforms=("cuda",)) -> str:
-    """The decoder attention a function of cfg lowered at `batch` for `platforms` runs: the config's "pallas" for
-    a fixed batch lowered for CUDA alone, else the portable path's."""
-    if isinstance(batch, int) and tuple(platforms) == ("cuda",):
-        return static_fused_config(cfg).policy.backbone.attn_impl
-    return portable_config(cfg).policy.backbone.attn_impl
+def fused_attentions(cfg: configs.Config, batch="b", platforms=("cuda",)) -> dict:
+    """{"decoder": ..., "vision": ...}: the backbone's attentions in a function of cfg lowered at `batch` for
+    `platforms`: `static_fused_config`'s for a fixed batch lowered for CUDA alone, else the portable path's."""
+    fixed = isinstance(batch, int) and tuple(platforms) == ("cuda",)
+    bb = (static_fused_config(cfg) if fixed else portable_config(cfg)).policy.backbone
+    return {"decoder": bb.attn_impl, "vision": paligemma.vision_attn_impl(bb)}
 
 
 def _lower(run_cfg: configs.Config, treedef, leaves, platforms, batch="b") -> export.Exported:
     """The sample function of run_cfg on param leaves of `treedef`, exported for `platforms` at `batch` (a symbolic
-    dimension when a str; a fixed batch for CUDA alone also keeps the decoder's flash kernels, `decoder_attention`)."""
-    flash = decoder_attention(run_cfg, batch, platforms) == "pallas"
+    dimension when a str; a fixed batch for CUDA alone also runs the backbone's flash kernels, `fused_attentions`)."""
+    flash = "pallas" in fused_attentions(run_cfg, batch, platforms).values()
     fn_cfg = static_fused_config(run_cfg) if flash else portable_config(run_cfg)
     fn = jax.jit(sample_function(fn_cfg, treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
@@ -352,8 +355,9 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
     None: none; also none when the export is not for CUDA or its main function is fused itself); the manifest's
     "fused" entry describes it, and the runtime picks between the two (`runtime.fused_choice`).
     fused_batches: batch sizes for which the fused function is also written with the batch fixed (default
-    `FUSED_BATCHES`), the decoder's flash kernels in it where the config has them; the "fused" entry's "static" list
-    names each (batch, member, decoder attention), and the runtime runs one for calls of exactly its batch.
+    `FUSED_BATCHES`), the backbone's attention on the flash kernels in it (`static_fused_config`); the "fused"
+    entry's "static" list names each (batch, member, decoder and vision attention), and the runtime runs one for
+    calls of exactly its batch.
     """
     from wh0_jax.data.stats import identity_stats, stats_to_json
 
@@ -422,7 +426,8 @@ def _fused_manifest(cfg: configs.Config, fused_exp: export.Exported, fused: str,
            "max_batch": max_batch(kcfg), "kernels": ["triton"] if uses_triton(kcfg) else []}
     if static:
         out["static"] = [{"batch": n, "member": fused_static_member(n),
-                          "decoder_attention": decoder_attention(kcfg, n, e.platforms)} for n, e in static.items()]
+                          **{f"{k}_attention": v for k, v in fused_attentions(kcfg, n, e.platforms).items()}}
+                         for n, e in static.items()]
     return out
 
 

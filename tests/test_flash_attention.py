@@ -100,6 +100,25 @@ def test_policy_with_pallas_attention_is_the_same_function(monkeypatch):
     assert float(jnp.abs(g_ref["llm"]["layers"]["q"]["kernel"][0]).max()) > 0  # a layer on the kernels
 
 
+def test_vision_tower_on_the_flash_kernels_is_the_same_function(monkeypatch):
+    """vision_attn_impl='pallas': the tower's attention on the flash kernels (all keys valid, no soft-cap), its head
+    dim 24 padded with zeros to 32: the same cognition feature as the einsum path."""
+    monkeypatch.setattr(flash_attention, "INTERPRET_OFF_GPU", True)
+    cfg = get("tiny").policy
+    bb = dataclasses.replace(cfg.backbone, image_size=56, vision_width=48, vision_heads=2)  # 16 patches, head dim 24
+    cfg = dataclasses.replace(cfg, backbone=bb)
+    fcfg = dataclasses.replace(cfg, backbone=dataclasses.replace(bb, vision_attn_impl="pallas",
+                                                                 attn_blocks=(16, 16, 16, 16, 4, 2)))
+    assert bb.num_patches >= paligemma._FLASH_MIN_QUERIES and bb.vision_head_dim == 24
+    params = policy.init(cfg, jax.random.key(0))
+    obs = policy.example_batch(cfg, 2, jax.random.key(1), prompt_len=6)
+    run = lambda c: jax.jit(lambda p: policy.cognition(p, c, obs))  # noqa: E731
+    assert "pallas_call" in str(jax.make_jaxpr(lambda p: policy.cognition(p, fcfg, obs))(params))
+    assert "pallas_call" not in str(jax.make_jaxpr(lambda p: policy.cognition(p, cfg, obs))(params))
+    want = np.asarray(run(cfg)(params))
+    np.testing.assert_allclose(np.asarray(run(fcfg)(params)), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+
+
 def test_export_of_a_pallas_config_uses_the_einsum_path(monkeypatch):
     """A run trained with attn_impl='pallas' exports (cpu and cuda) without the Triton calls, which have no
     serialisation guarantee (nor a symbolic batch): the exported function takes the einsum path, the same

@@ -686,14 +686,16 @@ def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
 
 def test_fixed_batch_fused_functions(tmp_path, monkeypatch):
     """`fused_batches`: the fused function once more per batch size with the batch fixed, for CUDA alone, the
-    decoder's flash kernels in it where the config has attn_impl "pallas"; the runtime runs one for calls of exactly
-    its batch, before the symbolic fused function, with the portable actions, and drops it when it fails."""
+    backbone's attention on the flash kernels in it (the decoder's where the config has attn_impl "pallas"); the
+    runtime runs one for calls of exactly its batch, before the symbolic fused function, with the portable actions,
+    and drops it when it fails."""
     cfg = configs.override(configs.get("tiny"), {"policy.dit.attn_max_rows": 4, "data.prompt_len": 16,
                                                  "policy.backbone.attn_impl": "pallas"})  # 22 tokens: flash
     params = _live_head(policy.init(cfg.policy, jax.random.key(0)))
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
     m = ex.export_policy(cfg, params, str(tmp_path / "s.wh0"), tokenizer_dir=tok, fused_batches=(1,))
-    assert m["fused"]["static"] == [{"batch": 1, "member": ex.fused_static_member(1), "decoder_attention": "pallas"}]
+    assert m["fused"]["static"] == [{"batch": 1, "member": ex.fused_static_member(1), "decoder_attention": "pallas",
+                                     "vision_attention": "pallas"}]
     r = art.Reader(str(tmp_path / "s.wh0"))
     sym, fixed = r.read(art.FUNCTION_FUSED), r.read(ex.fused_static_member(1))
     assert ex.fused_static_member(1) in m["files"]
@@ -712,7 +714,8 @@ def test_fixed_batch_fused_functions(tmp_path, monkeypatch):
     # The dispatch, with every fused function exported for this CPU (the decoder then takes its einsum path).
     monkeypatch.setattr(ex, "FUSED_PLATFORMS", ("cpu",))
     mc = ex.export_policy(cfg, params, str(tmp_path / "c.wh0"), tokenizer_dir=tok, fused_batches=(3, 1))
-    assert [(x["batch"], x["decoder_attention"]) for x in mc["fused"]["static"]] == [(1, "einsum"), (3, "einsum")]
+    assert [(x["batch"], x["decoder_attention"], x["vision_attention"]) for x in mc["fused"]["static"]] == [
+        (1, "einsum", "einsum"), (3, "einsum", "einsum")]
     pf, pp = load(str(tmp_path / "c.wh0")), load(str(tmp_path / "c.wh0"), fused=False)
     ps = load(str(tmp_path / "c.wh0"), fused_static=False)
     obs = pp.preprocess(*_inputs(4))

@@ -89,11 +89,13 @@ class PaliGemmaConfig:
     # memory (bench/RESULTS.md, "Step options").
     remat_policy: RematPolicy = "dots_with_no_batch_dims_saveable"
     # "pallas": the decoder's attention as fused kernels with the soft-cap (`kernels/flash_attention.py`) on a GPU, the
-    # einsum path elsewhere; the vision tower (head dim 72) and the one-query last layer keep the einsum path.
+    # einsum path elsewhere; the one-query last layer keeps the einsum path, and the vision tower its own choice.
     attn_impl: AttnImpl = "einsum"
     # The vision tower's attention. SigLIP has no soft-cap, so the fused "cudnn" kernel is exact there (the export
-    # swaps it for einsum: `infer.export.portable_config`). None: the decoder's choice ("pallas" -> "einsum").
-    vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla"] | None = None
+    # swaps it for einsum: `infer.export.portable_config`); "pallas": the flash kernels of the decoder's "pallas"
+    # (forward; its head dim padded with zeros to a power of two), which a fixed-batch fused export function runs
+    # (`infer.export.static_fused_config`). None: the decoder's choice ("pallas" -> "einsum").
+    vision_attn_impl: Literal["einsum", "einsum_head_major", "cudnn", "xla", "pallas"] | None = None
     # Tiles of the "pallas" kernels (`flash_attention.Blocks`, in its field order): forward q, k; backward q, k;
     # warps; pipeline stages; then optionally the grouped-kv-head mode, the backward's warps and stages, the
     # backward's form and ragged (no padding). The default, the fastest in the whole step (bench/RESULTS.md, "Step
@@ -250,8 +252,14 @@ def _dot_attention(q, k, v, mask, *, scale, softcap, impl, logits_dtype="float32
         if q.shape[1] >= _FLASH_MIN_QUERIES and (on_gpu or flash_attention.INTERPRET_OFF_GPU):
             if kv_valid is None:
                 raise ValueError("attn_impl='pallas' needs the key-validity mask kv_valid [b, s]")
-            return flash_attention.attention(q, k, v, kv_valid, scale=scale, softcap=softcap, blocks=blocks,
-                                             interpret=not on_gpu)
+            h = q.shape[-1]
+            hp = max(16, 1 << (h - 1).bit_length())  # the kernels' head dim: a power of two; zeros add nothing
+            if hp != h:
+                pad = lambda x: jnp.pad(x, [(0, 0)] * 3 + [(0, hp - h)])  # noqa: E731
+                q, k, v = pad(q), pad(k), pad(v)
+            out = flash_attention.attention(q, k, v, kv_valid, scale=scale, softcap=softcap, blocks=blocks,
+                                            interpret=not on_gpu)
+            return out[..., :h] if hp != h else out
         impl = "einsum"
     if impl in ("cudnn", "xla"):
         if softcap is not None:
@@ -338,7 +346,11 @@ class VisionBlock(nn.Module):
             q = dense((n, h), "q")(y)
             k = dense((n, h), "k")(y)
             v = dense((n, h), "v")(y)
-        a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None, impl=vision_attn_impl(cfg))
+        impl = vision_attn_impl(cfg)
+        flash = {}
+        if impl == "pallas":  # every patch sees every patch: all keys valid
+            flash = dict(kv_valid=jnp.ones(k.shape[:2], bool), blocks=flash_attention.Blocks(*cfg.attn_blocks))
+        a = _dot_attention(q, k, v, None, scale=h ** -0.5, softcap=None, impl=impl, **flash)
         x = x + dense(cfg.vision_width, "o", axis=(-2, -1))(a)
         y = _vision_layer_norm(cfg, "ln2")(x)
         y = dense(cfg.vision_mlp, "fc1")(y)
