@@ -23,7 +23,9 @@ export (the param layout of `export_policy(..., unstack=..., pack=...)`), timed 
 attention is the export's default, `export.DIT_ATTN`, unless a variant sets policy.dit.attn_impl). --fused both
 loads each variant once more without the artifact's fused CUDA functions (`load(..., fused=False)`, rows "portable"),
 --fused all also once with the fused function of the symbolic batch only (rows "symbolic"; `--fused-batches B,...`
-has the export write fixed-batch fused functions); a row's "function" says which function served it.
+has the export write fixed-batch fused functions); a row's "function" says which function served it, and its
+"max_abs_diff" how far its first call's actions (the same inputs and key in every loaded policy) are from those of
+the export's first row.
 --profile traces the exported function of each variant at the first batch size (`jax.profiler`), then the whole call,
 and prints their GPU kernel time by kind and their top kernels; with WH0_BENCH_HLO_DIR set, the optimised HLO and
 the kernels of one traced call are written there (gzip).
@@ -261,13 +263,19 @@ def main(argv=None) -> int:
             write_json(a.json_out, {"bench": "infer", "partial": True, "device": device(), "results": rows,
                                     "exports": exports, "profiles": profiles, "peer": peers, "rounds": rounds})
 
+    refs = {}  # export -> {batch: the first call's actions of its first finished variant}
+
     def finish(t):  # one loaded policy's rows (and profile) from its samples
+        ref = refs.setdefault((t.meta["layout"], t.meta["config_variant"]), dict(t.outs))
         for b in batches:
-            r = {**t.row(b), "rounds": rounds}
+            # each loaded policy's first call at b has the same inputs and key: its actions against the first's
+            diff = float(np.abs(np.asarray(t.outs[b], np.float64) - np.asarray(ref[b], np.float64)).max())
+            r = {**t.row(b), "rounds": rounds, "max_abs_diff": diff}
             rows.append(r)
             print(f"{t.tag or 'default'} batch {b}: call p50 {r['p50_ms']:.2f} ms, p90 {r['p90_ms']:.2f}; fn p50 "
                   f"{r['fn_p50_ms']:.2f}; pre p50 {r['pre_p50_ms']:.2f}; first call {r['first_call_s']:.1f} s "
-                  f"({r['timed_calls']} calls; function {r['function']})", flush=True)
+                  f"({r['timed_calls']} calls; function {r['function']}; actions within {diff:.3g} of the "
+                  f"export's first row, largest {float(np.abs(ref[b]).max()):.3g})", flush=True)
         if a.profile:
             profiles[t.tag or "default"] = _profile_fn(t.pol, batches[0], h, w, t.hlo_tag)
 

@@ -83,6 +83,7 @@ def test_infer_bench_fused_all_and_fixed_batches(tmp_path):
     res = json.loads(out.read_text())
     assert [row["xla_opts"] for row in res["results"]] == ["", "symbolic", "portable"]
     assert all(row["function"] == "portable" and row["finite"] for row in res["results"])
+    assert all(row["max_abs_diff"] == 0.0 for row in res["results"])  # one function, the same key: the same actions
     fused = res["exports"]["unstacked+packed"]["fused"]
     assert [x["batch"] for x in fused["static"]] == [1]
     bad = subprocess.run([sys.executable, "bench/infer.py", "--fused-batches", "one"], capture_output=True,
