@@ -42,8 +42,9 @@ def main(argv: list[str]) -> int:
                         "portable function everywhere else; none: the portable function only")
     p.add_argument("--fused-batches", default=None, metavar="B[,B...]",
                    help="batch sizes for which the fused function is also written with the batch fixed, the "
-                        "decoder's flash kernels in it where the config has them (default: none); the runtime runs "
-                        "one for calls of exactly that many observations")
+                        "backbone's attention on the flash kernels in it (the decoder's where the config has them, "
+                        "the vision tower's) (default: none); the runtime runs one for calls of exactly that many "
+                        "observations")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
