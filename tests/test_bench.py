@@ -493,3 +493,20 @@ def test_train_run_bench_measures_wh0_train_beside_the_bare_step(tmp_path):
     assert c["step"] == 4 and c["save_s"] > 0 and c["lost_s"] >= c["save_s"] and c["after_windows"] == 2
     assert c["write_s"] > 0  # reported at the latest with the next save, which waits for this one
     assert "wh0 train / bare" in r.stdout and res["commit"] and res["command"].startswith("python bench/")
+
+
+@pytest.mark.bench
+def test_call_gaps_bench_runs_and_reports_a_refused_option(tmp_path):
+    """bench/call_gaps.py on the tiny DiT: dispatch, call and queued times for reused and fresh inputs; an XLA
+    option this jax does not know is a failed row beside the others."""
+    out = tmp_path / "gaps.json"
+    r = subprocess.run([sys.executable, "bench/call_gaps.py", "--config", "tiny", "--batch", "1", "--attn", "reduce",
+                        "--iters", "4", "--xla-opts", "xla_no_such_option=true", "--json-out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    ok = [row for row in res["results"] if "error" not in row]
+    assert [row["inputs"] for row in ok] == ["same", "fresh"]
+    assert all(0 < row["dispatch_ms"] and 0 < row["queued_ms"] and 0 < row["call_ms"] for row in ok)
+    (bad,) = [row for row in res["results"] if "error" in row]
+    assert "xla_no_such_option" in bad["error"] and "call - queued" in r.stdout
