@@ -13,8 +13,10 @@ prefix-LM mask of PaliGemma's prefix (every query row must see at least one vali
 Sequences are padded to the block sizes outside the kernels, or (`Blocks.ragged`) not at all: the kernels mask
 their loads and stores past the end of the sequence.
 
-`interpret=True` runs the same kernels through Pallas' interpreter on any backend (the CPU tests use it); the
-kernels' Triton calls have no jax.export compatibility guarantee, so the exported policy uses the einsum path.
+`interpret=True` runs the same kernels through Pallas' interpreter on any backend (the CPU tests use it). The
+kernels' Triton calls have no jax.export compatibility guarantee and take no symbolic batch, so the exported policy's
+portable and symbolic functions use the einsum path; only its fixed-batch fused CUDA functions run these kernels
+(`infer.export.static_fused_config`), under the jax that exported them.
 """
 from __future__ import annotations
 
