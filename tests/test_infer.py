@@ -734,6 +734,6 @@ def test_fixed_batch_fused_functions(tmp_path, monkeypatch):
 
     pf._fn_static[1] = broken
     o = {k: v[:1] for k, v in obs.items()}
-    np.testing.assert_allclose(pf.sample_normalized(o, key), pp.sample_normalized(o, key), rtol=1e-5,
-                               atol=1e-6)
+    want = pp.sample_normalized(o, key)
+    np.testing.assert_allclose(pf.sample_normalized(o, key), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
     assert pf.last_info["function"] == "fused" and 1 not in pf._fn_static and 3 in pf._fn_static
