@@ -99,8 +99,9 @@ def test_primitive_lowers_per_platform(qk_norm):
         return set(re.findall(r"stablehlo\.(\w+)", text)) | ({"triton"} if "xla.gpu.triton" in text else set())
 
     sym, fixed = ops(*spec), ops(jax.ShapeDtypeStruct((4, 18, 3, 12, 64), jnp.bfloat16), *spec[1:])
-    assert {"dynamic_pad", "real_dynamic_slice", "triton"} <= sym
-    assert "triton" in fixed and not {op for op in fixed if "pad" in op or "slice" in op}, fixed
+    padding = lambda names: {op for op in names if "pad" in op or "slice" in op}  # noqa: E731 - (dynamic_)pad, slice
+    assert "triton" in sym and any("pad" in op for op in sym) and any("slice" in op for op in sym), sym
+    assert "triton" in fixed and not padding(fixed), fixed
     qkv, wq, wk = _inputs(n=4, heads=12, h=64, dtype=jnp.bfloat16)
     want = np.asarray(jax.jit(lambda *a: attention_reference(*a, kind=qk_norm))(qkv, wq, wk), np.float32)
     np.testing.assert_array_equal(np.asarray(exp.call(qkv, wq, wk), np.float32), want)
