@@ -16,7 +16,7 @@ runs and nothing is autotuned (XLA's default tiles instead), so this gives no ti
 
 Programs: "dit" (the DiT's guided DDIM alone, as `bench/dit_sample.py` times it), "export" (the exported
 function at a fixed batch, as `infer.export` builds it), "export_fixed" (the fixed-batch fused function of
-`export_policy(..., fused_batches=...)`: the decoder's flash kernels kept), "train" (the train step at --train-batch, as
+`export_policy(..., fused_batches=...)`: the backbone's attention on the flash kernels), "train" (the train step at --train-batch, as
 `bench/train_step.py` times it). Each --xla-opts compiles every program once more with those options.
 
 Needs the CUDA plugin of the installed jax (`pip install jax-cuda12-plugin==<jax version>`; no GPU, driver or
@@ -157,7 +157,7 @@ def _sds(x, sharding):
 
 def export_program(cfg, batch: int, attn: str, sharding, fixed: bool = False):
     """The exported function at `batch` (fixed: the fixed-batch fused function, `export.static_fused_config`: the
-    decoder's flash kernels kept where the config has them)."""
+    backbone's attention on the flash kernels)."""
     import jax
     import jax.numpy as jnp
 

@@ -215,18 +215,22 @@ def static_fused_config(cfg: configs.Config) -> configs.Config:
     return dataclasses.replace(out, policy=dataclasses.replace(out.policy, backbone=bb))
 
 
+def _fixed_for_cuda(batch, platforms) -> bool:
+    """Whether a function lowered at `batch` for `platforms` takes `static_fused_config`: a fixed batch, CUDA alone."""
+    return isinstance(batch, int) and tuple(platforms) == ("cuda",)
+
+
 def fused_attentions(cfg: configs.Config, batch="b", platforms=("cuda",)) -> dict:
     """{"decoder": ..., "vision": ...}: the backbone's attentions in a function of cfg lowered at `batch` for
     `platforms`: `static_fused_config`'s for a fixed batch lowered for CUDA alone, else the portable path's."""
-    fixed = isinstance(batch, int) and tuple(platforms) == ("cuda",)
-    bb = (static_fused_config(cfg) if fixed else portable_config(cfg)).policy.backbone
+    bb = (static_fused_config(cfg) if _fixed_for_cuda(batch, platforms) else portable_config(cfg)).policy.backbone
     return {"decoder": bb.attn_impl, "vision": paligemma.vision_attn_impl(bb)}
 
 
 def _lower(run_cfg: configs.Config, treedef, leaves, platforms, batch="b") -> export.Exported:
     """The sample function of run_cfg on param leaves of `treedef`, exported for `platforms` at `batch` (a symbolic
-    dimension when a str; a fixed batch for CUDA alone also runs the backbone's flash kernels, `fused_attentions`)."""
-    flash = "pallas" in fused_attentions(run_cfg, batch, platforms).values()
+    dimension when a str; a fixed batch for CUDA alone also runs the backbone's flash kernels, `static_fused_config`)."""
+    flash = _fixed_for_cuda(batch, platforms)  # the vision tower's flash kernels at least
     fn_cfg = static_fused_config(run_cfg) if flash else portable_config(run_cfg)
     fn = jax.jit(sample_function(fn_cfg, treedef))
     spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
@@ -420,7 +424,7 @@ def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | 
 def _fused_manifest(cfg: configs.Config, fused_exp: export.Exported, fused: str,
                     dit_norm_two_pass: bool | None, static: dict | None = None) -> dict:
     """The manifest's "fused" entry: which member, the DiT attention, platforms, batch bound and kernels; with
-    fixed-batch functions, "static": [{batch, member, decoder_attention}] for each."""
+    fixed-batch functions, "static": [{batch, member, decoder_attention, vision_attention}] for each."""
     kcfg = inference_config(cfg, dit_attn=fused, dit_norm_two_pass=dit_norm_two_pass)
     out = {"member": art.FUNCTION_FUSED, "dit_attention": fused, "platforms": list(fused_exp.platforms),
            "max_batch": max_batch(kcfg), "kernels": ["triton"] if uses_triton(kcfg) else []}

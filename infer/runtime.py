@@ -510,14 +510,11 @@ class Policy:
         args = (self._params, *self._pack_obs(obs, key))
         while True:
             fn = self.fn_for(b)
-            if fn is self._fn:
-                out = fn(*args)
-                break
             try:
                 out = fn(*args)
                 break
-            except Exception as e:  # its Triton kernels failed to compile or run on this GPU: the next choice
-                if self.fused_required:
+            except Exception as e:  # a fused function's Triton kernels failed on this GPU: the next choice
+                if fn is self._fn or self.fused_required:
                     raise
                 name = self.function_for(b)
                 self._drop(fn)
