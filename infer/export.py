@@ -190,12 +190,13 @@ def inference_params(params: dict, cfg: configs.Config, unstack: bool = False, p
 def portable_config(cfg: configs.Config) -> configs.Config:
     """cfg with the training-only fused attention kernels swapped for the einsum path, the same function: the
     decoder's `attn_impl="pallas"` (Triton kernels neither run on a CPU nor have jax.export's serialisation
-    guarantee) and the vision tower's cuDNN attention (a custom call jax.export does not allow)."""
+    guarantee) and the vision tower's cuDNN attention (a custom call jax.export does not allow) or its "pallas"
+    (the same Triton kernels)."""
     bb = cfg.policy.backbone
     swap = {}
     if bb.attn_impl == "pallas":
         swap["attn_impl"] = "einsum"
-    if paligemma.vision_attn_impl(bb) == "cudnn":
+    if paligemma.vision_attn_impl(bb) in ("cudnn", "pallas"):
         swap["vision_attn_impl"] = "einsum"
     if not swap:
         return cfg

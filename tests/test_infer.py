@@ -708,6 +708,10 @@ def test_fixed_batch_fused_functions(tmp_path, monkeypatch):
     n = len(jax.tree.leaves(ex.inference_params(params, cfg, True, True)))
     assert fe.in_avals[:n] == se.in_avals[:n] and fe.platforms == ("cuda",)
     assert fe.in_avals[n].shape[0] == 1 and not isinstance(se.in_avals[n].shape[0], int)
+    # a run configured with the vision tower on the flash kernels still exports a portable (einsum) main function
+    vis = configs.override(cfg, {"policy.backbone.vision_attn_impl": "pallas"})
+    assert ex.fused_attentions(vis, "b", ("cpu", "cuda")) == {"decoder": "einsum", "vision": "einsum"}
+    assert ex.fused_attentions(vis, 1, ("cuda",)) == {"decoder": "pallas", "vision": "pallas"}
     for bad in ((0,), ("2",), (True,)):
         with pytest.raises(ex.ExportError, match="fused_batches"):
             ex.export_policy(cfg, params, str(tmp_path / "x.wh0"), tokenizer_dir=tok, fused_batches=bad)
