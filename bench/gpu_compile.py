@@ -11,6 +11,8 @@ runs and nothing is autotuned (XLA's default tiles instead), so this gives no ti
 
 - kernels a call: the launches of the optimised HLO (fusions, custom calls, copies; a while loop's body times
   its trip count), and those per model scope (vision, llm, dit, optim, other);
+- the CUDA graphs (XLA's command buffers) it runs as, and the launches outside them, which the host issues one by
+  one at every call (read from XLA's thunk sequence);
 - XLA's memory analysis: arguments, outputs, aliased, temporaries, for the target's memory (does it fit);
 - the compile time on this machine.
 
@@ -105,6 +107,33 @@ def area(op_name: str) -> str:
     return scope_of(op_name).split()[1]
 
 
+_THUNK = re.compile(r"^( *)\d+: (k\w+)", re.M)
+# Thunks that launch nothing of their own (control flow, the command buffer itself).
+_THUNK_CONTROL = {"kCommandBuffer", "kWhile", "kConditional", "kSequential", "kWaitForStreams", "kDynamicSliceFusion"}
+
+
+def graph_summary(thunk_text: str) -> dict:
+    """XLA's thunk sequence (`*.thunk_sequence_after_thunk_passes.txt` of an `xla_dump_to` dump) -> the CUDA graphs
+    (command buffers) and the launches outside them: {"graphs": n, "in_graphs": n, "outside": n, "outside_kinds":
+    {kind: n}}. What runs outside a graph is launched one by one from the host at every call."""
+    stack: list[int] = []  # the indents of the command buffers around the current line
+    graphs = inside = 0
+    outside: collections.Counter = collections.Counter()
+    for m in _THUNK.finditer(thunk_text):
+        indent, kind = len(m.group(1)), m.group(2)
+        while stack and indent <= stack[-1]:
+            stack.pop()
+        if kind == "kCommandBuffer":
+            graphs += 1
+            stack.append(indent)
+        elif kind not in _THUNK_CONTROL:
+            if stack:
+                inside += 1
+            else:
+                outside[kind] += 1
+    return {"graphs": graphs, "in_graphs": inside, "outside": sum(outside.values()), "outside_kinds": dict(outside)}
+
+
 def summarize(hlo_text: str) -> dict:
     """launches() counted: kernels a run, per model area (`area`) and per opcode, and the distinct instructions."""
     ks = launches(hlo_text)
@@ -191,9 +220,18 @@ def train_program(cfg, batch: int, devices):
 
 
 def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile(compiler_options=opts or None)
-    row = {"compile_s": time.perf_counter() - t0}
+    import glob
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as dump:  # XLA's thunk sequence, for the CUDA graphs it made
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile(compiler_options={**opts, "xla_dump_to": dump,
+                                                             "xla_dump_hlo_pass_re": "NONE"})
+        row = {"compile_s": time.perf_counter() - t0}
+        thunks = sorted(glob.glob(os.path.join(dump, "*.thunk_sequence_after_thunk_passes.txt")))
+        if thunks:
+            with open(thunks[-1]) as f:
+                row.update(graph_summary(f.read()))
     text = compiled.as_text()
     row.update(summarize(text))
     m = compiled.memory_analysis()
@@ -287,7 +325,7 @@ def main(argv=None) -> int:
                                  + (" (Triton GEMMs off)" if row.get("triton_gemm_off") else "")), flush=True)
     print(f"\ntarget {target_field(text, 'device_description_str', a.target)}, {a.config}, jax {jax.__version__}")
     print(f"{'program':<28} | {'kernels':>7} | {'vision':>6} | {'llm':>6} | {'dit':>6} | {'optim':>5} | "
-          f"{'other':>6} | {'temp GiB':>8} | {'args GiB':>8} | {'compile s':>9}")
+          f"{'other':>6} | {'graphs':>6} | {'outside':>7} | {'temp GiB':>8} | {'args GiB':>8} | {'compile s':>9}")
     for r in rows:
         name = r["name"]
         if "error" in r:
@@ -295,8 +333,13 @@ def main(argv=None) -> int:
             continue
         ar, mem = collections.Counter(r["by_area"]), r.get("memory_gib", {})
         print(f"{name:<28} | {r['kernels']:>7} | {ar['vision']:>6} | {ar['llm']:>6} | {ar['dit']:>6} | "
-              f"{ar['optim']:>5} | {ar['other']:>6} | {mem.get('temp', 0):>8.2f} | {mem.get('argument', 0):>8.2f} | "
+              f"{ar['optim']:>5} | {ar['other']:>6} | {r.get('graphs', '-'):>6} | {r.get('outside', '-'):>7} | "
+              f"{mem.get('temp', 0):>8.2f} | {mem.get('argument', 0):>8.2f} | "
               f"{r['compile_s']:>9.1f}" + ("  (Triton GEMMs off)" if r.get("triton_gemm_off") else ""))
+    for r in rows:
+        if r.get("outside_kinds"):
+            print(f"{r['name']}: outside the graphs " + ", ".join(f"{n} {k}" for k, n in
+                                                                sorted(r["outside_kinds"].items())))
     for i, o in enumerate(opt_sets[1:], 1):
         print(f"opts#{i}: {o}")
     res = {**header("gpu_compile", "gpu_compile.py", argv), "target": a.target,

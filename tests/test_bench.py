@@ -429,6 +429,25 @@ def test_gpu_compile_counts_each_launch_of_the_optimised_module():
         gc.launches(nested.replace("ENTRY ", ""))
 
 
+def test_gpu_compile_reads_the_cuda_graphs_of_a_thunk_sequence():
+    """bench/gpu_compile.py's reading of XLA's thunk sequence: kernels nested in a command buffer are in a graph,
+    those before it and inside a while loop's body outside one are not; control thunks launch nothing."""
+    gc = _gpu_compile()
+    text = ("001: kCustomKernel  [source | next=000 (1)] loop_convert_fusion grid: [9, 1, 1]\n"
+            "002: kConvolution   [prev=001 (1) | next=000 (1)] kConvolution\n"
+            "000: kCommandBuffer [prev=002 (1) | sink] \n"
+            "    001: kCustomKernel [source | next=002 (1)] a grid: [1, 1, 1]\n"
+            "    002: kCublasLtMatmul [prev=001 (1) | sink] b\n"
+            "003: kWhile [source | sink]\n"
+            "    004: kCustomKernel [source | sink] c grid: [1, 1, 1]\n"
+            "    005: kCommandBuffer [source | sink]\n"
+            "        006: kCustomKernel [source | sink] d grid: [1, 1, 1]\n"
+            "    007: kCopy [source | sink] e\n")
+    assert gc.graph_summary(text) == {"graphs": 2, "in_graphs": 3, "outside": 4,
+                                      "outside_kinds": {"kCustomKernel": 2, "kConvolution": 1, "kCopy": 1}}
+    assert gc.graph_summary("") == {"graphs": 0, "in_graphs": 0, "outside": 0, "outside_kinds": {}}
+
+
 def test_gpu_compile_targets_and_gpu_paths():
     """The target descriptions name their card and memory; an unknown target is named; inside gpu_paths the model
     sees a GPU backend and the target's cuDNN, and outside it jax's own answers are back."""
@@ -469,6 +488,7 @@ def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
     rows = json.loads(out.read_text())["results"]
     assert [q["program"] for q in rows] == ["dit", "export", "train"]
     assert all(q["kernels"] > 0 and q["memory_gib"]["argument"] > 0 for q in rows)
+    assert all(q["graphs"] >= 1 and q["in_graphs"] > 0 for q in rows)  # XLA's command buffers, from its thunks
     assert rows[1]["by_area"].get("dit", 0) > 0 and rows[2]["by_area"].get("llm", 0) > 0
 
 
