@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from wh0_jax.kernels import dit_attention, dit_block, layer_scan
+from wh0_jax.kernels import dit_attention, dit_block, dit_step, layer_scan
 from wh0_jax.kernels.rms_norm import rms_normalize
 from wh0_jax.policy_config import DiTConfig
 from wh0_jax.remat import remat_block, remat_policy, stack_layers
@@ -136,7 +136,7 @@ class DiTBlock(nn.Module):
                                         xla=attention_reference)
         else:
             q, k = qk_norm(qkv[:, :, :2], w_q, w_k, kind=cfg.qk_norm)
-            impl = "reduce" if cfg.attn_impl == "block" else cfg.attn_impl  # "block": fused at sampling only
+            impl = "reduce" if cfg.attn_impl in ("block", "step") else cfg.attn_impl  # fused at sampling only
             a = causal_attention(q, k, qkv[:, :, 2], impl).reshape(x.shape[:2] + (d,))
         x = x + g1[:, None, :] * _dense(cfg, d, "proj")(a)
 
@@ -258,14 +258,17 @@ class DiT(nn.Module):
                    mod: Float[Array, "L n 6d"] | None = None) -> Float[Array, "n s d"]:
         """The DiT blocks on the tokens h, conditioned on c or on their precomputed adaLN outputs `mod`.
 
-        attn_impl "block" with `mod` (the sampler): all blocks as one `dit_block.blocks` call (fused kernels on CUDA).
+        attn_impl "block" with `mod` (the sampler): all blocks as one `dit_block.blocks` call (fused kernels on CUDA);
+        "step": `dit_step.blocks` (one persistent kernel a block on CUDA; a static row count).
         """
-        if self.cfg.attn_impl == "block" and mod is not None:
+        if self.cfg.attn_impl in ("block", "step") and mod is not None:
             p = self.variables["params"]
             if self.cfg.scan_layers:
                 layers = [jax.tree.map(lambda a, i=i: a[i], p["blocks"]) for i in range(self.cfg.depth)]
             else:
                 layers = [p[f"blocks_{i}"] for i in range(self.cfg.depth)]
+            if self.cfg.attn_impl == "step":
+                return dit_step.blocks(h, mod, layers, self.cfg, xla=blocks_reference)
             return dit_block.blocks(h, mod, layers, self.cfg, max_rows=self.cfg.attn_max_rows, xla=blocks_reference)
         if self.cfg.scan_layers and self.cfg.scan_impl == "buffers" and self.cfg.scan_unroll <= 1 \
                 and not self.is_initializing():

@@ -37,7 +37,9 @@ class DiTConfig:
     # "block" (inference only, `dit_block`): at sampling (`DiT.denoise`) each whole block as four fused kernels on
     # CUDA (LayerNorm + modulation + qkv; QK norm + attention + projection + gated residual; LayerNorm + modulation
     # + fc1 + GELU; fc2 + gated residual), XLA's "reduce" path on other platforms and in the one-step model.
-    attn_impl: Literal["einsum", "reduce", "pallas", "block"] = "einsum"
+    # "step" (inference only, `dit_step`, a fixed batch): at sampling each block as one persistent kernel on CUDA
+    # (its five phases separated by grid barriers), XLA's "reduce" path elsewhere; not timed yet.
+    attn_impl: Literal["einsum", "reduce", "pallas", "block", "step"] = "einsum"
     # "pallas" / "block" with a symbolic batch (an export): the kernels are compiled for this many rows (2 x batch,
     # cond and uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime
     # splits more).
