@@ -50,8 +50,8 @@ def test_tiles_past_one_and_the_primitive(monkeypatch):
     np.testing.assert_array_equal(np.asarray(dit_step.blocks(x, mod, layers, cfg, xla=dit.blocks_reference),
                                              np.float32), ref)
     leaves = [tree[m][k] for tree in layers for m, k in dit_block.LEAVES]
-    with pytest.raises(ValueError, match="multiples of 256"):
-        dit_step.pallas_blocks(x[..., :128], mod, *leaves, cfg=dataclasses.replace(cfg, width=128, heads=2))
+    with pytest.raises(ValueError, match="multiples of 128"):
+        dit_step.pallas_blocks(x[..., :96], mod, *leaves, cfg=dataclasses.replace(cfg, width=96, heads=2))
 
 
 def test_the_sampler_takes_the_step_kernels_at_sampling_only():

@@ -41,7 +41,8 @@ if TYPE_CHECKING:
 
 PROGRAMS = 72       # programs of each kernel (all resident: an H100 / H200 has 132 SMs)
 MT = 64             # lines a tile
-CK = 256            # K chunk of the matmuls (Triton's blocks are powers of two; the widths are multiples of 256)
+CK = 128            # K chunk of the matmuls (Triton's blocks are powers of two; the widths are multiples of it)
+WARPS = 8
 COLS = {"qkv": 32, "proj": 32, "fc1": 64, "fc2": 16}   # column tile of each matmul
 # Tests set this to run the phases as separate kernels in Pallas' interpreter on every platform (the CPU included).
 INTERPRET = False
@@ -131,32 +132,37 @@ class _Lines:
         return out
 
 
-def _norm_mod(x_ref, mod_ref, layer, lines: _Lines, s: _Shape, shift_col, scale_col):
-    """LayerNorm (no affine, `DiTConfig.norm_two_pass`) of the tile's lines, modulated -> chunks [MT, CK] bf16."""
+def _norm_mod_matmul(x_ref, mod_ref, layer, lines: _Lines, s: _Shape, shift_col, scale_col, w_ref, col, width):
+    """LayerNorm (no affine, `DiTConfig.norm_two_pass`) of the tile's lines, modulated, times w[:, col:col + width]
+    -> [MT, width] float32. Chunk by chunk, each loaded again for each pass (from L2), none kept: the registers a
+    program holds stay those of one [MT, CK] chunk."""
     f32, dt = jnp.float32, x_ref.dtype
-    chunks = [lines.load(x_ref, c * CK, CK).astype(f32) for c in range(s.width // CK)]
-    mean = sum(jnp.sum(v, axis=-1) for v in chunks) / s.width
+    n = s.width // CK
+    chunk = lambda c: lines.load(x_ref, c * CK, CK).astype(f32)  # noqa: E731
+    mean = sum(jnp.sum(chunk(c), axis=-1) for c in range(n)) / s.width
     if s.two_pass:
-        var = sum(jnp.sum(jnp.square(v - mean[:, None]), axis=-1) for v in chunks) / s.width
+        var = sum(jnp.sum(jnp.square(chunk(c) - mean[:, None]), axis=-1) for c in range(n)) / s.width
     else:  # flax's fast variance
-        var = jnp.maximum(sum(jnp.sum(v * v, axis=-1) for v in chunks) / s.width - mean * mean, 0.0)
+        var = jnp.maximum(sum(jnp.sum(jnp.square(chunk(c)), axis=-1) for c in range(n)) / s.width - mean * mean, 0.0)
     rstd = jax.lax.rsqrt(var + LN_EPS)
-    out = []
-    for c, v in enumerate(chunks):
-        y = ((v - mean[:, None]) * rstd[:, None]).astype(dt).astype(f32)
+    acc = jnp.zeros((MT, width), f32)
+    for c in range(n):
+        y = ((chunk(c) - mean[:, None]) * rstd[:, None]).astype(dt).astype(f32)
         scale = lines.per_line(mod_ref, layer, scale_col + c * CK, CK)
         shift = lines.per_line(mod_ref, layer, shift_col + c * CK, CK)
-        out.append((y * (1.0 + scale) + shift).astype(dt))
-    return out
-
-
-def _matmul(chunks, w_ref, col, width):
-    """sum_c chunks[c] @ w[c * CK:(c + 1) * CK, col:col + width] -> [MT, width] float32."""
-    acc = jnp.zeros((chunks[0].shape[0], width), jnp.float32)
-    for c, x in enumerate(chunks):
-        acc += jnp.dot(x, w_ref[pl.ds(c * CK, CK), pl.ds(col, width)].astype(x.dtype),
-                       preferred_element_type=jnp.float32)
+        y = (y * (1.0 + scale) + shift).astype(dt)
+        acc += jnp.dot(y, w_ref[pl.ds(c * CK, CK), pl.ds(col, width)].astype(dt), preferred_element_type=f32)
     return acc
+
+
+def _matmul(x_ref, lines: _Lines, k: int, w_ref, col, width):
+    """x[tile, :k] @ w[:k, col:col + width] -> [MT, width] float32, a loop over K chunks."""
+    def step(c, acc):
+        x = lines.load(x_ref, c * CK, CK)
+        return acc + jnp.dot(x, w_ref[pl.ds(c * CK, CK), pl.ds(col, width)].astype(x.dtype),
+                             preferred_element_type=jnp.float32)
+
+    return jax.lax.fori_loop(0, k // CK, step, jnp.zeros((MT, width), jnp.float32))
 
 
 def _bias(acc, b_ref, col, width, dt):
@@ -176,8 +182,8 @@ def _kernel(info_ref, h_ref, mod_ref, qkv_w, qkv_b, wq_ref, wk_ref, proj_w, proj
     def a(t):  # LN1 + modulation + qkv
         n = 3 * d // COLS["qkv"]
         lines, j = _Lines(s, t // n), (t % n) * COLS["qkv"]
-        x = _norm_mod(h_ref, mod_ref, layer, lines, s, 0, d)
-        lines.store(qkv_ref, j, _bias(_matmul(x, qkv_w, j, COLS["qkv"]), qkv_b, j, COLS["qkv"], dt))
+        acc = _norm_mod_matmul(h_ref, mod_ref, layer, lines, s, 0, d, qkv_w, j, COLS["qkv"])
+        lines.store(qkv_ref, j, _bias(acc, qkv_b, j, COLS["qkv"], dt))
 
     def b(t):  # attention of row r, head i
         from jax.experimental.pallas import triton as plt
@@ -199,28 +205,20 @@ def _kernel(info_ref, h_ref, mod_ref, qkv_w, qkv_b, wq_ref, wk_ref, proj_w, proj
     def c(t):  # proj + gate + residual
         n = d // COLS["proj"]
         lines, j = _Lines(s, t // n), (t % n) * COLS["proj"]
-        x = [lines.load(att_ref, k * CK, CK) for k in range(d // CK)]
-        y = _bias(_matmul(x, proj_w, j, COLS["proj"]), proj_b, j, COLS["proj"], dt)
+        y = _bias(_matmul(att_ref, lines, d, proj_w, j, COLS["proj"]), proj_b, j, COLS["proj"], dt)
         lines.store(h1_ref, j, residual(lines, h_ref, 2 * d, j, COLS["proj"], y))
 
     def dd(t):  # LN2 + modulation + fc1 + GELU
         n = s.hidden // COLS["fc1"]
         lines, j = _Lines(s, t // n), (t % n) * COLS["fc1"]
-        x = _norm_mod(h1_ref, mod_ref, layer, lines, s, 3 * d, 4 * d)
-        y = _bias(_matmul(x, fc1_w, j, COLS["fc1"]), fc1_b, j, COLS["fc1"], dt)
+        acc = _norm_mod_matmul(h1_ref, mod_ref, layer, lines, s, 3 * d, 4 * d, fc1_w, j, COLS["fc1"])
+        y = _bias(acc, fc1_b, j, COLS["fc1"], dt)
         lines.store(f_ref, j, _gelu_tanh(y))
 
     def e(t):  # fc2 + gate + residual
         n = d // COLS["fc2"]
         lines, j = _Lines(s, t // n), (t % n) * COLS["fc2"]
-
-        def chunk(k, acc):
-            x = lines.load(f_ref, k * CK, CK)
-            return acc + jnp.dot(x, fc2_w[pl.ds(k * CK, CK), pl.ds(j, COLS["fc2"])].astype(dt),
-                                 preferred_element_type=f32)
-
-        acc = jax.lax.fori_loop(0, s.hidden // CK, chunk, jnp.zeros((MT, COLS["fc2"]), f32))
-        y = _bias(acc, fc2_b, j, COLS["fc2"], dt)
+        y = _bias(_matmul(f_ref, lines, s.hidden, fc2_w, j, COLS["fc2"]), fc2_b, j, COLS["fc2"], dt)
         lines.store(out_ref, j, residual(lines, h1_ref, 5 * d, j, COLS["fc2"], y))
 
     counts = {"a": s.tiles * 3 * d // COLS["qkv"], "b": s.rows * s.heads, "c": s.tiles * d // COLS["proj"],
@@ -248,7 +246,7 @@ def block(h2, mod, layer: int, w, s: _Shape, *, split: bool = False, interpret: 
     call = lambda phases, extra_specs, aliases: pl.pallas_call(  # noqa: E731
         functools.partial(_kernel, s=s, phases=phases, split=split), out_shape=out_shape, grid=(PROGRAMS,),
         in_specs=base + extra_specs, out_specs=tuple(full(sh) for sh in shapes) + (full((1,)),),
-        input_output_aliases=aliases, compiler_params=plt.CompilerParams(num_warps=4, num_stages=1),
+        input_output_aliases=aliases, compiler_params=plt.CompilerParams(num_warps=WARPS, num_stages=1),
         interpret=interpret, name=f"dit_step_{''.join(phases)}")
     n_in = len(base)
     if not split:  # one kernel: the buffers are its outputs alone, the counter in and out
