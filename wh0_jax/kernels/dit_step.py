@@ -230,8 +230,10 @@ def _kernel(info_ref, h_ref, mod_ref, qkv_w, qkv_b, wq_ref, wk_ref, proj_w, proj
         _tasks(counts[ph], bodies[ph], split)
 
 
-def block(h2, mod, layer: int, w, s: _Shape, *, split: bool = False, interpret: bool = False, sync=None):
-    """One block on the 2-D token view h2 [lines, width] -> (out [lines, width], sync)."""
+def block(h2, mod, layer: int, w, s: _Shape, *, split: bool = False, interpret: bool = False, sync=None,
+          base: int = 0):
+    """One block on the 2-D token view h2 [lines, width] -> (out [lines, width], sync). sync: the barrier counter
+    (zeros when None) after `base` barriers of earlier kernels (so one counter serves a call's blocks)."""
     from jax.experimental.pallas import triton as plt
 
     dt, d = h2.dtype, s.width
@@ -241,7 +243,7 @@ def block(h2, mod, layer: int, w, s: _Shape, *, split: bool = False, interpret: 
     shapes = [(lp, n) for n in (d, 3 * d, d, d, s.hidden)]
     out_shape = (*bufs, jax.ShapeDtypeStruct((1,), jnp.int32))
     sync = jnp.zeros((1,), jnp.int32) if sync is None else sync
-    info = jnp.array([layer, 0], jnp.int32)
+    info = jnp.array([layer, base], jnp.int32)
     base = [full((2,)), full((lp, d)), full(mod.shape)] + [full(x.shape) for x in w]
     call = lambda phases, extra_specs, aliases: pl.pallas_call(  # noqa: E731
         functools.partial(_kernel, s=s, phases=phases, split=split), out_shape=out_shape, grid=(PROGRAMS,),
@@ -271,9 +273,10 @@ def pallas_blocks(h: Float[Array, "n s d"], mod: Float[Array, "L n 6d"], *leaves
                two_pass=cfg.norm_two_pass, qk_norm=cfg.qk_norm)
     dt = jnp.dtype(cfg.dtype)
     x, m = h.astype(dt).reshape(n * t, d), mod.astype(dt)
-    per = len(LEAVES)
-    for layer in range(mod.shape[0]):
-        x, _ = block(x, m, layer, leaves[layer * per:(layer + 1) * per], s, split=split, interpret=interpret)
+    per, sync = len(LEAVES), jnp.zeros((1,), jnp.int32)
+    for layer in range(mod.shape[0]):  # one counter for all blocks: four barriers a block
+        x, sync = block(x, m, layer, leaves[layer * per:(layer + 1) * per], s, split=split, interpret=interpret,
+                        sync=sync, base=4 * layer)
     return x.reshape(n, t, d).astype(h.dtype)
 
 
