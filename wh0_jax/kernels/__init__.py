@@ -4,5 +4,6 @@
 - `rms_norm`: Gemma's RMSNorm, its forward and backward as one kernel each.
 - `layer_scan`: the training scan over a stack of identical layers (decoder, DiT) with residual buffers it
   allocates itself.
-- `dit_attention`, `dit_block`: the DiT's QK-norm attention, and its whole blocks, fused for sampling.
+- `dit_attention`, `dit_block`, `dit_step`: the DiT's QK-norm attention, its whole blocks as four kernels, and
+  each block as one persistent kernel, fused for sampling.
 """
