@@ -80,7 +80,7 @@ class _Shape:
         return self.tiles * MT
 
 
-def _tasks(n: int, body, split: bool):
+def _tasks(n: int, body):
     """body(t) for the program's tasks t = pid, pid + P, ... < n."""
     pid, nprog = pl.program_id(0), pl.num_programs(0)
     count = (n - pid + nprog - 1) // nprog
@@ -227,7 +227,7 @@ def _kernel(info_ref, h_ref, mod_ref, qkv_w, qkv_b, wq_ref, wk_ref, proj_w, proj
     for n, ph in enumerate(phases):
         if n and not split:
             _barrier(sync_ref, (info_ref[1] + n) * nprog)
-        _tasks(counts[ph], bodies[ph], split)
+        _tasks(counts[ph], bodies[ph])
 
 
 def block(h2, mod, layer: int, w, s: _Shape, *, split: bool = False, interpret: bool = False, sync=None,
