@@ -14,7 +14,8 @@ The phases hand their results to each other through buffers in global memory (ou
 
 The tokens are a 2-D [rows * tokens, width] view; a line tile is 64 consecutive lines, masked past the last. The
 kernel needs every program resident at once (a grid barrier otherwise waits forever): P stays below the SM count of
-the cards the fused function runs on, and the runtime checks it (`min_cores`).
+the cards it is meant for (an H100 / H200 has 132), and whatever runs it on another card must check the card's
+SM count first (`min_cores`); no export holds it yet.
 
 `split=True` runs each phase as a kernel of its own (the same task code, no barrier): what Pallas' interpreter can
 run (its programs run one after another), so the CPU tests check the phases' numbers; the barrier is the only part
