@@ -223,14 +223,15 @@ def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
     import glob
     import tempfile
 
-    with tempfile.TemporaryDirectory() as dump:  # XLA's thunk sequence, for the CUDA graphs it made
+    with tempfile.TemporaryDirectory() as tmp:  # XLA's thunk sequence, for the CUDA graphs it made
+        dump = opts.get("xla_dump_to") or tmp  # a dump the options ask for is kept where they put it
         t0 = time.perf_counter()
-        compiled = fn.lower(*args).compile(compiler_options={**opts, "xla_dump_to": dump,
-                                                             "xla_dump_hlo_pass_re": "NONE"})
+        compiled = fn.lower(*args).compile(compiler_options={"xla_dump_hlo_pass_re": "NONE", **opts,
+                                                             "xla_dump_to": dump})
         row = {"compile_s": time.perf_counter() - t0}
-        thunks = sorted(glob.glob(os.path.join(dump, "*.thunk_sequence_after_thunk_passes.txt")))
-        if thunks:
-            with open(thunks[-1]) as f:
+        thunks = glob.glob(os.path.join(dump, "*.thunk_sequence_after_thunk_passes.txt"))
+        if thunks:  # this compile's: the newest (a folder of the options' may hold earlier ones)
+            with open(max(thunks, key=os.path.getmtime)) as f:
                 row.update(graph_summary(f.read()))
     text = compiled.as_text()
     row.update(summarize(text))

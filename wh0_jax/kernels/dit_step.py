@@ -15,7 +15,7 @@ The phases hand their results to each other through buffers in global memory (ou
 The tokens are a 2-D [rows * tokens, width] view; a line tile is 64 consecutive lines, masked past the last. The
 kernel needs every program resident at once (a grid barrier otherwise waits forever): P stays below the SM count of
 the cards it is meant for (an H100 / H200 has 132), and whatever runs it on another card must check the card's
-SM count first (`min_cores`); no export holds it yet.
+SM count first (`PROGRAMS`); no export holds it yet.
 
 `split=True` runs each phase as a kernel of its own (the same task code, no barrier): what Pallas' interpreter can
 run (its programs run one after another), so the CPU tests check the phases' numbers; the barrier is the only part
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import TYPE_CHECKING
 
 import jax
@@ -34,8 +33,8 @@ from jax.experimental import pallas as pl
 from jax.interpreters import mlir
 from jaxtyping import Array, Float
 
-from wh0_jax.kernels.dit_attention import Primitive, ShapedArray, attend
-from wh0_jax.kernels.dit_block import LEAVES, LN_EPS, QK_EPS, block_trees
+from wh0_jax.kernels.dit_attention import Primitive, ShapedArray, attend, padded_tokens
+from wh0_jax.kernels.dit_block import LEAVES, LN_EPS, QK_EPS, _gelu_tanh, block_trees
 
 if TYPE_CHECKING:
     from wh0_jax.policy_config import DiTConfig
@@ -47,15 +46,6 @@ WARPS = 8
 COLS = {"qkv": 32, "proj": 32, "fc1": 64, "fc2": 16}   # column tile of each matmul
 # Tests set this to run the phases as separate kernels in Pallas' interpreter on every platform (the CPU included).
 INTERPRET = False
-
-
-def min_cores() -> int:
-    """The SMs a card needs for the kernel (every program resident at once, one a core)."""
-    return PROGRAMS
-
-
-def _gelu_tanh(x):  # jax.nn.gelu(approximate=True), written out
-    return 0.5 * x * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,7 +180,7 @@ def _kernel(info_ref, h_ref, mod_ref, qkv_w, qkv_b, wq_ref, wk_ref, proj_w, proj
         from jax.experimental.pallas import triton as plt
 
         r, i = t // s.heads, t % s.heads
-        tp = max(16, 1 << (s.tokens - 1).bit_length())
+        tp = padded_tokens(s.tokens)
         live = jax.lax.broadcasted_iota(jnp.int32, (tp, hd), 0) < s.tokens
         at = lambda which: qkv_ref.at[pl.ds(r * s.tokens, tp), pl.ds(which * d + i * hd, hd)]  # noqa: E731
         q, k, v = (plt.load(at(w), mask=live, other=0) for w in range(3))
