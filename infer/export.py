@@ -8,7 +8,7 @@ The exported function is `sample(params, obs, key)` of wh0_jax.policy with the c
 action value (a numerical overflow; never seen for in-range inputs) is returned as 0 and counted per row, so the
 function never returns NaN. Lowered for every platform asked for (`cpu`, `cuda`) in one multi-platform module;
 for a CUDA export, also once more for CUDA alone with the DiT's attention as fused Triton kernels (`FUSED_ATTN`),
-on the same params, which the runtime runs where it can (`runtime.fused_choice`), and (`FUSED_BATCHES`, none by
+on the same params, which the runtime runs where it can (`runtime.fused_choice`), and (`FUSED_BATCHES`, batch 1 by
 default) for fixed batch sizes with the backbone's attention as flash kernels too.
 """
 from __future__ import annotations
@@ -115,15 +115,17 @@ DIT_NORM_TWO_PASS = True
 FUSED_ATTN = "pallas"
 FUSED_PLATFORMS = ("cuda",)
 
-# Batch sizes for which a CUDA export also writes the fused function with that batch fixed (none by default: not yet
-# timed against the symbolic one). A Triton grid cannot take the symbolic batch; with it fixed, the backbone's
-# attention runs as the Pallas flash kernels (`static_fused_config`: the decoder's soft-capped ones where the config
-# has `attn_impl="pallas"`, the vision tower's), and the DiT's attention kernel reads and writes its 18 tokens in
-# place, with neither the padding to `attn_max_rows` rows nor a slice after it: XLA's deviceless compile of the 3B
-# export at batch 1 for an H100 makes 1,993 kernels a call of it against 2,341 of the symbolic fused function
-# (bench/RESULTS.md, "Deviceless GPU compiles"). The runtime runs such a function for calls of exactly that many
-# observations, under the same conditions as the fused one (`runtime.fused_choice`).
-FUSED_BATCHES: tuple[int, ...] = ()
+# Batch sizes for which a CUDA export also writes the fused function with that batch fixed. A Triton grid cannot take
+# the symbolic batch; with it fixed, the backbone's attention runs as the Pallas flash kernels (`static_fused_config`:
+# the decoder's soft-capped ones where the config has `attn_impl="pallas"`, the vision tower's), and the DiT's
+# attention kernel reads and writes its 18 tokens in place, with neither the padding to `attn_max_rows` rows nor a
+# slice after it: 1,993 kernels a call of the 3B export at batch 1 against 2,341 of the symbolic fused function in
+# XLA's deviceless compile for an H100. The runtime runs such a function for calls of exactly that many observations,
+# under the same conditions as the fused one (`runtime.fused_choice`). Batch 1 (the robot's call) is the default: on
+# one H200 its function took 11.66 against 11.87 ms (the symbolic fused one) and 12.25 (portable), the same actions,
+# the three timed in 2 interleaved rounds in one process, and 12.06 / 12.21 / 12.79 on another (bench/RESULTS.md,
+# "Exported inference on the GPU", 2026-12-24); it costs one more lowering at export and one more first compile.
+FUSED_BATCHES: tuple[int, ...] = (1,)
 
 
 def fused_static_member(batch: int) -> str:

@@ -43,8 +43,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--fused-batches", default=None, metavar="B[,B...]",
                    help="batch sizes for which the fused function is also written with the batch fixed, the "
                         "backbone's attention on the flash kernels in it (the decoder's where the config has them, "
-                        "the vision tower's) (default: none); the runtime runs one for calls of exactly that many "
-                        "observations")
+                        "the vision tower's) (default: 1, `export.FUSED_BATCHES`; 'none' for none); the runtime runs "
+                        "one for calls of exactly that many observations")
     a = p.parse_args(argv)
 
     from wh0_jax.infer import export as ex
@@ -58,7 +58,8 @@ def main(argv: list[str]) -> int:
               fused_attn=None if a.fused_attention == "none" else a.fused_attention)
     if a.fused_batches is not None:
         try:
-            kw["fused_batches"] = tuple(int(x) for x in a.fused_batches.split(",") if x.strip())
+            kw["fused_batches"] = () if a.fused_batches.strip() == "none" else tuple(
+                int(x) for x in a.fused_batches.split(",") if x.strip())
         except ValueError:
             print(f"wh0 export: --fused-batches {a.fused_batches!r}: expected a comma list of batch sizes",
                   file=sys.stderr)

@@ -546,8 +546,11 @@ def test_export_cli(run, tmp_path, capsys):
     assert load(path).manifest["layers"] == "stacked"
     # a CUDA export writes the fused function beside the portable one unless told not to
     assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok]) == 0
-    assert "fused pallas beside it for ['cuda']" in capsys.readouterr().out
+    assert "fused pallas beside it for ['cuda'], fixed batches [1]" in capsys.readouterr().out
     assert load(path).manifest["fused"]["dit_attention"] == "pallas"
+    assert [x["batch"] for x in load(path).manifest["fused"]["static"]] == [1]   # export.FUSED_BATCHES
+    assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--fused-batches", "none"]) == 0
+    assert "fixed batches" not in capsys.readouterr().out and "static" not in load(path).manifest["fused"]
     assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--fused-attention", "none"]) == 0
     assert "fused" not in capsys.readouterr().out and "fused" not in load(path).manifest
     assert cli.main(["export", "--run", str(tmp_path / "nope"), "--out", path]) == 2
@@ -625,8 +628,11 @@ def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
     m = ex.export_policy(cfg, params, str(tmp_path / "f.wh0"), tokenizer_dir=tok)
     assert (m["dit_attention"], m["kernels"], m["max_batch"]) == ("reduce", [], None)
+    static = [{"batch": n, "member": ex.fused_static_member(n), "decoder_attention": "einsum",
+               "vision_attention": "pallas"} for n in ex.FUSED_BATCHES]  # the fixed-batch ones of the default
     assert m["fused"] == {"member": art.FUNCTION_FUSED, "dit_attention": "pallas", "platforms": ["cuda"],
-                          "max_batch": 2, "kernels": ["triton"]}
+                          "max_batch": 2, "kernels": ["triton"], **({"static": static} if static else {})}
+    assert ex.FUSED_BATCHES == (1,) and all(x["member"] in m["files"] for x in static)
     r = art.Reader(str(tmp_path / "f.wh0"))
     main, fused = r.read(art.FUNCTION), r.read(art.FUNCTION_FUSED)
     assert b"xla.gpu.triton" in fused and b"xla.gpu.triton" not in main
@@ -658,8 +664,10 @@ def test_fused_function_beside_the_portable_one(tmp_path, monkeypatch):
     # The dispatch, with the fused function exported for this CPU (where Pallas falls back to XLA's reduce path):
     # batches up to max_batch take it, a larger one the portable function, each giving the portable actions.
     monkeypatch.setattr(ex, "FUSED_PLATFORMS", ("cpu",))
-    mc = ex.export_policy(cfg, params, str(tmp_path / "c.wh0"), tokenizer_dir=tok, platforms=("cpu", "cuda"))
-    assert mc["fused"]["platforms"] == ["cpu"]
+    # (no fixed-batch functions here: `test_fixed_batch_fused_functions` covers their dispatch)
+    mc = ex.export_policy(cfg, params, str(tmp_path / "c.wh0"), tokenizer_dir=tok, platforms=("cpu", "cuda"),
+                          fused_batches=())
+    assert mc["fused"]["platforms"] == ["cpu"] and "static" not in mc["fused"]
     pf, pp = load(str(tmp_path / "c.wh0")), load(str(tmp_path / "c.wh0"), fused=False)
     assert (pf.function, pp.function, pf.fused_max_batch) == ("fused", "portable", 2)
     obs = pp.preprocess(*_inputs(3))
