@@ -38,7 +38,8 @@ class DiTConfig:
     # CUDA (LayerNorm + modulation + qkv; QK norm + attention + projection + gated residual; LayerNorm + modulation
     # + fc1 + GELU; fc2 + gated residual), XLA's "reduce" path on other platforms and in the one-step model.
     # "step" (inference only, `dit_step`, a fixed batch): at sampling each block as one persistent kernel on CUDA
-    # (its five phases separated by grid barriers), XLA's "reduce" path elsewhere; not timed yet.
+    # (its five phases separated by grid barriers), XLA's "reduce" path elsewhere; 0.31x reduce's sampler at batch 1
+    # and 0.27x at batch 4 on an H200 (bench/RESULTS.md), so no export takes it.
     attn_impl: Literal["einsum", "reduce", "pallas", "block", "step"] = "einsum"
     # "pallas" / "block" with a symbolic batch (an export): the kernels are compiled for this many rows (2 x batch,
     # cond and uncond), so such an export serves at most attn_max_rows // 2 observations a call (the runtime

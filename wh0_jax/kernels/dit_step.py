@@ -15,7 +15,11 @@ The phases hand their results to each other through buffers in global memory (ou
 The tokens are a 2-D [rows * tokens, width] view; a line tile is 64 consecutive lines, masked past the last. The
 kernel needs every program resident at once (a grid barrier otherwise waits forever): P stays below the SM count of
 the cards it is meant for (an H100 / H200 has 132), and whatever runs it on another card must check the card's
-SM count first (`PROGRAMS`); no export holds it yet.
+SM count first (`PROGRAMS`); no export holds it.
+
+Measured (bench/RESULTS.md, "The DiT's sampler alone", 2026-12-24, one H200): the barriers hold and the actions are
+reduce's to bf16 rounding, but the sampler is 0.31x XLA's reduce path at batch 1 and 0.27x at batch 4. A program's
+tasks run one after another, each a chain of dependent K-chunk loads, so the phases are slow however few kernels run.
 
 `split=True` runs each phase as a kernel of its own (the same task code, no barrier): what Pallas' interpreter can
 run (its programs run one after another), so the CPU tests check the phases' numbers; the barrier is the only part
