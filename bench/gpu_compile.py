@@ -14,6 +14,9 @@ runs and nothing is autotuned (XLA's default tiles instead), so this gives no ti
 - the CUDA graphs (XLA's command buffers) it runs as, and the launches outside them, which the host issues one by
   one at every call (read from XLA's thunk sequence);
 - XLA's memory analysis: arguments, outputs, aliased, temporaries, for the target's memory (does it fit);
+- the memory traffic its shapes imply (`traffic`: each launch's operands read and results written once, in-place
+  updates and slices counted as what they touch), per model scope, and that at the target's bandwidth: a lower
+  bound on the time memory-bound kernels take;
 - the compile time on this machine.
 
 Programs: "dit" (the DiT's guided DDIM alone, as `bench/dit_sample.py` times it), "export" (the exported
@@ -100,6 +103,137 @@ def launches(hlo_text: str) -> list[tuple[str, str, str, int]]:
 
     walk(entry, 1)
     return out
+
+
+_ARRAY = re.compile(r"\b(pred|[suf](?:8|16|32|64)|bf16|f8e4m3fn|f8e5m2)\[([0-9,]*)\]")
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "f8e4m3fn": 1, "f8e5m2": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2,
+          "s32": 4, "u32": 4, "f32": 4, "s64": 8, "u64": 8, "f64": 8}
+
+
+def _arrays(shape_text: str, skip_s8: bool = False) -> int:
+    """Bytes of the arrays written in an HLO shape (a tuple's summed); skip_s8: without s8 arrays (a library
+    call's scratch workspace in its output tuple)."""
+    total = 0
+    for dt, dims in _ARRAY.findall(shape_text):
+        if skip_s8 and dt == "s8":
+            continue
+        n = _BYTES.get(dt, 4)
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        total += n
+    return total
+
+
+def _parse(body: str) -> dict:
+    """A computation's instructions -> {name: (opcode, operand names, result bytes, line)}."""
+    out = {}
+    for line in body.splitlines():
+        m = _INSTR.match(line)
+        if m:
+            args = line[m.end():].split(")", 1)[0]
+            ops = re.findall(r"%([\w.\-]+)", args)
+            out[m.group(1)] = (m.group(3), ops, _arrays(m.group(2)), line)
+    return out
+
+
+def _fusion_bytes(ins: dict, operand_bytes: list[int], out_bytes: int) -> int:
+    """Bytes a fusion reads and writes, its fused computation `ins` given: a parameter that is the buffer a
+    dynamic-update-slice writes into in place is not read, one read only through dynamic slices reads the
+    slices, and a dynamic-update-slice result writes only its update."""
+    params = {int(re.search(r"parameter\((\d+)\)", v[3]).group(1)): k for k, v in ins.items() if v[0] == "parameter"}
+    users: dict = collections.defaultdict(list)
+    for k, (op, ops, _, _) in ins.items():
+        for i, o in enumerate(ops):
+            users[o].append((op, i, k))
+    read = 0
+    for i, b in enumerate(operand_bytes):
+        name = params.get(i)
+        us = users.get(name, []) if name else []
+        if us and all(op == "dynamic-update-slice" and pos == 0 for op, pos, _ in us):
+            continue                                          # aliased in place
+        if us and all(op == "dynamic-slice" and pos == 0 for op, pos, _ in us):
+            read += sum(ins[k][2] for *_, k in us)            # only the slices
+        else:
+            read += b
+    root = next((v for v in ins.values() if v[3].lstrip().startswith("ROOT")), None)
+    if root is None:
+        return read + out_bytes
+    parts = [ins[o] for o in root[1] if o in ins] if root[0] == "tuple" else [root]
+    written = 0
+    for op, ops, b, _ in parts:
+        written += ins[ops[1]][2] if op == "dynamic-update-slice" and len(ops) > 1 and ops[1] in ins else b
+    return read + written
+
+
+def traffic(hlo_text: str, top_n: int = 20) -> dict:
+    """Memory traffic one run of an optimised HLO module implies from its shapes: every launch's operands read
+    and results written once (in-place updates and slices as `_fusion_bytes` says; a library call's workspace
+    left out) -> {"gb": total, "by_area": {area: gb}, "by_kind": {`_kind`: gb}, "top": the top_n launches [instruction, opcode, op_name, gb]
+    (a loop body's times its trips)}. A lower bound of what the kernels move: a GEMM re-reading
+    tiles, or a reduction reading twice, moves more; what stays in L2 between kernels, less."""
+    comps, entry = {}, None
+    for m in _COMP.finditer(hlo_text):
+        comps[m.group(2)] = m.group(3)
+        if m.group(1):
+            entry = m.group(2)
+    if entry is None:
+        raise ValueError("traffic: no ENTRY computation in the HLO text")
+    parsed = {k: _parse(v) for k, v in comps.items()}
+    by_area: collections.Counter = collections.Counter()
+    by_kind: collections.Counter = collections.Counter()
+
+    def walk(comp: str, times: int, depth: int = 0) -> None:
+        if depth > 16:
+            raise ValueError(f"traffic: computations nested deeper than 16 at {comp}")
+        ins = parsed[comp]
+        for name, (op, ops, out_b, line) in ins.items():
+            if op == "while":
+                body = re.search(r"body=%([\w.\-]+)", line).group(1)
+                trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                walk(body, times * (int(trip.group(1)) if trip else 1), depth + 1)
+                continue
+            if op in ("call", "conditional"):
+                for callee in re.findall(r"(?:to_apply|branch_computations=\{|true_computation|false_computation)"
+                                         r"=?%([\w.\-]+)", line):
+                    walk(callee, times, depth + 1)
+                continue
+            if op in _NO_LAUNCH:
+                continue
+            in_b = [ins[o][2] if o in ins else 0 for o in ops]
+            if op == "fusion":
+                callee = re.search(r"calls=%([\w.\-]+)", line)
+                b = _fusion_bytes(parsed.get(callee.group(1), {}) if callee else {}, in_b, out_b)
+            elif op == "dynamic-slice":
+                b = 2 * out_b
+            elif op == "dynamic-update-slice":
+                b = 2 * (in_b[1] if len(in_b) > 1 else 0)
+            elif op == "custom-call":
+                b = sum(in_b) + _arrays(re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (.*?) custom-call\(", line).group(1),
+                                        skip_s8=True)
+            else:
+                b = sum(in_b) + out_b
+            tag = re.search(r'op_name="([^"]+)"', line)
+            by_area[area(tag.group(1) if tag else "")] += b * times
+            by_kind[_kind(op, line)] += b * times
+            per.append((b * times, name, op, tag.group(1) if tag else ""))
+
+    per: list = []
+    walk(entry, 1)
+    top = [[name, op, tag, b / 1e9] for b, name, op, tag in sorted(per, key=lambda x: -x[0])[:top_n]]
+    return {"gb": sum(by_area.values()) / 1e9, "by_area": {k: v / 1e9 for k, v in by_area.items()},
+            "by_kind": {k: v / 1e9 for k, v in by_kind.items()}, "top": top}
+
+
+def _kind(op: str, line: str) -> str:
+    """A launch's kind for `traffic`: gemm (a library GEMM or XLA's Triton GEMM fusion), pallas (a Pallas /
+    Triton kernel of ours), copy, or other (XLA's elementwise, reduction and slicing fusions)."""
+    if op == "custom-call":
+        target = re.search(r'custom_call_target="([^"]+)"', line)
+        target = target.group(1) if target else ""
+        return "pallas" if "xla.gpu.triton" in target else "gemm" if "cublas" in target else "other"
+    if op == "fusion" and re.search(r'"kind":"__(triton_gemm|triton_nested_gemm_fusion|cublas)', line):
+        return "gemm"
+    return "copy" if op in ("copy", "copy-start") else "other"
 
 
 def area(op_name: str) -> str:
@@ -235,6 +369,7 @@ def compile_row(fn, args, opts: dict, hlo_path: str | None) -> dict:
                 row.update(graph_summary(f.read()))
     text = compiled.as_text()
     row.update(summarize(text))
+    row["traffic"] = traffic(text)
     m = compiled.memory_analysis()
     if m is not None:
         row["memory_gib"] = {k: getattr(m, f"{k}_size_in_bytes") / 2 ** 30
@@ -337,6 +472,15 @@ def main(argv=None) -> int:
               f"{ar['optim']:>5} | {ar['other']:>6} | {r.get('graphs', '-'):>6} | {r.get('outside', '-'):>7} | "
               f"{mem.get('temp', 0):>8.2f} | {mem.get('argument', 0):>8.2f} | "
               f"{r['compile_s']:>9.1f}" + ("  (Triton GEMMs off)" if r.get("triton_gemm_off") else ""))
+    bw = float(target_field(text, "memory_bandwidth", 0) or 0)  # bytes/s
+    for r in rows:
+        t = r.get("traffic")
+        if t:
+            print(f"{r['name']}: {t['gb']:.2f} GB moved a run by its shapes"
+                  + (f" ({1e3 * t['gb'] * 1e9 / bw:.2f} ms at {bw / 1e12:.2f} TB/s)" if bw else "") + ": "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in sorted(t["by_area"].items(), key=lambda kv: -kv[1]))
+                  + "; by kind " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(t["by_kind"].items(),
+                                                                             key=lambda kv: -kv[1])))
     for r in rows:
         if r.get("outside_kinds"):
             print(f"{r['name']}: outside the graphs " + ", ".join(f"{n} {k}" for k, n in

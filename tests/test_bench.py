@@ -429,6 +429,54 @@ def test_gpu_compile_counts_each_launch_of_the_optimised_module():
         gc.launches(nested.replace("ENTRY ", ""))
 
 
+def test_gpu_compile_traffic_counts_what_each_launch_touches():
+    """bench/gpu_compile.py's traffic estimate: a fusion reads its operands and writes its result, a loop body's
+    launches count per trip, a dynamic-update-slice into a buffer in place moves only the update, a fusion that
+    reads a stack only through a dynamic slice reads the slice, and a library call's s8 workspace is left out."""
+    gc = _gpu_compile()
+    text = (
+        "%ew (a: f32[1024], b: f32[1024]) -> f32[1024] {\n  %a = f32[1024]{0} parameter(0)\n"
+        "  %b = f32[1024]{0} parameter(1)\n  ROOT %add.1 = f32[1024]{0} add(%a, %b)\n}\n"
+        "%dus (buf: bf16[8,256], u: bf16[1,256], i: s32[]) -> bf16[8,256] {\n  %buf = bf16[8,256]{1,0} parameter(0)\n"
+        "  %u = bf16[1,256]{1,0} parameter(1)\n  %i = s32[] parameter(2)\n  %z = s32[] constant(0)\n"
+        "  ROOT %d = bf16[8,256]{1,0} dynamic-update-slice(%buf, %u, %i, %z)\n}\n"
+        "%ds (st: f32[8,256], i: s32[]) -> bf16[1,256] {\n  %st = f32[8,256]{1,0} parameter(0)\n"
+        "  %i = s32[] parameter(1)\n  %z = s32[] constant(0)\n"
+        "  %sl = f32[1,256]{1,0} dynamic-slice(%st, %i, %z), dynamic_slice_sizes={1,256}\n"
+        "  ROOT %c = bf16[1,256]{1,0} convert(%sl)\n}\n"
+        "%body (p: (f32[1024], bf16[8,256], f32[8,256], s32[])) -> (f32[1024], bf16[8,256], f32[8,256], s32[]) {\n"
+        "  %p = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) parameter(0)\n"
+        "  %x = f32[1024]{0} get-tuple-element(%p), index=0\n  %buf = bf16[8,256]{1,0} get-tuple-element(%p), index=1\n"
+        "  %st = f32[8,256]{1,0} get-tuple-element(%p), index=2\n  %i = s32[] get-tuple-element(%p), index=3\n"
+        "  %w = bf16[1,256]{1,0} fusion(%st, %i), kind=kLoop, calls=%ds, metadata={op_name=\"jit(s)/llm/slice\"}\n"
+        "  %y = f32[1024]{0} fusion(%x, %x), kind=kLoop, calls=%ew, metadata={op_name=\"jit(s)/llm/add\"}\n"
+        "  %n = bf16[8,256]{1,0} fusion(%buf, %w, %i), kind=kLoop, calls=%dus, metadata={op_name=\"jit(s)/llm/dus\"}\n"
+        "  ROOT %t = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) tuple(%y, %n, %st, %i)\n}\n"
+        "ENTRY %main (q: (f32[1024], bf16[8,256], f32[8,256], s32[]), m: bf16[64,64]) -> bf16[64,64] {\n"
+        "  %q = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) parameter(0)\n"
+        "  %m = bf16[64,64]{1,0} parameter(1)\n"
+        "  %wl = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) while(%q), condition=%c, body=%body, "
+        "backend_config={\"known_trip_count\":{\"n\":\"8\"}}\n"
+        "  %g = (bf16[64,64]{1,0}, s8[4194304]{0}) custom-call(%m, %m), custom_call_target=\"__cublas$gemm\", "
+        "metadata={op_name=\"jit(s)/DiT.denoise/blocks_0/qkv\"}\n"
+        "  ROOT %r = bf16[64,64]{1,0} get-tuple-element(%g), index=0\n}\n")
+    t = gc.traffic(text)
+    # the add; the f32 slice read and its bf16 write; the update read and written; two s32 indices
+    per_trip = 3 * 1024 * 4 + (256 * 4 + 256 * 2) + 2 * 256 * 2 + 2 * 4
+    assert t["by_area"]["llm"] * 1e9 == pytest.approx(8 * per_trip)
+    assert t["by_area"]["dit"] * 1e9 == pytest.approx(3 * 64 * 64 * 2)      # two operands + the result, no s8
+    assert t["gb"] == pytest.approx(sum(t["by_area"].values())) == pytest.approx(sum(t["by_kind"].values()))
+    assert t["by_kind"]["gemm"] == t["by_area"]["dit"] and t["top"][0][:2] == ["y", "fusion"]
+    kinds = [("custom-call", 'custom_call_target="__gpu$xla.gpu.triton", backend_config="gemm"', "pallas"),
+             ("custom-call", 'custom_call_target="__cublas$lt$matmul"', "gemm"),
+             ("custom-call", 'custom_call_target="__cudnn$fmhaSoftmax"', "other"),
+             ("fusion", 'backend_config={"fusion_backend_config":{"kind":"__triton_nested_gemm_fusion"}}', "gemm"),
+             ("fusion", 'backend_config={"fusion_backend_config":{"kind":"__triton"}}', "other"), ("copy", "", "copy")]
+    assert [gc._kind(op, line) for op, line, _ in kinds] == [k for *_, k in kinds]
+    with pytest.raises(ValueError, match="ENTRY"):
+        gc.traffic(text.replace("ENTRY ", ""))
+
+
 def test_gpu_compile_reads_the_cuda_graphs_of_a_thunk_sequence():
     """bench/gpu_compile.py's reading of XLA's thunk sequence: kernels nested in a command buffer are in a graph,
     those before it and inside a while loop's body outside one are not; control thunks launch nothing."""
@@ -490,6 +538,8 @@ def test_gpu_compile_runs_each_program_for_an_h100(tmp_path):
     assert all(q["kernels"] > 0 and q["memory_gib"]["argument"] > 0 for q in rows)
     assert all(q["graphs"] >= 1 and q["in_graphs"] > 0 for q in rows)  # XLA's command buffers, from its thunks
     assert rows[1]["by_area"].get("dit", 0) > 0 and rows[2]["by_area"].get("llm", 0) > 0
+    assert all(q["traffic"]["gb"] > 0 and q["traffic"]["by_kind"].get("gemm", 0) > 0 for q in rows)
+    assert "GB moved a run by its shapes" in r.stdout
 
 
 @pytest.mark.bench

@@ -71,3 +71,22 @@ def test_a_bug_keeps_its_traceback(tmp_path):
               "import wh0_jax.configs.cli as c\nc.main = main\nsys.exit(cli.main(['config']))\n")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "Traceback" in r.stderr and "KeyError: 'hands'" in r.stderr, r.stderr
+
+
+def test_train_asks_jax_for_most_of_the_gpu_unless_told(monkeypatch):
+    """`wh0 train` sets jax's GPU allocator to `GPU_MEM_FRACTION` of the card before jax starts (its default 75 %
+    cannot hold the paper configs' batch-64 step on an 80 GB card), and leaves an allocator setting of the
+    environment as it is."""
+    from wh0_jax.train import cli as train_cli
+
+    assert train_cli.gpu_memory_env({}) == {"XLA_PYTHON_CLIENT_MEM_FRACTION": train_cli.GPU_MEM_FRACTION}
+    for key, value in (("XLA_PYTHON_CLIENT_MEM_FRACTION", ".5"), ("XLA_PYTHON_CLIENT_PREALLOCATE", "false"),
+                       ("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")):
+        assert train_cli.gpu_memory_env({key: value}) == {}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_PYTHON_CLIENT_")}
+    monkeypatch.setattr(os, "environ", env)
+    assert train_cli.main(["--config", "paligemma2_3b_224", "--quiet"]) == 2   # no dataset: stops early
+    assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == train_cli.GPU_MEM_FRACTION
+    env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = ".5"
+    assert train_cli.main(["--config", "paligemma2_3b_224", "--quiet"]) == 2
+    assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == ".5"

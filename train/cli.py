@@ -15,6 +15,21 @@ import sys
 from wh0_jax import configs
 
 
+# jax's GPU allocator takes 75 % of a card's memory unless told otherwise. The paper configs' step at batch 64 on one
+# 80 GB card holds 69.0 GiB (31.6 of state, 37.3 of XLA's temporaries; bench/RESULTS.md), more than 75 % of the
+# card's 79.6, so `wh0 train` asks for this fraction, as bench/train_step.py does, unless the environment sets the
+# allocator itself (a fraction, or allocation on demand).
+GPU_MEM_FRACTION = "0.95"
+_ALLOCATOR_ENV = ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_ALLOCATOR")
+
+
+def gpu_memory_env(environ) -> dict:
+    """The allocator setting `wh0 train` adds to environ before jax starts: none when environ has its own."""
+    if any(k in environ for k in _ALLOCATOR_ENV):
+        return {}
+    return {"XLA_PYTHON_CLIENT_MEM_FRACTION": GPU_MEM_FRACTION}
+
+
 def parse(argv):
     p = argparse.ArgumentParser(prog="wh0 train", description=__doc__)
     p.add_argument("--config", default="demo", help=f"named config, one of {configs.names()}")
@@ -32,6 +47,7 @@ def parse(argv):
 
 
 def main(argv):
+    os.environ.update(gpu_memory_env(os.environ))  # before anything starts jax's backend
     a = parse(argv)
     cfg = configs.get(a.config)
     updates = dict(kv.split("=", 1) for kv in a.set)
