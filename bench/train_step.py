@@ -18,6 +18,7 @@ import argparse
 import itertools
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -319,6 +320,7 @@ def main(argv=None):
             lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
             if lines:
                 row = json.loads(lines[-1][7:])
+                row["xla_remat"] = remat_note(out.stderr)
             else:
                 err = out.stderr.strip().splitlines()
                 oom = any("RESOURCE_EXHAUSTED" in l or "out of memory" in l.lower() for l in err)
@@ -347,6 +349,13 @@ def main(argv=None):
     return 0 if all("error" not in r for r in rows) else 1
 
 
+def remat_note(stderr: str) -> str | None:
+    """XLA's rematerialisation report in a compile's log (its HLO rematerialisation pass clones instructions when
+    the program's peak is over the compile's memory limit, and says how far it got), or None when it did not run."""
+    hits = [l.strip() for l in stderr.splitlines() if "hlo_rematerialization" in l or "by rematerialization" in l]
+    return re.sub(r"^\S+ \S+\s+\d+ \S+\] ", "", hits[-1])[:300] if hits else None
+
+
 def print_table(rows, peak, peak_src, dev):
     ok = [r for r in rows if "flop_terms" in r]
     if ok:
@@ -369,6 +378,9 @@ def print_table(rows, peak, peak_src, dev):
                 f"{r['model_tflops']:.1f}" if "model_tflops" in r else "-", f"{r['mfu']:.1%}" if "mfu" in r else "-",
                 f"{r['peak_mem_gib']:.1f}" if r["peak_mem_gib"] is not None else "-", f"{r['compile_s']:.1f}"]
         print(" | ".join(f"{str(v):>11}" for v in vals))
+    for r in rows:
+        if r.get("xla_remat"):
+            print(f"batch {r['batch']}, {r['remat']}: XLA rematerialised in the compile: {r['xla_remat']}")
 
 
 if __name__ == "__main__":

@@ -36,6 +36,18 @@ def test_train_step_bench_runs_and_writes_json(tmp_path):
     assert row["profile"]["top_ops_ms"] == [] and "by_scope_ms" in row["profile"]
 
 
+def test_train_step_bench_reads_xla_rematerialisation_from_the_log():
+    """bench/train_step.py keeps XLA's rematerialisation report of the step's compile (the child's stderr) in the
+    row, without the log prefix; a compile that did not rematerialise gives None."""
+    ts = _bench("train_step")
+    log = ("I0000 00:00:1.0 1 other.cc:1] unrelated\n"
+           "W1224 06:36:49.634597    2815 hlo_rematerialization.cc:3231] Can't reduce memory use below 62.10GiB "
+           "(66683324483 bytes) by rematerialization; only reduced to 68.59GiB (73649212496 bytes), down from "
+           "68.99GiB (74074551432 bytes) originally\n")
+    assert ts.remat_note(log).startswith("Can't reduce memory use below 62.10GiB")
+    assert "68.99GiB" in ts.remat_note(log) and ts.remat_note("I0000 nothing\n") is None
+
+
 def test_infer_bench_rounds_alternate_the_order():
     """The interleaved rounds of bench/infer.py and bench/dit_sample.py: forward, backward, forward...: each timed
     thing goes first as often as last (to one round)."""
