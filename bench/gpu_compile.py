@@ -138,8 +138,8 @@ def _parse(body: str) -> dict:
 
 def _fusion_bytes(ins: dict, operand_bytes: list[int], out_bytes: int) -> int:
     """Bytes a fusion reads and writes, its fused computation `ins` given: a parameter that is the buffer a
-    dynamic-update-slice writes into in place is not read, one read only through dynamic slices reads the
-    slices, and a dynamic-update-slice result writes only its update."""
+    dynamic-update-slice writes into in place is not read, one read only through dynamic slices or gathers reads
+    the slices or rows, and a dynamic-update-slice result writes only its update."""
     params = {int(re.search(r"parameter\((\d+)\)", v[3]).group(1)): k for k, v in ins.items() if v[0] == "parameter"}
     users: dict = collections.defaultdict(list)
     for k, (op, ops, _, _) in ins.items():
@@ -151,8 +151,8 @@ def _fusion_bytes(ins: dict, operand_bytes: list[int], out_bytes: int) -> int:
         us = users.get(name, []) if name else []
         if us and all(op == "dynamic-update-slice" and pos == 0 for op, pos, _ in us):
             continue                                          # aliased in place
-        if us and all(op == "dynamic-slice" and pos == 0 for op, pos, _ in us):
-            read += sum(ins[k][2] for *_, k in us)            # only the slices
+        if us and all(op in ("dynamic-slice", "gather") and pos == 0 for op, pos, _ in us):
+            read += sum(ins[k][2] for *_, k in us)            # only the slices / gathered rows
         else:
             read += b
     root = next((v for v in ins.values() if v[3].lstrip().startswith("ROOT")), None)
@@ -203,8 +203,8 @@ def traffic(hlo_text: str, top_n: int = 20) -> dict:
             if op == "fusion":
                 callee = re.search(r"calls=%([\w.\-]+)", line)
                 b = _fusion_bytes(parsed.get(callee.group(1), {}) if callee else {}, in_b, out_b)
-            elif op == "dynamic-slice":
-                b = 2 * out_b
+            elif op in ("dynamic-slice", "gather"):
+                b = 2 * out_b + sum(in_b[1:])
             elif op == "dynamic-update-slice":
                 b = 2 * (in_b[1] if len(in_b) > 1 else 0)
             elif op == "custom-call":

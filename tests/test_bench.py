@@ -444,7 +444,8 @@ def test_gpu_compile_counts_each_launch_of_the_optimised_module():
 def test_gpu_compile_traffic_counts_what_each_launch_touches():
     """bench/gpu_compile.py's traffic estimate: a fusion reads its operands and writes its result, a loop body's
     launches count per trip, a dynamic-update-slice into a buffer in place moves only the update, a fusion that
-    reads a stack only through a dynamic slice reads the slice, and a library call's s8 workspace is left out."""
+    reads a stack only through a dynamic slice reads the slice (a table through a gather its rows), and a library
+    call's s8 workspace is left out."""
     gc = _gpu_compile()
     text = (
         "%ew (a: f32[1024], b: f32[1024]) -> f32[1024] {\n  %a = f32[1024]{0} parameter(0)\n"
@@ -464,9 +465,16 @@ def test_gpu_compile_traffic_counts_what_each_launch_touches():
         "  %y = f32[1024]{0} fusion(%x, %x), kind=kLoop, calls=%ew, metadata={op_name=\"jit(s)/llm/add\"}\n"
         "  %n = bf16[8,256]{1,0} fusion(%buf, %w, %i), kind=kLoop, calls=%dus, metadata={op_name=\"jit(s)/llm/dus\"}\n"
         "  ROOT %t = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) tuple(%y, %n, %st, %i)\n}\n"
-        "ENTRY %main (q: (f32[1024], bf16[8,256], f32[8,256], s32[]), m: bf16[64,64]) -> bf16[64,64] {\n"
+        "%gat (tab: bf16[1000,256], ids: s32[4,1]) -> bf16[4,256] {\n  %tab = bf16[1000,256]{1,0} parameter(0)\n"
+        "  %ids = s32[4,1]{1,0} parameter(1)\n  ROOT %g = bf16[4,256]{1,0} gather(%tab, %ids), offset_dims={1}, "
+        "collapsed_slice_dims={0}, start_index_map={0}, index_vector_dim=1, slice_sizes={1,256}\n}\n"
+        "ENTRY %main (q: (f32[1024], bf16[8,256], f32[8,256], s32[]), m: bf16[64,64], tab: bf16[1000,256], "
+        "ids: s32[4,1]) -> bf16[64,64] {\n"
         "  %q = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) parameter(0)\n"
-        "  %m = bf16[64,64]{1,0} parameter(1)\n"
+        "  %m = bf16[64,64]{1,0} parameter(1)\n  %tab = bf16[1000,256]{1,0} parameter(2)\n"
+        "  %ids = s32[4,1]{1,0} parameter(3)\n"
+        "  %emb = bf16[4,256]{1,0} fusion(%tab, %ids), kind=kLoop, calls=%gat, "
+        "metadata={op_name=\"jit(s)/PaliGemma/PaliGemma.embed_image/img/gather\"}\n"
         "  %wl = (f32[1024]{0}, bf16[8,256]{1,0}, f32[8,256]{1,0}, s32[]) while(%q), condition=%c, body=%body, "
         "backend_config={\"known_trip_count\":{\"n\":\"8\"}}\n"
         "  %g = (bf16[64,64]{1,0}, s8[4194304]{0}) custom-call(%m, %m), custom_call_target=\"__cublas$gemm\", "
@@ -477,6 +485,7 @@ def test_gpu_compile_traffic_counts_what_each_launch_touches():
     per_trip = 3 * 1024 * 4 + (256 * 4 + 256 * 2) + 2 * 256 * 2 + 2 * 4
     assert t["by_area"]["llm"] * 1e9 == pytest.approx(8 * per_trip)
     assert t["by_area"]["dit"] * 1e9 == pytest.approx(3 * 64 * 64 * 2)      # two operands + the result, no s8
+    assert t["by_area"]["vision"] * 1e9 == pytest.approx(2 * 4 * 256 * 2 + 4 * 4)  # the rows, not the table
     assert t["gb"] == pytest.approx(sum(t["by_area"].values())) == pytest.approx(sum(t["by_kind"].values()))
     assert t["by_kind"]["gemm"] == t["by_area"]["dit"] and t["top"][0][:2] == ["y", "fusion"]
     kinds = [("custom-call", 'custom_call_target="__gpu$xla.gpu.triton", backend_config="gemm"', "pallas"),
