@@ -2,7 +2,8 @@
 
     python bench/gpu_compile.py [--target h100|h200|FILE.txtpb] [--what dit,export,export_fixed,train]
                                 [--config paligemma2_3b_224] [--batch 1] [--train-batch 64]
-                                [--dit-attention reduce,pallas] [--set KEY=VALUE ...] [--xla-opts "K=V [K=V ...]" ...]
+                                [--dit-attention reduce,pallas] [--params-dtype compute|stored] [--set KEY=VALUE ...]
+                                [--xla-opts "K=V [K=V ...]" ...]
                                 [--hlo-dir DIR] [--json-out FILE]
 
 XLA's deviceless compile (a CUDA topology built from a target description, `bench/gpu_targets/`) runs the whole
@@ -318,9 +319,9 @@ def _sds(x, sharding):
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
 
-def export_program(cfg, batch: int, attn: str, sharding, fixed: bool = False):
+def export_program(cfg, batch: int, attn: str, sharding, fixed: bool = False, params_dtype: str = "compute"):
     """The exported function at `batch` (fixed: the fixed-batch fused function, `export.static_fused_config`: the
-    backbone's attention on the flash kernels)."""
+    backbone's attention on the flash kernels) on params as `export_policy(..., params_dtype=...)` stores them."""
     import jax
     import jax.numpy as jnp
 
@@ -328,7 +329,8 @@ def export_program(cfg, batch: int, attn: str, sharding, fixed: bool = False):
     from wh0_jax.infer import export as ex
 
     def shapes():
-        p = ex.cast_for_inference(policy.init(cfg.policy, jax.random.PRNGKey(0)), cfg)
+        p = policy.init(cfg.policy, jax.random.PRNGKey(0))
+        p = ex.cast_for_inference(p, cfg) if params_dtype == "compute" else p
         return ex.inference_params(p, cfg, unstack=True, pack=True)
 
     leaves, treedef = jax.tree.flatten(jax.eval_shape(shapes))
@@ -389,6 +391,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=1, help="batch of the dit and export programs")
     p.add_argument("--train-batch", type=int, default=64)
     p.add_argument("--dit-attention", default="reduce,pallas", help="the DiT attentions of dit and export")
+    p.add_argument("--params-dtype", default="compute", choices=["compute", "stored"],
+                   help="the export programs' params: in the compute dtype (the export's default) or as trained")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override (as bench/train_step.py's), for every program")
     p.add_argument("--xla-opts", action="append", default=[], metavar="'K=V [K=V ...]'",
@@ -438,7 +442,8 @@ def main(argv=None) -> int:
                 fn, args = dit_sampler_program(cfg, attn, batch=a.batch, sharding=sharding)
                 fn = jax.jit(fn)
             elif what in ("export", "export_fixed"):
-                fn, args = export_program(cfg, a.batch, attn, sharding, fixed=what == "export_fixed")
+                fn, args = export_program(cfg, a.batch, attn, sharding, fixed=what == "export_fixed",
+                                          params_dtype=a.params_dtype)
             else:
                 fn, args = train_program(cfg, a.train_batch, devices)
             hlo = os.path.join(a.hlo_dir, re.sub(r"[^\w.\-]", "_", name) + ".hlo.txt") if a.hlo_dir else None
@@ -489,6 +494,7 @@ def main(argv=None) -> int:
         print(f"opts#{i}: {o}")
     res = {**header("gpu_compile", "gpu_compile.py", argv), "target": a.target,
            "target_device": target_field(text, "device_description_str", ""), "config": cfg.name, "set": a.set,
+           "params_dtype": a.params_dtype,
            "xla_opts": opt_sets, "results": rows}
     if a.json_out:
         write_json(a.json_out, res)

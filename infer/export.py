@@ -90,6 +90,16 @@ def cast_for_inference(params: dict, cfg: configs.Config) -> dict:
     return policy.cast_compute(params, cfg.policy)
 
 
+# The params an export stores: "compute" (kernels and embeddings already in the compute dtype, `cast_for_inference`)
+# or "stored" (as trained: fp32 master weights). The same actions to the bit (every matmul casts its kernel to the
+# compute dtype either way), and for the bf16 3B policy half the artifact (6.4 against 12.7 GB) and less to move a
+# call: XLA's deviceless compile of its fixed-batch function for an H100 reads and writes 13.1 GB a call by its
+# shapes against 21.0 with fp32 params (the converts of every weight inside the call), 1,993 kernels against 2,045
+# (bench/RESULTS.md, "Deviceless GPU compiles"). Every exported-call figure in bench/RESULTS.md was measured with
+# "compute" (bench/infer.py's default from its first version on).
+PARAMS_DTYPE = "compute"
+
+
 # The exported DiT's attention: "reduce" (`dit.causal_attention`), the same function as training's einsum path to
 # float rounding, with a faster call and first compile (bench/RESULTS.md, "Exported inference on the GPU").
 DIT_ATTN = "reduce"
@@ -344,14 +354,15 @@ def _aval_json(a) -> dict:
 
 def export_policy(cfg: configs.Config, params: dict, out: str, *, stats: dict | None = None,
                   tokenizer_dir: str | None = None, platforms=("cpu", "cuda"), step: int | None = None,
-                  origin: str = "run", params_dtype: str = "stored", probe_texts=(), prior: dict | None = None,
+                  origin: str = "run", params_dtype: str = PARAMS_DTYPE, probe_texts=(), prior: dict | None = None,
                   unstack: bool = True, pack: bool = True, dit_attn: str | None = DIT_ATTN,
                   dit_norm_two_pass: bool | None = None, fused_attn: str | None = FUSED_ATTN,
                   fused_batches=FUSED_BATCHES) -> dict:
     """Writes `out` (.wh0) for params of cfg; returns its manifest.
 
-    stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype: "stored" (as given) or
-    "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results);
+    stats: from data.read_stats (None: identity, i.e. un-normalised data); params_dtype (default `PARAMS_DTYPE`):
+    "compute" (kernels / embeddings cast to the compute dtype: half the bytes for bf16 models, same results) or
+    "stored" (as given);
     unstack: each layer's weights stored and passed as their own arrays (`inference_config`), not as stacks;
     pack: the backbone's q|k|v and gate|up kernels stored packed, one matmul each (`inference_config`).
     Both are the default: a faster call and half the first compile of the stacked layout with separate projections

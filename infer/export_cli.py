@@ -18,8 +18,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax platforms (default cpu,cuda)")
     p.add_argument("--tokenizer", help="tokenizer directory (default: the run's dataset tokenizer)")
     p.add_argument("--stats", help="--random-init: a statistics JSON (default identity)")
-    p.add_argument("--params-dtype", default="stored", choices=["stored", "compute"],
-                   help="compute: kernels / embeddings in the compute dtype (bf16 models: half the size)")
+    p.add_argument("--params-dtype", default="compute", choices=["compute", "stored"],
+                   help="compute (default, `export.PARAMS_DTYPE`): kernels / embeddings in the compute dtype (bf16 "
+                        "models: half the size, the same actions); stored: as trained (fp32)")
     p.add_argument("--seed", type=int, default=0, help="--random-init seed")
     p.add_argument("--no-prior", action="store_true", help="grasp prior off by default in the artifact")
     p.add_argument("--layers", default="unstacked", choices=["stacked", "unstacked"],

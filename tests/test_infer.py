@@ -385,15 +385,17 @@ def test_inspire_commands_within_limits(pol):
 
 
 def test_compute_dtype_params_give_the_same_actions(tmp_path):
-    """bf16-compute model: kernels stored in bf16 (half the bytes) sample exactly what fp32 params sample."""
+    """bf16-compute model: kernels stored in bf16 (half the bytes; the export's default) sample exactly what fp32
+    params sample."""
     cfg = configs.override(configs.get("tiny"), {"policy.backbone.dtype": "bfloat16", "policy.dit.dtype": "bfloat16"})
     params = policy.init(cfg.policy, jax.random.key(0))
     tok = build_word_tokenizer(WORDS, str(tmp_path / "tok"))
-    a = ex.export_policy(cfg, params, str(tmp_path / "f32.wh0"), tokenizer_dir=tok, platforms=("cpu",))
-    b = ex.export_policy(cfg, params, str(tmp_path / "bf16.wh0"), tokenizer_dir=tok, platforms=("cpu",),
-                         params_dtype="compute")
+    a = ex.export_policy(cfg, params, str(tmp_path / "f32.wh0"), tokenizer_dir=tok, platforms=("cpu",),
+                         params_dtype="stored")
+    b = ex.export_policy(cfg, params, str(tmp_path / "bf16.wh0"), tokenizer_dir=tok, platforms=("cpu",))
     assert os.path.getsize(tmp_path / "bf16.wh0") < 0.7 * os.path.getsize(tmp_path / "f32.wh0")
-    assert a["platforms"] == ["cpu"]
+    assert a["platforms"] == ["cpu"] and (a["params_dtype"], b["params_dtype"]) == ("stored", "compute")  # the default
+    assert ex.PARAMS_DTYPE == "compute"
     pa, pb = load(str(tmp_path / "f32.wh0")), load(str(tmp_path / "bf16.wh0"))
     obs = pa.preprocess(*_inputs(2))
     key = np.array([3, 4], np.uint32)
