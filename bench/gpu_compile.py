@@ -70,21 +70,25 @@ def target_field(text: str, field: str, default=None):
     return m.group(1) if m else default
 
 
-def launches(hlo_text: str) -> list[tuple[str, str, str, int]]:
-    """The kernels one run of an optimised HLO module launches: [(instruction, opcode, op_name, times)], a while
-    body's instructions `known_trip_count` times (once if XLA does not know it), nested loops multiplied."""
+def _computations(hlo_text: str, who: str) -> tuple[dict, str]:
+    """An optimised HLO module's computations -> ({name: body text}, the ENTRY computation's name)."""
     comps, entry = {}, None
     for m in _COMP.finditer(hlo_text):
         comps[m.group(2)] = m.group(3)
         if m.group(1):
             entry = m.group(2)
     if entry is None:
-        raise ValueError("launches: no ENTRY computation in the HLO text")
-    out: list[tuple[str, str, str, int]] = []
+        raise ValueError(f"{who}: no ENTRY computation in the HLO text")
+    return comps, entry
 
+
+def _walk_launches(comps: dict, entry: str, who: str, visit) -> None:
+    """visit(computation, instruction, opcode, line, times) for every instruction one run of the module launches:
+    a while body's `known_trip_count` times (once if XLA does not know it), nested loops multiplied, the bodies of
+    calls and conditionals once, control flow itself not."""
     def walk(comp: str, times: int, depth: int = 0) -> None:
         if depth > 16:
-            raise ValueError(f"launches: computations nested deeper than 16 at {comp}")
+            raise ValueError(f"{who}: computations nested deeper than 16 at {comp}")
         for line in comps[comp].splitlines():
             m = _INSTR.match(line)
             if not m:
@@ -99,10 +103,23 @@ def launches(hlo_text: str) -> list[tuple[str, str, str, int]]:
                                          r"=?%([\w.\-]+)", line):
                     walk(callee, times, depth + 1)
             elif op not in _NO_LAUNCH:
-                tag = re.search(r'op_name="([^"]+)"', line)
-                out.append((name, op, tag.group(1) if tag else "", times))
+                visit(comp, name, op, line, times)
 
     walk(entry, 1)
+
+
+def _op_name(line: str) -> str:
+    tag = re.search(r'op_name="([^"]+)"', line)
+    return tag.group(1) if tag else ""
+
+
+def launches(hlo_text: str) -> list[tuple[str, str, str, int]]:
+    """The kernels one run of an optimised HLO module launches: [(instruction, opcode, op_name, times)], a while
+    body's instructions `known_trip_count` times (once if XLA does not know it), nested loops multiplied."""
+    comps, entry = _computations(hlo_text, "launches")
+    out: list[tuple[str, str, str, int]] = []
+    _walk_launches(comps, entry, "launches",
+                   lambda comp, name, op, line, times: out.append((name, op, _op_name(line), times)))
     return out
 
 
@@ -169,57 +186,37 @@ def _fusion_bytes(ins: dict, operand_bytes: list[int], out_bytes: int) -> int:
 def traffic(hlo_text: str, top_n: int = 20) -> dict:
     """Memory traffic one run of an optimised HLO module implies from its shapes: every launch's operands read
     and results written once (in-place updates and slices as `_fusion_bytes` says; a library call's workspace
-    left out) -> {"gb": total, "by_area": {area: gb}, "by_kind": {`_kind`: gb}, "top": the top_n launches [instruction, opcode, op_name, gb]
-    (a loop body's times its trips)}. A lower bound of what the kernels move: a GEMM re-reading
-    tiles, or a reduction reading twice, moves more; what stays in L2 between kernels, less."""
-    comps, entry = {}, None
-    for m in _COMP.finditer(hlo_text):
-        comps[m.group(2)] = m.group(3)
-        if m.group(1):
-            entry = m.group(2)
-    if entry is None:
-        raise ValueError("traffic: no ENTRY computation in the HLO text")
+    left out) -> {"gb": total, "by_area": {area: gb}, "by_kind": {`_kind`: gb}, "top": the top_n launches
+    [instruction, opcode, op_name, gb] (a loop body's times its trips)}. A lower bound of what the kernels move:
+    a GEMM re-reading tiles, or a reduction reading twice, moves more; what stays in L2 between kernels, less."""
+    comps, entry = _computations(hlo_text, "traffic")
     parsed = {k: _parse(v) for k, v in comps.items()}
     by_area: collections.Counter = collections.Counter()
     by_kind: collections.Counter = collections.Counter()
-
-    def walk(comp: str, times: int, depth: int = 0) -> None:
-        if depth > 16:
-            raise ValueError(f"traffic: computations nested deeper than 16 at {comp}")
-        ins = parsed[comp]
-        for name, (op, ops, out_b, line) in ins.items():
-            if op == "while":
-                body = re.search(r"body=%([\w.\-]+)", line).group(1)
-                trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
-                walk(body, times * (int(trip.group(1)) if trip else 1), depth + 1)
-                continue
-            if op in ("call", "conditional"):
-                for callee in re.findall(r"(?:to_apply|branch_computations=\{|true_computation|false_computation)"
-                                         r"=?%([\w.\-]+)", line):
-                    walk(callee, times, depth + 1)
-                continue
-            if op in _NO_LAUNCH:
-                continue
-            in_b = [ins[o][2] if o in ins else 0 for o in ops]
-            if op == "fusion":
-                callee = re.search(r"calls=%([\w.\-]+)", line)
-                b = _fusion_bytes(parsed.get(callee.group(1), {}) if callee else {}, in_b, out_b)
-            elif op in ("dynamic-slice", "gather"):
-                b = 2 * out_b + sum(in_b[1:])
-            elif op == "dynamic-update-slice":
-                b = 2 * (in_b[1] if len(in_b) > 1 else 0)
-            elif op == "custom-call":
-                b = sum(in_b) + _arrays(re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (.*?) custom-call\(", line).group(1),
-                                        skip_s8=True)
-            else:
-                b = sum(in_b) + out_b
-            tag = re.search(r'op_name="([^"]+)"', line)
-            by_area[area(tag.group(1) if tag else "")] += b * times
-            by_kind[_kind(op, line)] += b * times
-            per.append((b * times, name, op, tag.group(1) if tag else ""))
-
     per: list = []
-    walk(entry, 1)
+
+    def visit(comp: str, name: str, op: str, line: str, times: int) -> None:
+        ins = parsed[comp]
+        _, ops, out_b, _ = ins[name]
+        in_b = [ins[o][2] if o in ins else 0 for o in ops]
+        if op == "fusion":
+            callee = re.search(r"calls=%([\w.\-]+)", line)
+            b = _fusion_bytes(parsed.get(callee.group(1), {}) if callee else {}, in_b, out_b)
+        elif op in ("dynamic-slice", "gather"):
+            b = 2 * out_b + sum(in_b[1:])
+        elif op == "dynamic-update-slice":
+            b = 2 * (in_b[1] if len(in_b) > 1 else 0)
+        elif op == "custom-call":
+            b = sum(in_b) + _arrays(re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (.*?) custom-call\(", line).group(1),
+                                    skip_s8=True)
+        else:
+            b = sum(in_b) + out_b
+        tag = _op_name(line)
+        by_area[area(tag)] += b * times
+        by_kind[_kind(op, line)] += b * times
+        per.append((b * times, name, op, tag))
+
+    _walk_launches(comps, entry, "traffic", visit)
     top = [[name, op, tag, b / 1e9] for b, name, op, tag in sorted(per, key=lambda x: -x[0])[:top_n]]
     return {"gb": sum(by_area.values()) / 1e9, "by_area": {k: v / 1e9 for k, v in by_area.items()},
             "by_kind": {k: v / 1e9 for k, v in by_kind.items()}, "top": top}
