@@ -219,11 +219,12 @@ def main(argv=None) -> int:
 
     packs = {"off": [False], "on": [True], "both": [False, True]}[a.pack_inputs]
     fuses = {"on": [None], "off": [False], "both": [None, False], "all": [None, "symbolic", False]}[a.fused]
+    from wh0_jax.infer import export as ex
+
     fused_batches = None
     if a.fused_batches is not None:
         try:
-            fused_batches = () if a.fused_batches == "none" else tuple(
-                int(x) for x in a.fused_batches.split(",") if x.strip())
+            fused_batches = ex.parse_fused_batches(a.fused_batches)
         except ValueError:
             p.error(f"--fused-batches {a.fused_batches!r}: expected a comma list of batch sizes or 'none'")
     variants = [(" ".join(x for x in (v, "packed-inputs" if pk else "",
@@ -242,7 +243,6 @@ def main(argv=None) -> int:
 
     import jax
 
-    from wh0_jax.infer import export as ex
     from wh0_jax.infer import load
     from wh0_jax.infer.runtime import use_compile_cache
 

@@ -297,6 +297,13 @@ def build_with_fused(cfg: configs.Config, params: dict, platforms=("cpu", "cuda"
     return exp, fused_exp, leaves, static
 
 
+def parse_fused_batches(text: str) -> tuple[int, ...]:
+    """A command line's "B[,B...]" or "none" -> the batch sizes for `fused_batches` (ValueError when not ints)."""
+    if text.strip() == "none":
+        return ()
+    return tuple(int(x) for x in text.split(",") if x.strip())
+
+
 def check_fused_batches(batches) -> tuple[int, ...]:
     """fused_batches -> sorted distinct positive ints (an ExportError names a bad entry)."""
     out = set()

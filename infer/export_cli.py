@@ -59,8 +59,7 @@ def main(argv: list[str]) -> int:
               fused_attn=None if a.fused_attention == "none" else a.fused_attention)
     if a.fused_batches is not None:
         try:
-            kw["fused_batches"] = () if a.fused_batches.strip() == "none" else tuple(
-                int(x) for x in a.fused_batches.split(",") if x.strip())
+            kw["fused_batches"] = ex.parse_fused_batches(a.fused_batches)
         except ValueError:
             print(f"wh0 export: --fused-batches {a.fused_batches!r}: expected a comma list of batch sizes",
                   file=sys.stderr)
