@@ -18,7 +18,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax platforms (default cpu,cuda)")
     p.add_argument("--tokenizer", help="tokenizer directory (default: the run's dataset tokenizer)")
     p.add_argument("--stats", help="--random-init: a statistics JSON (default identity)")
-    p.add_argument("--params-dtype", default="compute", choices=["compute", "stored"],
+    p.add_argument("--params-dtype", default=None, choices=["compute", "stored"],
                    help="compute (default, `export.PARAMS_DTYPE`): kernels / embeddings in the compute dtype (bf16 "
                         "models: half the size, the same actions); stored: as trained (fp32)")
     p.add_argument("--seed", type=int, default=0, help="--random-init seed")
@@ -53,10 +53,12 @@ def main(argv: list[str]) -> int:
 
     plats = tuple(x.strip() for x in a.platforms.split(",") if x.strip())
     prior = dict(ex.DEFAULT_PRIOR, enabled=not a.no_prior)
-    kw = dict(platforms=plats, params_dtype=a.params_dtype, tokenizer_dir=a.tokenizer, prior=prior,
+    kw = dict(platforms=plats, tokenizer_dir=a.tokenizer, prior=prior,
               unstack=a.layers == "unstacked", pack=a.projections == "packed",
               dit_attn=None if a.dit_attention == "config" else a.dit_attention,
               fused_attn=None if a.fused_attention == "none" else a.fused_attention)
+    if a.params_dtype is not None:  # else the export's default, `export.PARAMS_DTYPE`
+        kw["params_dtype"] = a.params_dtype
     if a.fused_batches is not None:
         try:
             kw["fused_batches"] = ex.parse_fused_batches(a.fused_batches)

@@ -542,6 +542,7 @@ def test_export_cli(run, tmp_path, capsys):
                      "--no-prior"]) == 0
     assert "unstacked layers, packed projections" in capsys.readouterr().out  # the default layout
     assert load(path).prior.enabled is False and load(path).manifest["projections"] == "packed"
+    assert load(path).manifest["params_dtype"] == ex.PARAMS_DTYPE == "compute"   # the export's default
     assert cli.main(["export", "--run", out, "--out", path, "--tokenizer", tok, "--platforms", "cpu",
                      "--layers", "stacked", "--projections", "separate"]) == 0
     assert "stacked layers, separate projections" in capsys.readouterr().out
