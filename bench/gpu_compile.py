@@ -31,7 +31,11 @@ which is "cpu" here: the compile runs inside `gpu_paths()`, which answers "gpu" 
 for its duration. jax 0.10.2's deviceless compile cannot tile one of the train step's Triton GEMM fusions
 ("Couldn't find output tile sizes"); the train program is then compiled again with
 `xla_gpu_enable_triton_gemm=false` (cuBLAS for every GEMM) and its row says so: its memory figure stays close
-(40.6 GiB of temporaries at batch 64 here against 40.4 measured on an H100), its kernels are not the card's.
+(40.6 GiB of temporaries at batch 64 here against 40.4 measured on an H100), its kernels are not the card's. Its
+memory limit for rematerialisation is 80 % of the target's memory (there is no allocator to ask), under the paper
+configs' 69 GiB step on an H100: XLA then clones fusions into the backward, which the card's compile (jax's
+allocator at 95 %) did not, by its profile (bench/RESULTS.md); `--xla-opts "xla_gpu_memory_limit_slop_factor=150"`
+compiles as the card did.
 """
 from __future__ import annotations
 
