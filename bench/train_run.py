@@ -99,7 +99,9 @@ def run_train(a, run_dir: str) -> dict:
         args += ["--set", f"data.framing={records.framing_of(read_manifest(a.data))}"]
     for kv in a.set:
         args += ["--set", kv]
-    env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.95", **os.environ}
+    from wh0_jax.train.cli import GPU_MEM_FRACTION
+
+    env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": GPU_MEM_FRACTION, **os.environ}
     t0 = time.perf_counter()
     r = subprocess.run(args, capture_output=True, text=True, timeout=a.timeout, env=env)
     if r.returncode != 0:
@@ -117,7 +119,9 @@ def run_bare(a, batch: int, prompt_len: int) -> dict:
     spec = {"config": a.config, "batch": batch, "remat": None, "attn": None, "prompt_len": prompt_len,
             "steps": a.bare_steps, "warmup": 2, "devices": 1, "set": dict(kv.split("=", 1) for kv in a.set),
             "profile": False}
-    env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.95", **os.environ}
+    from wh0_jax.train.cli import GPU_MEM_FRACTION
+
+    env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": GPU_MEM_FRACTION, **os.environ}
     r = subprocess.run([sys.executable, os.path.join(HERE, "train_step.py"), "--one", json.dumps(spec)],
                        capture_output=True, text=True, timeout=a.timeout, env=env)
     lines = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]

@@ -307,13 +307,15 @@ def main(argv=None):
     # MFU's denominator: --peak-tflops, else the datasheet's dense bf16 peak, else the measured matmul rate.
     peak = a.peak_tflops or dev["datasheet_tflops"] or dev["matmul_tflops"]
     peak_src = "given" if a.peak_tflops else "datasheet" if dev["datasheet_tflops"] else "measured matmul"
+    from wh0_jax.train.cli import GPU_MEM_FRACTION
+
     rows = []
     for remat, attn, batch in itertools.product(remats, attns, batches):
         spec = dict(config=a.config, batch=batch, remat=remat, attn=attn, prompt_len=a.prompt_len,
                     steps=a.steps, warmup=a.warmup, devices=a.devices, set=sets, profile=a.profile)
         t0 = time.perf_counter()
-        # The default allocator takes 75% of the card; a training step wants nearly all of it.
-        env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.95", **os.environ}
+        # The default allocator takes 75% of the card; a training step wants nearly all of it (`wh0 train`'s share).
+        env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": GPU_MEM_FRACTION, **os.environ}
         try:
             out = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True,
                                  text=True, timeout=a.timeout, env=env)

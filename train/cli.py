@@ -17,8 +17,9 @@ from wh0_jax import configs
 
 # jax's GPU allocator takes 75 % of a card's memory unless told otherwise. The paper configs' step at batch 64 on one
 # 80 GB card holds 69.0 GiB (31.6 of state, 37.3 of XLA's temporaries; bench/RESULTS.md), more than 75 % of the
-# card's 79.6, so `wh0 train` asks for this fraction, as bench/train_step.py does, unless the environment sets the
-# allocator itself (a fraction, or allocation on demand).
+# card's 79.6, so `wh0 train` asks for this fraction unless the environment sets the allocator itself (a fraction,
+# or allocation on demand); bench/train_step.py and bench/train_run.py give their steps the same fraction unless the
+# environment sets one.
 GPU_MEM_FRACTION = "0.95"
 _ALLOCATOR_ENV = ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_ALLOCATOR")
 
