@@ -80,10 +80,11 @@ def test_train_asks_jax_for_most_of_the_gpu_unless_told(monkeypatch):
     from wh0_jax.train import cli as train_cli
 
     assert train_cli.gpu_memory_env({}) == {"XLA_PYTHON_CLIENT_MEM_FRACTION": train_cli.GPU_MEM_FRACTION}
-    for key, value in (("XLA_PYTHON_CLIENT_MEM_FRACTION", ".5"), ("XLA_PYTHON_CLIENT_PREALLOCATE", "false"),
-                       ("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")):
+    for key, value in (("XLA_PYTHON_CLIENT_MEM_FRACTION", ".5"), ("XLA_CLIENT_MEM_FRACTION", ".5"),
+                       ("XLA_PYTHON_CLIENT_PREALLOCATE", "false"), ("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")):
         assert train_cli.gpu_memory_env({key: value}) == {}
-    env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_PYTHON_CLIENT_")}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("XLA_PYTHON_CLIENT_") and k != "XLA_CLIENT_MEM_FRACTION"}
     monkeypatch.setattr(os, "environ", env)
     assert train_cli.main(["--config", "paligemma2_3b_224", "--quiet"]) == 2   # no dataset: stops early
     assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == train_cli.GPU_MEM_FRACTION

@@ -21,7 +21,9 @@ from wh0_jax import configs
 # or allocation on demand); bench/train_step.py and bench/train_run.py give their steps the same fraction unless the
 # environment sets one.
 GPU_MEM_FRACTION = "0.95"
-_ALLOCATOR_ENV = ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_ALLOCATOR")
+# XLA_CLIENT_MEM_FRACTION is jax's current name for the fraction: jax refuses to start with both names set.
+_ALLOCATOR_ENV = ("XLA_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE",
+                  "XLA_PYTHON_CLIENT_ALLOCATOR")
 
 
 def gpu_memory_env(environ) -> dict:
